@@ -1,0 +1,2 @@
+"""surgkit: surgical-robot learning toolkit."""
+__version__ = "0.1.0"

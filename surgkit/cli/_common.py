@@ -1,0 +1,116 @@
+"""Shared CLI plumbing: error handling, progress bars, JSON output, --fail-under."""
+from __future__ import annotations
+
+import json
+import sys
+from pathlib import Path
+from typing import Any, Iterable, Sequence
+
+import typer
+
+from ..errors import MetricBelowBar, SurgkitError
+
+
+def run_cli(app: typer.Typer, argv: Sequence[str]) -> None:
+    """Run the typer app; user errors become one line on stderr and exit code 2."""
+    try:
+        app(args=list(argv), prog_name="surgkit", standalone_mode=False)
+    except SurgkitError as e:
+        print(f"error: {e}", file=sys.stderr)
+        sys.exit(2)
+    except MetricBelowBar as e:
+        print(f"FAIL: {e}", file=sys.stderr)
+        sys.exit(1)
+    except KeyboardInterrupt:
+        print("interrupted", file=sys.stderr)
+        sys.exit(130)
+    except typer.Exit as e:
+        sys.exit(e.exit_code)
+    except typer.Abort:
+        print("aborted", file=sys.stderr)
+        sys.exit(1)
+    except Exception as e:  # click usage errors
+        import click
+
+        if isinstance(e, click.exceptions.ClickException):
+            e.show()
+            sys.exit(2)
+        if isinstance(e, click.exceptions.Exit):
+            sys.exit(e.exit_code)
+        raise
+
+
+def console():
+    """A rich console on stderr (progress and chatter never pollute stdout/JSON)."""
+    from rich.console import Console
+
+    return Console(stderr=True)
+
+
+def progress(items: Iterable[Any] | None = None, *, total: int | None = None, description: str = "working"):
+    """A rich progress bar on stderr that stays silent when stderr is not a TTY."""
+    from ..progress import track
+
+    return track(items, total=total, description=description)
+
+
+def write_json(obj: Any, path: Path | None, force: bool = True) -> None:
+    """Write ``obj`` as JSON atomically to ``path`` (or stdout when path is None or '-')."""
+    from ..fileio import write_text_atomic
+
+    text = json.dumps(obj, indent=2, sort_keys=False, default=_json_default)
+    if path is None or str(path) == "-":
+        sys.stdout.write(text + "\n")
+    else:
+        write_text_atomic(path, text + "\n", force=force)
+
+
+def _json_default(o: Any) -> Any:
+    import numpy as np
+
+    if isinstance(o, np.generic):
+        return o.item()
+    if isinstance(o, np.ndarray):
+        return o.tolist()
+    if isinstance(o, Path):
+        return str(o)
+    raise TypeError(f"not JSON serialisable: {type(o)}")
+
+
+def parse_fail_under(specs: Sequence[str] | None) -> dict[str, float]:
+    """Parse ``--fail-under key=value`` options (``key`` may be dotted, e.g. ``active.within_1mm``)."""
+    out: dict[str, float] = {}
+    for s in specs or []:
+        for part in s.split(","):
+            if not part.strip():
+                continue
+            if "=" not in part:
+                raise SurgkitError(f"--fail-under expects METRIC=VALUE, got {part!r}", field="--fail-under")
+            k, v = part.split("=", 1)
+            try:
+                out[k.strip()] = float(v)
+            except ValueError:
+                raise SurgkitError(f"--fail-under value for {k!r} is not a number: {v!r}", field="--fail-under") from None
+    return out
+
+
+def lookup(result: dict, dotted: str) -> Any:
+    cur: Any = result
+    for part in dotted.split("."):
+        if not isinstance(cur, dict) or part not in cur:
+            raise SurgkitError(f"metric {dotted!r} is not in the result (top-level keys: {sorted(result)})",
+                               field="--fail-under")
+        cur = cur[part]
+    return cur
+
+
+def check_fail_under(result: dict, bars: dict[str, float]) -> list[str]:
+    """Return a list of failures; raise MetricBelowBar if any metric is below its bar."""
+    fails = []
+    for k, bar in bars.items():
+        v = float(lookup(result, k))
+        if not v >= bar:
+            fails.append(f"{k}={v:.4g} < {bar:g}")
+    if fails:
+        raise MetricBelowBar("; ".join(fails))
+    return fails

@@ -1,0 +1,51 @@
+"""``surgkit eval --metric NAME``: score a checkpoint on a file, write JSON.
+
+Each metric family lives in its own library module; :data:`EVALUATORS` maps the
+``--metric`` name to ``"module:function"``. The function receives the parsed
+options as keyword arguments and returns a JSON-able dict (always with ``n``).
+Adding a metric is one line here plus its module.
+"""
+from __future__ import annotations
+
+import importlib
+from pathlib import Path
+from typing import List, Optional
+
+import typer
+
+from ..errors import SurgkitError
+from ._common import check_fail_under, parse_fail_under, write_json
+
+# --metric name -> "module:function(**options) -> dict"
+EVALUATORS: dict[str, str] = {
+}
+
+
+def evaluator(name: str):
+    if name not in EVALUATORS:
+        raise SurgkitError(f"unknown metric {name!r}; choose one of {sorted(EVALUATORS)}", field="--metric")
+    mod, fn = EVALUATORS[name].split(":")
+    return getattr(importlib.import_module(mod), fn)
+
+
+def register(app: typer.Typer) -> None:
+    @app.command("eval")
+    def eval_cmd(
+        metric: str = typer.Option(..., "--metric", "-m", help="Metric family: " + ", ".join(sorted(EVALUATORS)) + "."),
+        checkpoint: Path = typer.Option(..., "--checkpoint", "-c", help="Run directory or checkpoint file to score."),
+        data: Path = typer.Option(..., "--data", "-d", help="surgkit HDF5 file to score on."),
+        split: Optional[str] = typer.Option(None, "--split", help="Named split in the file (e.g. test, louo:3/test). Default: every episode."),
+        episode: Optional[List[str]] = typer.Option(None, "--episode", help="Score only these episode ids (repeatable)."),
+        json_out: Optional[Path] = typer.Option(None, "--json-out", help="Write the result JSON here (stdout if omitted)."),
+        plot: Optional[Path] = typer.Option(None, "--plot", help="Write the metric's plot (PNG) here; default next to --json-out."),
+        fail_under: Optional[List[str]] = typer.Option(None, "--fail-under", help="METRIC=VALUE (dotted keys allowed); exit 1 if the metric is below VALUE. Repeatable or comma-separated."),
+        seed: int = typer.Option(0, "--seed", help="Random seed for anything stochastic in evaluation."),
+        force: bool = typer.Option(True, "--force/--no-force", help="Overwrite an existing --json-out."),
+    ) -> None:
+        """Score a trained checkpoint with a paper's metric and write JSON."""
+        bars = parse_fail_under(fail_under)
+        fn = evaluator(metric)
+        result = fn(checkpoint=checkpoint, data=data, split=split, episodes=episode,
+                    json_out=json_out, plot=plot, seed=seed)
+        write_json(result, json_out, force=force)
+        check_fail_under(result, bars)
