@@ -7,3 +7,6 @@ from typing import List, Optional
 import typer
 
 app = typer.Typer(no_args_is_help=True)
+
+# Commands live in one module per system; importing them registers them on `app`.
+from . import ingest_tables, ingest_dvrk, ingest_video  # noqa: E402,F401

@@ -1,0 +1,9 @@
+"""surgkit bench ingest."""
+from __future__ import annotations
+
+from pathlib import Path
+from typing import List, Optional
+
+import typer
+
+from .bench import app

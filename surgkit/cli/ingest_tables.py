@@ -1,0 +1,9 @@
+"""surgkit ingest grace / jigsaws / csv."""
+from __future__ import annotations
+
+from pathlib import Path
+from typing import List, Optional
+
+import typer
+
+from .ingest import app

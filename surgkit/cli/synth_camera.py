@@ -1,0 +1,9 @@
+"""surgkit synth camera."""
+from __future__ import annotations
+
+from pathlib import Path
+from typing import List, Optional
+
+import typer
+
+from .synth import app
