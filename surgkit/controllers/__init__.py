@@ -1,0 +1,1 @@
+"""Rule-based and learned controllers, all implementing surgkit.policy.Policy."""

@@ -1,0 +1,1 @@
+"""Evaluators behind `surgkit eval --metric NAME`."""

@@ -1,0 +1,1 @@
+"""Feature extraction from episodes (per-arm gesture features, ...)."""

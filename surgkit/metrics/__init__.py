@@ -1,0 +1,1 @@
+"""surgkit.metrics"""
