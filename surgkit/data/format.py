@@ -143,6 +143,53 @@ def _json_attr(attrs: h5py.AttributeManager, key: str, default: Any = None) -> A
     return v
 
 
+# Public names for the attribute helpers (used by data info/validate/split/merge).
+read_attr = _read_attr
+json_attr = _json_attr
+
+KNOWN_FORMAT_VERSIONS = (1,)
+
+
+def parse_format_version(v: Any) -> int | None:
+    """The integer value of a ``format_version`` attribute, or None when it is not an integer."""
+    v = _read_attr(v)
+    if isinstance(v, bool):
+        return None
+    if isinstance(v, (int, np.integer)):
+        return int(v)
+    if isinstance(v, float) and v.is_integer():
+        return int(v)
+    if isinstance(v, str) and v.strip().isdigit():
+        return int(v.strip())
+    return None
+
+
+def _h5_reason(path: Path, e: OSError) -> str:
+    msg = str(e)
+    if path.stat().st_size == 0:
+        return "empty file"
+    if "truncated" in msg:
+        return "truncated file"
+    if "signature" in msg:
+        return "no HDF5 signature"
+    if "lock" in msg.lower():
+        return "file is locked by another process"
+    return e.__class__.__name__
+
+
+def open_h5(path: str | Path, mode: str = "r") -> h5py.File:
+    """Open ``path`` with h5py; a missing, empty, truncated or non-HDF5 file raises one clear SurgkitError."""
+    path = Path(path)
+    if not path.exists():
+        raise SurgkitError("no such file", path=path)
+    if path.is_dir():
+        raise SurgkitError("is a directory, expected an HDF5 file", path=path)
+    try:
+        return h5py.File(path, mode)
+    except OSError as e:
+        raise SurgkitError(f"not a readable HDF5 file ({_h5_reason(path, e)})", path=path) from None
+
+
 def check_episode_id(eid: str) -> str:
     if not eid or "/" in eid or eid in (".", ".."):
         raise SurgkitError(f"invalid episode id {eid!r} (must be non-empty, without '/')")
@@ -326,20 +373,23 @@ class SurgFile:
     @property
     def h5(self) -> h5py.File:
         if self._h5 is None or self._pid != os.getpid():
-            try:
-                self._h5 = h5py.File(self.path, "r")
-            except OSError as e:
-                raise SurgkitError(f"not a readable HDF5 file ({e.__class__.__name__})", path=self.path) from None
-            self._pid = os.getpid()
-            v = self._h5.attrs.get("format_version")
-            if v is None or "episodes" not in self._h5:
-                self._h5.close()
-                self._h5 = None
+            h5 = open_h5(self.path, "r")
+            v = h5.attrs.get("format_version")
+            if v is None or "episodes" not in h5:
+                h5.close()
                 raise SurgkitError("not a surgkit file (no format_version attribute or /episodes)",
                                    path=self.path, field="format_version")
-            if int(v) > FORMAT_VERSION:
-                raise SurgkitError(f"format_version {int(v)} is newer than this surgkit ({FORMAT_VERSION})",
-                                   path=self.path, field="format_version")
+            version = parse_format_version(v)
+            if version is None or version not in KNOWN_FORMAT_VERSIONS:
+                h5.close()
+                shown = version if version is not None else repr(_read_attr(v))
+                newer = version is not None and version > FORMAT_VERSION
+                raise SurgkitError(
+                    f"format_version {shown} is " + (f"newer than this surgkit ({FORMAT_VERSION})" if newer
+                                                     else f"unknown (known: {list(KNOWN_FORMAT_VERSIONS)})"),
+                    path=self.path, field="format_version")
+            self._h5 = h5
+            self._pid = os.getpid()
         return self._h5
 
     def close(self) -> None:
@@ -361,7 +411,7 @@ class SurgFile:
 
     @property
     def format_version(self) -> int:
-        return int(self.h5.attrs["format_version"])
+        return int(parse_format_version(self.h5.attrs["format_version"]))
 
     def episode_ids(self) -> list[str]:
         return list(self.h5["episodes"].keys())
