@@ -9,4 +9,4 @@ import typer
 app = typer.Typer(no_args_is_help=True)
 
 # Commands live in one module per system; importing them registers them on `app`.
-from . import bench_ingest, bench_latency  # noqa: E402,F401
+from . import bench_ingest, bench_latency, bench_video  # noqa: E402,F401

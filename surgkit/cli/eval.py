@@ -18,6 +18,8 @@ from ._common import check_fail_under, parse_fail_under, write_json
 
 # --metric name -> "module:function(**options) -> dict"
 EVALUATORS: dict[str, str] = {
+    "f1": "surgkit.eval.gesture:evaluate",
+    "euclid": "surgkit.eval.camera:evaluate",
 }
 
 

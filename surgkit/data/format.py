@@ -135,7 +135,9 @@ def _json_attr(attrs: h5py.AttributeManager, key: str, default: Any = None) -> A
     if key not in attrs:
         return default
     v = _read_attr(attrs[key])
-    if isinstance(v, str):
+    # Only lists and dicts are stored as JSON (see _attr_value); decoding any other string
+    # would turn a user "1" or a unit "1" into an int.
+    if isinstance(v, str) and v.lstrip()[:1] in ("[", "{"):
         try:
             return json.loads(v)
         except json.JSONDecodeError:
@@ -202,6 +204,9 @@ class FileWriter:
     Use as a context manager; the file appears at ``path`` only when the block exits
     without error (atomic rename).  For long videos use :meth:`image_appender` to
     stream frames without holding them in memory.
+
+    :param compression_level: gzip level (1-9) of streams, labels and images; ``0`` stores
+        streams and labels uncompressed and contiguous (fastest to write and to slice).
     """
 
     def __init__(self, path: str | Path, source_kind: str, *, force: bool = False,
@@ -245,6 +250,10 @@ class FileWriter:
 def _create(g: h5py.Group, name: str, data: np.ndarray, level: int, chunks: Any = True) -> h5py.Dataset:
     data = np.asarray(data)
     if data.size == 0 or data.ndim == 0:
+        return g.create_dataset(name, data=data)
+    if level <= 0:
+        # Uncompressed and contiguous: kinematics (noisy float64) shrink only ~20 % under gzip
+        # but write 4-5x slower, and contiguous slices read fastest.
         return g.create_dataset(name, data=data)
     return g.create_dataset(name, data=data, chunks=chunks, compression="gzip",
                             compression_opts=level, shuffle=data.dtype.kind in "fiu")

@@ -12,6 +12,8 @@ from ..errors import SurgkitError
 
 # name -> module path; the module defines ``Config`` and ``Model``.
 MODELS: dict[str, str] = {
+    "dense": "surgkit.models.dense", "gru": "surgkit.models.gru",  # seed 000 camera nets
+    "gesture_lstm": "surgkit.models.gesture_lstm",
 }
 
 

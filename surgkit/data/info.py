@@ -1,0 +1,307 @@
+"""``surgkit data info``: what a surgkit file holds, as a dict (for pipelines) or a rich tree.
+
+The dict is the contract pipelines read (``surgkit data info FILE --json``); see
+docs/FORMAT.md for the keys.  Reading is lazy: only ``time_s``, label codes and
+stream values are read (for counts and ranges); image pixels never are.
+"""
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Any
+
+import h5py
+import numpy as np
+
+from ..errors import SurgkitError
+from .format import SurgFile, json_attr, read_attr
+
+
+def _read(ds: h5py.Dataset, path: Path, fld: str) -> np.ndarray:
+    try:
+        return ds[()]
+    except (OSError, ValueError, TypeError) as e:
+        raise SurgkitError(f"cannot read dataset ({' '.join(str(e).split())[:120]})", path=path, field=fld) from None
+
+
+def _num(v: Any) -> Any:
+    """Plain python number for JSON (NaN becomes None)."""
+    v = v.item() if isinstance(v, np.generic) else v
+    if isinstance(v, float) and not np.isfinite(v):
+        return None
+    return v
+
+
+def _attrs(a: h5py.AttributeManager) -> dict[str, Any]:
+    out = {}
+    for k in a:
+        v = json_attr(a, k)
+        out[k] = v.tolist() if isinstance(v, np.ndarray) else _num(v)
+    return out
+
+
+def _stream_info(d: h5py.Dataset, path: Path, fld: str) -> dict[str, Any]:
+    a = _read(d, path, fld)
+    flat = a.reshape(len(a), -1) if a.ndim >= 1 and len(a) else np.zeros((0, 0))
+    info: dict[str, Any] = {"shape": list(a.shape), "dtype": str(a.dtype),
+                            "unit": read_attr(d.attrs["unit"]) if "unit" in d.attrs else None,
+                            "columns": json_attr(d.attrs, "columns", [])}
+    if flat.size and flat.dtype.kind in "fiub":
+        f = flat.astype(np.float64)
+        fin = np.isfinite(f)
+        seen = fin.any(axis=0)  # ranges ignore NaN/inf; a column with no finite value gets None
+        mn = np.where(fin, f, np.inf).min(axis=0)
+        mx = np.where(fin, f, -np.inf).max(axis=0)
+        info["min"] = [float(mn[i]) if seen[i] else None for i in range(len(mn))]
+        info["max"] = [float(mx[i]) if seen[i] else None for i in range(len(mx))]
+        info["nonfinite"] = int((~fin).sum())
+    else:
+        info["min"] = info["max"] = []
+        info["nonfinite"] = 0
+    return info
+
+
+def episode_info(f: SurgFile, eid: str) -> dict[str, Any]:
+    """Summary of one episode (see :func:`info`)."""
+    path = f.path
+    g = f.group(eid)
+    base = f"episodes/{eid}"
+    t = _read(g["time_s"], path, f"{base}/time_s") if "time_s" in g else np.zeros(0)
+    n = int(len(t))
+    attrs = _attrs(g.attrs)
+    rate = attrs.get("rate_hz")
+    try:
+        rate = float(rate) if rate is not None else None
+    except (TypeError, ValueError):
+        rate = None
+    dt = np.diff(t) if n >= 2 else np.zeros(0)
+    med = float(np.median(dt)) if len(dt) else 0.0
+    ep: dict[str, Any] = {
+        "id": eid,
+        "frames": n,
+        "duration_s": float(t[-1] - t[0]) if n >= 2 else 0.0,
+        "rate_hz": rate,
+        "measured_rate_hz": (1.0 / med) if med > 0 else None,
+        "attrs": attrs,
+        "streams": {},
+        "label_counts": {},
+        "unlabelled": {},
+        "label_names": {},
+        "images": {},
+        "boxes": 0,
+        "keypoints": 0,
+    }
+    if "streams" in g:
+        for name, d in g["streams"].items():
+            if isinstance(d, h5py.Dataset):
+                ep["streams"][name] = _stream_info(d, path, f"{base}/streams/{name}")
+    if "labels" in g:
+        for name, d in g["labels"].items():
+            names = json_attr(d.attrs, "names", [])
+            names = names if isinstance(names, list) else []
+            codes = _read(d, path, f"{base}/labels/{name}").astype(np.int64).reshape(-1)
+            vals, cnt = np.unique(codes, return_counts=True)
+            counts: dict[str, int] = {}
+            other = 0
+            for v, c in zip(vals.tolist(), cnt.tolist()):
+                if 0 <= v < len(names):
+                    counts[str(names[v])] = int(c)
+                elif v != -1:
+                    other += int(c)
+            # Only labels that occur: equal to a Counter over the source's label column.
+            ep["label_counts"][name] = counts
+            ep["unlabelled"][name] = int(cnt[vals == -1].sum())
+            ep["label_names"][name] = names
+            if other:
+                ep.setdefault("invalid_label_codes", {})[name] = other
+    if "images" in g:
+        for cam, ig in g["images"].items():
+            if not isinstance(ig, h5py.Group) or "rgb" not in ig:
+                continue
+            rgb = ig["rgb"]
+            m = int(rgb.shape[0]) if rgb.ndim else 0
+            h, w = (int(rgb.shape[1]), int(rgb.shape[2])) if rgb.ndim >= 3 else (0, 0)
+            if "size_hw" in ig:
+                s = _read(ig["size_hw"], path, f"{base}/images/{cam}/size_hw").reshape(-1, 2)
+            else:
+                s = np.tile([h, w], (m, 1))
+            uniq, cnt = np.unique(s, axis=0, return_counts=True) if len(s) else (np.zeros((0, 2)), [])
+            ep["images"][cam] = {
+                "count": m, "stored_hw": [h, w], "depth": "depth_m" in ig,
+                "sizes": [{"h": int(u[0]), "w": int(u[1]), "count": int(c)} for u, c in zip(uniq, cnt)],
+                "chunks": list(rgb.chunks) if rgb.chunks else None, "compression": rgb.compression,
+            }
+    if "annotations" in g:
+        ag = g["annotations"]
+        if "boxes_xyxy_px" in ag:
+            ep["boxes"] = int(ag["boxes_xyxy_px"].shape[0])
+            names = json_attr(ag.attrs, "class_names", [])
+            if "boxes_class" in ag and isinstance(names, list):
+                cls = _read(ag["boxes_class"], path, f"{base}/annotations/boxes_class").astype(np.int64)
+                vals, cnt = np.unique(cls, return_counts=True)
+                ep["box_classes"] = {(str(names[v]) if 0 <= v < len(names) else str(v)): int(c)
+                                     for v, c in zip(vals.tolist(), cnt.tolist())}
+        if "keypoints_px" in ag:
+            kp = ag["keypoints_px"]
+            ep["keypoints"] = int(kp.shape[0] * kp.shape[1]) if kp.ndim == 3 else 0
+            ep["keypoint_names"] = json_attr(ag.attrs, "keypoint_names", [])
+    return ep
+
+
+def info(path: str | Path) -> dict[str, Any]:
+    """Summarise a surgkit file.
+
+    Keys: ``path``, ``size_bytes``, ``format_version``, ``source_kind``, ``attrs``,
+    ``episodes`` (list of dicts with ``id``, ``frames``, ``duration_s``, ``rate_hz``,
+    ``measured_rate_hz``, ``attrs``, ``streams`` {name: shape, dtype, unit, columns,
+    min, max per column}, ``label_counts`` {label_stream: {label_name: frames}},
+    ``unlabelled`` {label_stream: frames}, ``images`` {camera: count, sizes},
+    ``boxes``, ``keypoints``), totals ``n_episodes``, ``frames``, ``duration_s``,
+    ``images``, ``boxes``, ``keypoints``, aggregated ``label_counts``, ``streams``
+    and ``cameras``, and ``splits`` {name: [episode ids]}.
+    """
+    with SurgFile(path) as f:
+        p = f.path
+        episodes = [episode_info(f, eid) for eid in f.episode_ids()]
+        splits = {name: f.split(name) for name in f.splits()}
+        out: dict[str, Any] = {
+            "path": str(p),
+            "size_bytes": p.stat().st_size,
+            "format_version": f.format_version,
+            "source_kind": f.attrs.get("source_kind"),
+            "attrs": _attrs(f.h5.attrs),
+        }
+    labels: dict[str, dict[str, int]] = {}
+    streams: dict[str, dict[str, Any]] = {}
+    cameras: dict[str, dict[str, Any]] = {}
+    for ep in episodes:
+        for s, counts in ep["label_counts"].items():
+            tot = labels.setdefault(s, {})
+            for k, v in counts.items():
+                tot[k] = tot.get(k, 0) + v
+        for s, si in ep["streams"].items():
+            a = streams.setdefault(s, {"episodes": 0, "shape_tail": si["shape"][1:], "unit": si["unit"],
+                                       "columns": si["columns"], "frames": 0, "min": None, "max": None})
+            a["episodes"] += 1
+            a["frames"] += si["shape"][0] if si["shape"] else 0
+            for key, fn in (("min", min), ("max", max)):
+                if not si[key]:
+                    continue
+                if a[key] is None or len(a[key]) != len(si[key]):
+                    a[key] = list(si[key])
+                else:
+                    a[key] = [x if y is None else y if x is None else fn(x, y) for x, y in zip(a[key], si[key])]
+        for cam, ci in ep["images"].items():
+            c = cameras.setdefault(cam, {"count": 0, "sizes": {}, "depth": False})
+            c["count"] += ci["count"]
+            c["depth"] = c["depth"] or ci["depth"]
+            for sz in ci["sizes"]:
+                key = f"{sz['h']}x{sz['w']}"
+                c["sizes"][key] = c["sizes"].get(key, 0) + sz["count"]
+    for s, counts in labels.items():  # code order (G1, G2, ..., G11), not first-seen order
+        order = next((ep["label_names"][s] for ep in episodes if s in ep["label_names"]), [])
+        rank = {k: i for i, k in enumerate(order)}
+        labels[s] = dict(sorted(counts.items(), key=lambda kv: rank.get(kv[0], len(rank))))
+    out.update({
+        "n_episodes": len(episodes),
+        "frames": int(sum(e["frames"] for e in episodes)),
+        "duration_s": float(sum(e["duration_s"] for e in episodes)),
+        "images": int(sum(c["count"] for c in cameras.values())),
+        "boxes": int(sum(e["boxes"] for e in episodes)),
+        "keypoints": int(sum(e["keypoints"] for e in episodes)),
+        "label_counts": labels,
+        "streams": streams,
+        "cameras": cameras,
+        "splits": splits,
+        "episodes": episodes,
+    })
+    return out
+
+
+# -- human output --------------------------------------------------------------------------------
+
+def _fmt(v: Any) -> str:
+    if v is None:
+        return "-"
+    if isinstance(v, float):
+        return f"{v:.4g}"
+    return str(v)
+
+
+def _vec(vals: list | None, limit: int = 4) -> str:
+    if not vals:
+        return "-"
+    s = ", ".join(_fmt(v) for v in vals[:limit])
+    return s + (f", … (+{len(vals) - limit})" if len(vals) > limit else "")
+
+
+def render(d: dict[str, Any], console: Any = None, max_rows: int = 25) -> None:
+    """Print :func:`info`'s dict as a compact rich tree of tables (to stdout by default)."""
+    from rich.console import Console
+    from rich.table import Table
+    from rich.tree import Tree
+
+    if console is None:
+        console = Console()
+        if not console.is_terminal:
+            console = Console(width=120)  # piped output: wide enough that the tables do not wrap
+    mb = d["size_bytes"] / 1e6
+    root = Tree(f"[bold]{d['path']}[/]  format v{d['format_version']}, source {d['source_kind']}, {mb:.1f} MB: "
+                f"{d['n_episodes']} episodes, {d['frames']} frames, {d['duration_s']:.1f} s, "
+                f"{d['images']} images, {d['boxes']} boxes")
+
+    eps = d["episodes"]
+    t = Table(box=None, pad_edge=False, show_edge=False, header_style="bold")
+    for col in ("id", "user", "trial", "frames", "duration_s", "rate_hz", "labelled", "images"):
+        t.add_column(col, justify="right" if col in ("frames", "duration_s", "rate_hz", "images") else "left")
+    for ep in eps[:max_rows]:
+        lab = " ".join(f"{ep['frames'] - ep['unlabelled'].get(s, 0)}/{ep['frames']}" for s in ep["label_counts"])
+        t.add_row(ep["id"], _fmt(ep["attrs"].get("user")), _fmt(ep["attrs"].get("trial")), str(ep["frames"]),
+                  f"{ep['duration_s']:.2f}", _fmt(ep["rate_hz"]), lab or "-",
+                  str(sum(c["count"] for c in ep["images"].values())))
+    node = root.add(f"[bold]episodes[/] ({len(eps)})")
+    node.add(t)
+    if len(eps) > max_rows:
+        node.add(f"… {len(eps) - max_rows} more (use --json for all)")
+
+    if d["streams"]:
+        st = Table(box=None, pad_edge=False, show_edge=False, header_style="bold")
+        for col in ("stream", "shape", "unit", "min", "max"):
+            st.add_column(col)
+        for name, s in d["streams"].items():
+            shape = "(N" + "".join(f", {x}" for x in s["shape_tail"]) + ")"
+            st.add_row(name, shape, _fmt(s["unit"]), _vec(s["min"]), _vec(s["max"]))
+        root.add(f"[bold]streams[/] ({len(d['streams'])}, ranges over all episodes)").add(st)
+
+    if d["label_counts"]:
+        lt = Table(box=None, pad_edge=False, show_edge=False, header_style="bold")
+        lt.add_column("labels")
+        lt.add_column("frames per label")
+        for name, counts in d["label_counts"].items():
+            unl = sum(ep["unlabelled"].get(name, 0) for ep in eps)
+            parts = [f"{k} {v}" for k, v in counts.items()] + ([f"unlabelled {unl}"] if unl else [])
+            lt.add_row(name, ", ".join(parts))
+        root.add("[bold]labels[/]").add(lt)
+
+    if d["cameras"]:
+        it = Table(box=None, pad_edge=False, show_edge=False, header_style="bold")
+        for col in ("camera", "images", "depth", "sizes (HxW: count)"):
+            it.add_column(col)
+        for cam, c in d["cameras"].items():
+            sizes = sorted(c["sizes"].items(), key=lambda kv: -kv[1])
+            txt = ", ".join(f"{k}: {v}" for k, v in sizes[:6]) + (f", … (+{len(sizes) - 6})" if len(sizes) > 6 else "")
+            it.add_row(cam, str(c["count"]), "yes" if c["depth"] else "no", txt)
+        root.add(f"[bold]images[/] ({d['images']}, {d['boxes']} boxes, {d['keypoints']} keypoints)").add(it)
+
+    sp = d["splits"]
+    if sp:
+        plain = {k: v for k, v in sp.items() if "/louo/" not in f"/{k}"}
+        louo = sorted(k for k in sp if k not in plain)
+        node = root.add(f"[bold]splits[/] ({len(sp)})")
+        for k, v in plain.items():
+            node.add(f"{k}: {len(v)} episodes")
+        if louo:
+            users = sorted({k.split("/")[-2] for k in louo})
+            node.add(f"louo folds for {len(users)} users: {', '.join(users[:12])}{' …' if len(users) > 12 else ''}")
+    else:
+        root.add("[bold]splits[/]: none (make some with `surgkit data split`)")
+    console.print(root)

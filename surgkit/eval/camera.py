@@ -1,0 +1,229 @@
+"""``surgkit eval --metric euclid``: score a dense or GRU camera checkpoint (seed 000 §4).
+
+Teacher-forced scores: for every frame, the network's ECM tip against the
+recorded one, as the paper's Figs. 5 and 9 do, with the error split into zoom
+(along the keyhole -> ECM line) and pan/tilt (across it). The GRU is scored in
+its deployed streaming mode (state carried through the episode, primed with the
+first row), computed in one batched torch pass that the tests check against the
+per-tick Policy; the paper's windowed mode is scored on a subsample of frames
+(re-running 50 steps per frame costs 50x) and compared with streaming.
+
+Baselines on the same frames: *persistence* (the ECM stays where it was at the
+last tick) and *teacher replay* (autocamera episodes: the teacher's noise-free
+command ``ecm_cmd_m``). ``active`` restricts to frames where the teacher is
+re-aiming or zooming (``teacher_active``), where copying the ECM history earns
+nothing; ``persistence_ratio`` is persistence's mean error over the model's there.
+
+Rollout (GRU): the streaming Policy is fed its own outputs as ECM history for a
+whole episode (no MuJoCo), starting from the recorded first ECM position, and
+compared with the teacher's run on the same tool motion (the recorded ECM of
+autocamera episodes).
+"""
+from __future__ import annotations
+
+import sys
+import time
+from pathlib import Path
+from typing import Sequence
+
+import numpy as np
+
+from ..errors import SurgkitError
+from ..metrics import euclid
+
+WINDOWED_MAX_FRAMES = 20_000  # windowed scoring subsample (frames)
+
+
+def _active_mask(ep) -> np.ndarray | None:
+    if "teacher_active" in ep.streams:
+        return np.asarray(ep.streams["teacher_active"]).reshape(-1) > 0
+    return None
+
+
+def _block(pred: np.ndarray, true: np.ndarray, active: np.ndarray | None, persist_err: np.ndarray | None) -> dict:
+    out = euclid.full_summary(pred, true)
+    if active is not None:
+        a = euclid.full_summary(pred[active], true[active])
+        if persist_err is not None:
+            a["persistence_ratio"] = euclid.persistence_ratio(persist_err[active], euclid.distances_mm(pred[active], true[active]))
+        out["active"] = a
+    return out
+
+
+def _scores(preds: list[np.ndarray], eps: list, which: list[int] | None = None) -> dict:
+    """Full block, plus per-operator blocks, over the episodes in ``which``."""
+    which = list(range(len(eps))) if which is None else which
+
+    def cat(idx):
+        p = np.concatenate([preds[i] for i in idx])
+        t = np.concatenate([eps[i].ecm for i in idx])
+        acts = [_active_mask(eps[i]) for i in idx]
+        act = np.concatenate(acts) if all(a is not None for a in acts) else None
+        pers = np.concatenate([euclid.distances_mm(_persistence(eps[i]), eps[i].ecm) for i in idx])
+        return _block(p, t, act, pers)
+
+    out = cat(which)
+    ops = sorted({eps[i].operator or "unknown" for i in which})
+    out["by_operator"] = {op: cat([i for i in which if (eps[i].operator or "unknown") == op]) for op in ops}
+    return out
+
+
+def _persistence(ep) -> np.ndarray:
+    return np.concatenate([ep.ecm[:1], ep.ecm[:-1]], 0)
+
+
+def gru_streaming_teacher_forced(model, ep) -> np.ndarray:
+    """Streaming predictions with the recorded ECM history: one torch pass over the primed episode."""
+    import torch
+
+    from ..train.camera import gru_rows
+
+    rows = gru_rows(ep.psm1, ep.psm2, ep.ecm)
+    w = model.cfg.window
+    rows = np.concatenate([np.repeat(rows[:1], w - 1, 0), rows], 0)
+    with torch.inference_mode():
+        x = torch.from_numpy(rows.astype(np.float32))[None]
+        raw, _ = model.forward_seq_raw(x)
+        raw = raw[0, w - 1:].double().numpy()
+    d = raw * model.cfg.out_scale_m
+    return ep.ecm_prev + d if model.cfg.residual else d
+
+
+def gru_windowed_teacher_forced(model, ep, frames: np.ndarray) -> np.ndarray:
+    """Windowed (paper) predictions at ``frames``: each from a fresh 50-step window."""
+    import torch
+
+    from ..train.camera import gru_rows
+
+    rows = gru_rows(ep.psm1, ep.psm2, ep.ecm)
+    w = model.cfg.window
+    rows = np.concatenate([np.repeat(rows[:1], w - 1, 0), rows], 0).astype(np.float32)
+    out = []
+    with torch.inference_mode():
+        for i in range(0, len(frames), 1024):
+            f = frames[i:i + 1024]
+            idx = f[:, None] + np.arange(w)[None, :]
+            raw = model.forward_seq_raw(torch.from_numpy(rows[idx]))[0][:, -1].double().numpy()
+            out.append(raw)
+    d = np.concatenate(out) * model.cfg.out_scale_m if out else np.zeros((0, 3))
+    return ep.ecm_prev[frames] + d if model.cfg.residual else d
+
+
+def rollout(policy, ep) -> np.ndarray:
+    """Feed the policy its own outputs as ECM history over the whole episode; (N, 3) ECM tips."""
+    policy.reset()
+    out = np.empty((ep.n, 3))
+    ecm = ep.ecm[0]
+    for t in range(ep.n):
+        ecm = policy.step({"psm1_tip_m": ep.psm1[t], "psm2_tip_m": ep.psm2[t], "ecm_tip_m": ecm})
+        out[t] = ecm
+    return out
+
+
+def evaluate(checkpoint, data, split=None, episodes=None, json_out=None, plot=None, seed=0, *,
+             rollout_episodes: int | None = None, log=None) -> dict:
+    """Score ``checkpoint`` on ``data`` (``split`` or ``episodes``; default every episode)."""
+    import torch
+
+    from ..controllers.learned_camera import DensePolicy, GRUPolicy
+    from ..data.format import open_file
+    from ..train import checkpoint as ckpt
+    from ..train.camera import load_episodes
+
+    torch.set_num_threads(1)
+    log = log or (lambda m: print(m, file=sys.stderr))
+    t0 = time.perf_counter()
+    payload = ckpt.load(checkpoint, expect_model=("dense", "gru"))
+    _, model = ckpt.build_model(payload)
+    name = payload["model"]
+    f = open_file(data)
+    if episodes:
+        ids = list(episodes)
+        have = set(f.episode_ids())
+        missing = [e for e in ids if e not in have]
+        if missing:
+            raise SurgkitError(f"no episode {missing[0]!r}", path=data, field="--episode")
+    elif split:
+        ids = f.split(split)
+    else:
+        ids = f.episode_ids()
+    f.close()
+    eps = load_episodes(data, ids, extras=("ecm_cmd_m", "teacher_active"))
+    for ep in eps:
+        ep.ecm_prev = _persistence(ep)
+    trained_on = set((payload.get("extra") or {}).get("train_episodes", []))
+    same_file = (payload.get("data") or {}).get("path") == str(Path(data).resolve())
+    overlap = sorted(set(ids) & trained_on) if same_file else []
+    if overlap:
+        log(f"warning: {len(overlap)} scored episode(s) were in the training split (e.g. {overlap[0]})")
+
+    if name == "dense":
+        pol = DensePolicy(model, payload)
+        preds = [pol.predict(np.concatenate([ep.psm1, ep.psm2], 1)).astype(np.float64) for ep in eps]
+    else:
+        preds = [gru_streaming_teacher_forced(model, ep) for ep in eps]
+
+    result: dict = {"metric": "euclid", "model": name, "checkpoint": str(payload["path"]), "data": str(data),
+                    "split": split, "episodes": len(eps), "train_overlap_episodes": len(overlap)}
+    if name == "gru":
+        result["mode"] = "streaming"
+    result.update(_scores(preds, eps))
+
+    # baselines on the same frames
+    base = {"persistence": _scores([_persistence(ep) for ep in eps], eps)}
+    auto = [i for i, ep in enumerate(eps) if ep.operator == "autocamera" and "ecm_cmd_m" in ep.streams]
+    if auto:
+        tr_preds = [np.asarray(ep.streams["ecm_cmd_m"], float) if i in auto else ep.ecm for i, ep in enumerate(eps)]
+        base["teacher_replay"] = _scores(tr_preds, eps, auto)
+    result["baselines"] = base
+
+    if name == "gru":
+        # the paper's windowed mode on a subsample, and its agreement with streaming
+        rng = np.random.default_rng(seed)
+        total = sum(ep.n for ep in eps)
+        frac = min(1.0, WINDOWED_MAX_FRAMES / max(total, 1))
+        wp, wt, ws = [], [], []
+        for ep, p in zip(eps, preds):
+            fr = np.flatnonzero(rng.random(ep.n) < frac)
+            if len(fr):
+                wp.append(gru_windowed_teacher_forced(model, ep, fr))
+                wt.append(ep.ecm[fr])
+                ws.append(p[fr])
+        if wp:
+            wp, wt, ws = np.concatenate(wp), np.concatenate(wt), np.concatenate(ws)
+            wblock = euclid.full_summary(wp, wt)
+            d = euclid.distances_mm(wp, ws)
+            wblock["vs_streaming_median_mm"] = float(np.median(d))
+            wblock["vs_streaming_p99_mm"] = float(np.percentile(d, 99))
+            wblock["vs_streaming_max_mm"] = float(np.max(d))
+            result["windowed"] = wblock
+        # closed-loop rollout against the teacher's own run
+        pol = GRUPolicy(model, payload, mode="streaming")
+        ro_eps = [ep for ep in eps if ep.operator == "autocamera"] or []
+        if rollout_episodes is not None:
+            ro_eps = ro_eps[:rollout_episodes]
+        if ro_eps:
+            errs, finals, per = [], [], []
+            for ep in ro_eps:
+                e = euclid.distances_mm(rollout(pol, ep), ep.ecm)
+                errs.append(e)
+                last = max(1, int(round(ep.rate_hz)))
+                finals.append(float(np.mean(e[-last:])))
+                per.append(float(np.mean(e)))
+            e = np.concatenate(errs)
+            result["rollout"] = {"mean_mm": float(np.mean(e)), "p95_mm": float(np.percentile(e, 95)),
+                                 "max_mm": float(np.max(e)),
+                                 "seconds": float(np.mean([ep.n / ep.rate_hz for ep in ro_eps])),
+                                 "episodes": len(ro_eps), "last_second_mean_mm": float(np.mean(finals)),
+                                 "worst_episode_mean_mm": float(np.max(per)), "reference": "teacher (autocamera episodes' recorded ECM)",
+                                 "n": int(e.size)}
+
+    err = np.concatenate([euclid.distances_mm(p, ep.ecm) for p, ep in zip(preds, eps)])
+    png = Path(plot) if plot else (Path(json_out).with_suffix(".png") if json_out and str(json_out) != "-" else None)
+    if png is not None:
+        title = f"{name} ({'streaming' if name == 'gru' else 'frame'}): {len(err):,} frames"
+        euclid.histogram_png(err, png, title)
+        result["histogram_png"] = str(png)
+    log(f"{name}: Euclidean error, {len(err):,} frames\n" + euclid.terminal_histogram(err))
+    result["seconds"] = round(time.perf_counter() - t0, 2)
+    return result

@@ -1,0 +1,121 @@
+"""The GRU camera network of seed 000 §3.4, Table 1 (269,315 parameters).
+
+Input: a (T, 9) sequence, row k = ``[psm1_tip_m(k), psm2_tip_m(k), ecm_tip_m(k-1)]``
+in metres (tools up to t, ECM up to t-1; the paper's window is T = 50). Output:
+the ECM tip at t. The layers follow Table 1's parameter counts:
+
+====================  ======================  ==========
+layer                 shape                   parameters
+====================  ======================  ==========
+dense                 9 -> 128, ReLU          1,280
+gru                   9 -> 128, sequence      53,376
+add                   dense + gru             0
+gru_1                 128 -> 128, last state  99,072
+dense_1               128 -> 256, ReLU        33,024
+dense_2               [dense_1, gru_1] 384 -> 128, ReLU   49,280
+dense_3               [dense_2, gru_1] 256 -> 128, ReLU   32,896
+dense_4               128 -> 3                387
+====================  ======================  ==========
+
+torch's GRU carries two bias vectors per gate, like Keras' ``reset_after=True``,
+so the counts match exactly.
+
+Output reading (``Config.residual``, default True): the head predicts the change
+from the last ECM position in the input, in units of ``out_scale_m`` (1 mm), so
+``ecm(t) = ecm(t-1) + out_scale_m * dense_4(...)``. A residual head makes
+"stay where you are" the zero output, which a prototype found worth 0.999 vs
+0.92 within 1 mm at equal CPU time.
+
+The same weights run three ways: :meth:`forward` on a window (the paper's
+usage, last state only), :meth:`forward_seq` on a whole sequence with the head
+applied at every step (training and the streaming policy), and
+:func:`numpy_weights` for a hand-rolled per-tick cell (latency).
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+import torch
+from torch import nn
+
+
+@dataclass
+class Config:
+    """Architecture of the GRU camera network.
+
+    :param window: time steps per input window (paper: 50 ticks = 0.5 s at 100 Hz).
+    :param n_features: columns per step: xyz of PSM1, PSM2 and the previous ECM tip.
+    :param hidden: units of dense/gru/gru_1 (Table 1: 128).
+    :param residual: output is the change from the last ECM position (True) or absolute.
+    :param out_scale_m: metres per unit of the head's output (residual: 1 mm).
+    """
+
+    window: int = 50
+    n_features: int = 9
+    hidden: int = 128
+    residual: bool = True
+    out_scale_m: float = 1e-3
+
+
+class Model(nn.Module):
+    def __init__(self, cfg: Config):
+        super().__init__()
+        self.cfg = cfg
+        h = cfg.hidden
+        self.dense = nn.Linear(cfg.n_features, h)
+        self.gru = nn.GRU(cfg.n_features, h, batch_first=True)
+        self.gru_1 = nn.GRU(h, h, batch_first=True)
+        self.dense_1 = nn.Linear(h, 2 * h)
+        self.dense_2 = nn.Linear(3 * h, h)
+        self.dense_3 = nn.Linear(2 * h, h)
+        self.dense_4 = nn.Linear(h, 3)
+        # identity unless trained with --normalize (buffers: not counted as parameters)
+        self.register_buffer("in_mean", torch.zeros(cfg.n_features))
+        self.register_buffer("in_std", torch.ones(cfg.n_features))
+
+    def head(self, s: torch.Tensor) -> torch.Tensor:
+        """gru_1 output (..., 128) -> raw head output (..., 3) (Table 1 dense_1..dense_4)."""
+        d1 = torch.relu(self.dense_1(s))
+        d2 = torch.relu(self.dense_2(torch.cat([d1, s], -1)))
+        d3 = torch.relu(self.dense_3(torch.cat([d2, s], -1)))
+        return self.dense_4(d3)
+
+    def forward_seq_raw(self, x: torch.Tensor, state: tuple | None = None):
+        """(B, T, 9) -> raw head output at every step (B, T, 3) and the final (h0, h1)."""
+        z = (x - self.in_mean) / self.in_std
+        h0, h1 = state if state is not None else (None, None)
+        g, h0n = self.gru(z, h0)
+        a = torch.relu(self.dense(z)) + g  # Table 1 "add"
+        s, h1n = self.gru_1(a, h1)
+        return self.head(s), (h0n, h1n)
+
+    def to_position(self, raw: torch.Tensor, x: torch.Tensor) -> torch.Tensor:
+        """Raw head output -> ECM tip in m, using the ECM column (last 3) of the same rows."""
+        y = raw * self.cfg.out_scale_m
+        return x[..., 6:9] + y if self.cfg.residual else y
+
+    def forward_seq(self, x: torch.Tensor, state: tuple | None = None):
+        raw, st = self.forward_seq_raw(x, state)
+        return self.to_position(raw, x), st
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        """(B, T, 9) windows -> (B, 3) ECM tip at the last step (the paper's usage)."""
+        z = (x - self.in_mean) / self.in_std
+        g, _ = self.gru(z)
+        a = torch.relu(self.dense(z)) + g
+        _, h1 = self.gru_1(a)
+        raw = self.head(h1[0])
+        return self.to_position(raw, x[:, -1])
+
+
+def numpy_weights(model: Model) -> dict[str, np.ndarray]:
+    """float32 numpy copies of every weight, with the input normalisation folded into ``dense``/``gru``."""
+    sd = {k: v.detach().cpu().numpy().astype(np.float32) for k, v in model.state_dict().items()}
+    mean, std = sd.pop("in_mean"), sd.pop("in_std")
+    # W @ ((x - m) / s) + b == (W / s) @ x + (b - (W / s) @ m)
+    for w, b in (("dense.weight", "dense.bias"), ("gru.weight_ih_l0", "gru.bias_ih_l0")):
+        ws = sd[w] / std[None, :]
+        sd[b] = (sd[b] - ws @ mean).astype(np.float32)
+        sd[w] = ws.astype(np.float32)
+    return sd

@@ -1,0 +1,460 @@
+"""Training for the seed 000 camera networks (dense and GRU): one loop for both.
+
+Data. Each episode holds ``psm1_tip_m``, ``psm2_tip_m`` and ``ecm_tip_m`` (N, 3) at
+100 Hz in one frame. The dense net maps the tools at t to the ECM at t. The GRU
+reads rows ``[psm1(k), psm2(k), ecm(k-1)]`` (tools up to t, ECM up to t-1) and
+predicts ``ecm(t)`` as a residual from ``ecm(t-1)`` (see ``surgkit.models.gru``).
+Every episode is padded at its start with copies of its first row, so there is a
+prediction from the first tick on (the paper's GRU was blind for 72 frames while
+its buffer filled; the streaming and windowed policies prime the same way).
+
+GRU samples. The GRU trains by truncated back-propagation through time with its
+state carried over: a *segment* of ``segment_len`` consecutive rows (6 s) starts
+from a zero state at a random time of a random episode and is fed in chunks of
+``tbptt`` (50) rows, the state detached between chunks. The first ``window - 1``
+rows of a segment only warm the state up; every later row is a scored target
+with at least ``window`` (50) rows of context. So the step right after the
+warm-up is exactly the paper's 50-step window, later steps see up to 6 s, and
+the streaming policy (state carried for a whole episode) runs the net the way
+it was trained. Each row costs one GRU step instead of the 50 a windowed sample
+costs. ``--windows-per-epoch`` counts scored targets, drawn as random segments.
+
+Closed-loop stability. In a live loop the GRU's own outputs become its ECM
+history. A fraction ``ecm_noise_p`` of segments therefore carry an ECM history
+perturbed by a slowly varying (Ornstein-Uhlenbeck, ~1 s) offset plus jitter,
+while the target stays the clean recorded ECM: the net learns to pull a drifted
+history back rather than copy it (noise injection with clean labels).
+
+Splits are by episode (``train``/``valid`` 70:20:10 for dense, ``gru/train``/
+``gru/valid`` 60:30:10 for the GRU, read from the file; a file without splits is
+split by episode with the run's seed). Adam, MSE, early stopping on the
+validation loss (seed 000 §3.3-3.4).
+"""
+from __future__ import annotations
+
+import copy
+import json
+import math
+import time
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+from typing import Any, Sequence
+
+import numpy as np
+
+from ..errors import SurgkitError
+
+TOOLS = ("psm1_tip_m", "psm2_tip_m")
+ECM = "ecm_tip_m"
+SPLIT_FRACTIONS = {"dense": (0.7, 0.2, 0.1), "gru": (0.6, 0.3, 0.1)}  # seed 000 §3.3, §3.4
+DEFAULT_SPLITS = {"dense": ("train", "valid", "test"), "gru": ("gru/train", "gru/valid", "gru/test")}
+
+
+@dataclass
+class TrainConfig:
+    """Training options (defaults: the paper's, except where the docs say otherwise).
+
+    :param lr: Adam learning rate (paper: 1e-5).
+    :param epochs: most epochs to run (early stopping usually ends sooner).
+    :param batch_size: samples per step: frames (dense) or chunks (GRU) (paper: 50).
+    :param patience: epochs without a better validation loss before stopping (paper: 10).
+    :param normalize: standardise inputs (and dense targets) with training-split statistics.
+    :param windows_per_epoch: training targets drawn per epoch (0: every training frame once).
+    :param valid_windows: most validation targets scored per epoch (fixed subset; 0: all).
+    :param segment_len: GRU segment length in rows (state carried through it).
+    :param tbptt: GRU back-propagation chunk in rows (state detached between chunks).
+    :param ecm_noise_p: fraction of GRU segments whose ECM history is perturbed.
+    :param ecm_noise_mm: stationary std of the slow (OU, ~1 s) ECM-history offset (mm).
+    :param ecm_noise_jitter_mm: std of the white jitter added on top (mm).
+    :param threads: torch CPU threads.
+    """
+
+    lr: float = 1e-5
+    epochs: int = 1000
+    batch_size: int = 50
+    patience: int = 10
+    normalize: bool = False
+    windows_per_epoch: int = 0
+    valid_windows: int = 100_000
+    segment_len: int = 600
+    tbptt: int = 50
+    ecm_noise_p: float = 0.5
+    ecm_noise_mm: float = 0.5
+    ecm_noise_jitter_mm: float = 0.05
+    threads: int = 1
+
+
+# ---------------------------------------------------------------- data
+
+@dataclass
+class CameraEpisode:
+    id: str
+    psm1: np.ndarray
+    psm2: np.ndarray
+    ecm: np.ndarray
+    operator: str = ""
+    rate_hz: float = 100.0
+    streams: dict[str, np.ndarray] = field(default_factory=dict)  # optional extras (ecm_cmd_m, teacher_active)
+
+    @property
+    def n(self) -> int:
+        return len(self.ecm)
+
+
+def _xyz(f, eid: str, name: str) -> np.ndarray:
+    a = np.asarray(f.stream(eid, name), dtype=np.float64)
+    if a.ndim != 2 or a.shape[1] != 3:
+        raise SurgkitError(f"episode {eid!r}: expected shape (N, 3), got {a.shape}", path=f.path, field=name)
+    if not np.all(np.isfinite(a)):
+        bad = int(np.argmax(~np.isfinite(a).all(1)))
+        raise SurgkitError(f"episode {eid!r}: non-finite value at row {bad}", path=f.path, field=name)
+    return a
+
+
+def load_episodes(path: str | Path, ids: Sequence[str] | None = None, extras: Sequence[str] = ()) -> list[CameraEpisode]:
+    """Read the camera streams of ``ids`` (all episodes if None), validated: (N, 3), finite, equal lengths."""
+    from ..data.format import open_file
+
+    f = open_file(path)
+    try:
+        eps = []
+        for eid in (ids if ids is not None else f.episode_ids()):
+            p1, p2, e = _xyz(f, eid, TOOLS[0]), _xyz(f, eid, TOOLS[1]), _xyz(f, eid, ECM)
+            if not (len(p1) == len(p2) == len(e)) or len(e) < 2:
+                raise SurgkitError(f"episode {eid!r}: streams have {len(p1)}, {len(p2)}, {len(e)} rows "
+                                   "(need equal lengths >= 2)", path=f.path, field=ECM)
+            attrs = f.episode_attrs(eid)
+            ex = {}
+            names = f.stream_names(eid)
+            for s in extras:
+                if s in names:
+                    ex[s] = np.asarray(f.stream(eid, s))
+            eps.append(CameraEpisode(eid, p1, p2, e, operator=str(attrs.get("operator", "")),
+                                     rate_hz=float(attrs.get("rate_hz", 100.0) or 100.0), streams=ex))
+        if not eps:
+            raise SurgkitError("no episodes to read", path=path, field="episodes")
+        return eps
+    finally:
+        f.close()
+
+
+def resolve_splits(path: str | Path, model: str, split: str | None, seed: int) -> tuple[list[str], list[str], str]:
+    """(train ids, validation ids, split name) for ``model``; see the module doc."""
+    from ..data.format import open_file
+
+    f = open_file(path)
+    try:
+        have = set(f.splits())
+        if split is not None:
+            if split not in have:
+                raise SurgkitError(f"no split {split!r}; the file has {sorted(have)}", path=path, field="--split")
+            vname = split[: -len("train")] + "valid" if split.endswith("train") else None
+            if vname is None or vname not in have:
+                raise SurgkitError(f"split {split!r} has no validation partner ({vname or '<name>valid'})",
+                                   path=path, field="--split")
+            return f.split(split), f.split(vname), split
+        tr, va, _ = DEFAULT_SPLITS[model]
+        if tr in have and va in have:
+            return f.split(tr), f.split(va), tr
+        ids = sorted(f.episode_ids())
+    finally:
+        f.close()
+    # no stored split: split by episode (never by frame) with the run's seed
+    rng = np.random.default_rng(seed)
+    order = [ids[i] for i in rng.permutation(len(ids))]
+    a, b, _ = SPLIT_FRACTIONS[model]
+    n_tr = max(1, int(round(a * len(ids))))
+    n_va = max(1, int(round(b * len(ids)))) if len(ids) > 1 else 0
+    train, valid = order[:n_tr], order[n_tr:n_tr + n_va]
+    if not valid:
+        raise SurgkitError("need at least 2 episodes to split into train and validation", path=path, field="episodes")
+    return train, valid, f"seed{seed}:{a:g}/{b:g}"
+
+
+def gru_rows(psm1: np.ndarray, psm2: np.ndarray, ecm: np.ndarray) -> np.ndarray:
+    """(N, 9) rows ``[psm1(k), psm2(k), ecm(k-1)]`` with ``ecm(-1) = ecm(0)``."""
+    prev = np.concatenate([ecm[:1], ecm[:-1]], 0)
+    return np.concatenate([psm1, psm2, prev], 1)
+
+
+class GRUData:
+    """All rows of a split, each episode padded at its start by ``pad`` copies of its first row."""
+
+    def __init__(self, episodes: Sequence[CameraEpisode], pad: int):
+        rows, tgt, ends, starts, lens = [], [], [], [], []
+        off = 0
+        for ep in episodes:
+            r = gru_rows(ep.psm1, ep.psm2, ep.ecm)
+            r = np.concatenate([np.repeat(r[:1], pad, 0), r], 0)
+            y = np.concatenate([np.repeat(ep.ecm[:1], pad, 0), ep.ecm], 0)
+            rows.append(r)
+            tgt.append(y)
+            ends.append(off + pad + np.arange(ep.n))  # padded index of every real frame
+            starts.append(off)
+            lens.append(len(r))
+            off += len(r)
+        self.rows = np.concatenate(rows).astype(np.float64)
+        self.target = np.concatenate(tgt).astype(np.float64)
+        self.ends = np.concatenate(ends)
+        self.ep_start, self.ep_len = np.array(starts), np.array(lens)
+
+    def sample_starts(self, rng: np.random.Generator, n: int, seg_len: int) -> np.ndarray:
+        """``n`` segment start indices, uniform over every start whose segment fits in its episode."""
+        room = np.maximum(self.ep_len - seg_len + 1, 0)
+        cum = np.cumsum(room)
+        k = rng.integers(0, cum[-1], n)
+        e = np.searchsorted(cum, k, side="right")
+        return self.ep_start[e] + k - (cum[e] - room[e])
+
+    def segments(self, starts: np.ndarray, seg_len: int) -> tuple[np.ndarray, np.ndarray]:
+        idx = starts[:, None] + np.arange(seg_len)[None, :]
+        return self.rows[idx], self.target[idx]
+
+
+# ---------------------------------------------------------------- training
+
+def _batches(n: int, bs: int):
+    for i in range(0, n, bs):
+        yield slice(i, min(n, i + bs))
+
+
+def _perturb_ecm(x: np.ndarray, rng: np.random.Generator, cfg: TrainConfig, rate_hz: float = 100.0) -> np.ndarray:
+    """Offset the ECM columns of a fraction of the segments by a slow OU process plus jitter (mm -> m)."""
+    if cfg.ecm_noise_p <= 0:
+        return x
+    b, s, _ = x.shape
+    pick = np.flatnonzero(rng.random(b) < cfg.ecm_noise_p)
+    rho = math.exp(-1.0 / rate_hz)  # ~1 s correlation time
+    eps = rng.normal(0.0, 1.0, (len(pick), s, 3))
+    w = np.empty_like(eps)
+    w[:, 0] = eps[:, 0]
+    q = math.sqrt(1.0 - rho * rho)
+    for k in range(1, s):
+        w[:, k] = rho * w[:, k - 1] + q * eps[:, k]
+    noise = 1e-3 * (cfg.ecm_noise_mm * w + rng.normal(0.0, cfg.ecm_noise_jitter_mm, w.shape))
+    x = x.copy()
+    x[pick, :, 6:9] += noise
+    return x
+
+
+def _curves(out: Path, history: list[dict], model_name: str) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    from ..fileio import write_text_atomic, atomic_path
+
+    keys = ["epoch", "train_mse_m2", "valid_mse_m2", "valid_rmse_mm", "windows_per_s", "seconds"]
+    lines = [",".join(keys)] + [",".join(f"{h[k]:.6g}" if isinstance(h[k], float) else str(h[k]) for k in keys)
+                                for h in history]
+    write_text_atomic(out / "loss.csv", "\n".join(lines) + "\n")
+    fig, ax = plt.subplots(figsize=(6, 4))
+    ep = [h["epoch"] for h in history]
+    ax.plot(ep, [h["train_mse_m2"] for h in history], color="tab:red", label="train")  # seed 000 Figs. 4/8
+    ax.plot(ep, [h["valid_mse_m2"] for h in history], color="tab:blue", label="validation")
+    ax.set_yscale("log")
+    ax.set_xlabel("epoch")
+    ax.set_ylabel("MSE (m$^2$)")
+    ax.set_title(f"{model_name}: train and validation loss")
+    ax.legend()
+    fig.tight_layout()
+    with atomic_path(out / "loss.png", force=True) as tmp:
+        fig.savefig(tmp, dpi=100, format="png")
+    plt.close(fig)
+
+
+def train(model_name: str, data: str | Path, out: str | Path, *, seed: int = 0, split: str | None = None,
+          cfg: TrainConfig | None = None, resume: bool = False, force: bool = False,
+          log=None) -> dict:
+    """Train ``dense`` or ``gru`` on ``data``; write ``<out>/model.pt`` and loss curves; return a summary."""
+    import torch
+
+    from ..models import registry
+    from . import checkpoint as ckpt
+
+    if model_name not in ("dense", "gru"):
+        raise SurgkitError(f"unknown camera model {model_name!r}; choose dense or gru", field="model")
+    cfg = cfg or TrainConfig()
+    out = Path(out)
+    model_path = out / "model.pt"
+    state = None
+    if resume:
+        payload = ckpt.load(model_path, expect_model=model_name)
+        state = payload.get("train_state")
+        if not state:
+            raise SurgkitError("checkpoint has no training state to resume", path=model_path, field="train_state")
+        cfg = TrainConfig(**{**asdict(TrainConfig(**state["train_config"])),
+                             "epochs": cfg.epochs})  # only the epoch budget may change on resume
+        seed, split = payload["seed"], payload["split"]
+    elif model_path.exists() and not force:
+        raise SurgkitError("run directory already has a model.pt; pass --force to overwrite or --resume", path=out)
+    torch.set_num_threads(max(1, cfg.threads))
+    log = log or (lambda msg: None)
+
+    train_ids, valid_ids, split_name = resolve_splits(data, model_name, split, seed)
+    if resume:
+        train_ids, valid_ids = payload["extra"]["train_episodes"], payload["extra"]["valid_episodes"]
+    tr_eps, va_eps = load_episodes(data, train_ids), load_episodes(data, valid_ids)
+
+    torch.manual_seed(seed)
+    mcfg, model = registry.build(model_name, {})
+    rng = np.random.default_rng(seed)
+    norm: dict[str, list[float]] = {}
+
+    if model_name == "dense":
+        def frames(eps):
+            x = np.concatenate([np.concatenate([e.psm1, e.psm2], 1) for e in eps]).astype(np.float32)
+            y = np.concatenate([e.ecm for e in eps]).astype(np.float32)
+            return x, y
+        xtr, ytr = frames(tr_eps)
+        xva, yva = frames(va_eps)
+        if cfg.normalize:
+            norm = {"in_mean": xtr.mean(0).tolist(), "in_std": (xtr.std(0) + 1e-6).tolist(),
+                    "out_mean": ytr.mean(0).tolist(), "out_std": (ytr.std(0) + 1e-6).tolist()}
+        n_train_total = len(xtr)
+    else:
+        pad = mcfg.window - 1
+        gtr, gva = GRUData(tr_eps, pad), GRUData(va_eps, pad)
+        seg = min(cfg.segment_len, int(gtr.ep_len.min()), int(gva.ep_len.min()))
+        if seg < mcfg.window:
+            raise SurgkitError(f"episodes are too short for a {mcfg.window}-step window", path=data, field="episodes")
+        scored = np.arange(seg) >= mcfg.window - 1  # warm-up rows are not scored
+        k_scored = int(scored.sum())
+        if cfg.normalize:
+            real = gtr.rows[gtr.ends]
+            norm = {"in_mean": real.mean(0).tolist(), "in_std": (real.std(0) + 1e-6).tolist()}
+        n_train_total = len(gtr.ends)
+    with torch.no_grad():
+        for k, v in norm.items():
+            getattr(model, k).copy_(torch.tensor(v))
+
+    opt = torch.optim.Adam(model.parameters(), lr=cfg.lr)
+    history: list[dict] = []
+    best, best_epoch, bad, epoch0 = math.inf, 0, 0, 0
+    best_state = copy.deepcopy(model.state_dict())
+    if state is not None:
+        model.load_state_dict(state["model"])
+        opt.load_state_dict(state["optimizer"])
+        rng.bit_generator.state = state["np_rng"]
+        torch.set_rng_state(state["torch_rng"])
+        history, best, best_epoch, bad, epoch0 = (state["history"], state["best"], state["best_epoch"],
+                                                  state["bad_epochs"], state["epoch"])
+        best_state = state["best_state"]
+
+    # a fixed validation subset, drawn from its own seed so resume and epoch count do not change it
+    vrng = np.random.default_rng(seed + 7919)
+    if model_name == "dense":
+        vsel = np.arange(len(xva))
+        if cfg.valid_windows and len(vsel) > cfg.valid_windows:
+            vsel = np.sort(vrng.choice(len(vsel), cfg.valid_windows, replace=False))
+        xv, yv = torch.from_numpy(xva[vsel]), torch.from_numpy(yva[vsel])
+    else:
+        n_vseg = max(1, math.ceil((cfg.valid_windows or len(gva.ends)) / k_scored))
+        n_vseg = min(n_vseg, max(1, math.ceil(len(gva.ends) / k_scored)))
+        xv_np, yv_np = gva.segments(np.sort(gva.sample_starts(vrng, n_vseg, seg)), seg)
+        xv = torch.from_numpy(xv_np.astype(np.float32))
+        yv = torch.from_numpy(((yv_np - xv_np[..., 6:9]) / mcfg.out_scale_m).astype(np.float32))
+
+    def valid_loss() -> float:
+        model.eval()
+        tot, cnt = 0.0, 0
+        with torch.inference_mode():
+            for sl in _batches(len(xv), 2048 if model_name == "dense" else 256):
+                if model_name == "dense":
+                    err = model(xv[sl]) - yv[sl]  # metres
+                else:
+                    raw, _ = model.forward_seq_raw(xv[sl])
+                    err = (raw - yv[sl])[:, scored] * mcfg.out_scale_m
+                tot += float((err.double() ** 2).sum())
+                cnt += err.numel()
+        model.train()
+        return tot / cnt
+
+    n_target = cfg.windows_per_epoch or n_train_total
+    summary_extra = {"train_episodes": list(train_ids), "valid_episodes": list(valid_ids),
+                     "train_config": asdict(cfg), "n_train_frames": int(n_train_total)}
+
+    def save(epoch: int, t_train: float) -> None:
+        ts = {"model": copy.deepcopy(model.state_dict()), "optimizer": copy.deepcopy(opt.state_dict()),
+              "np_rng": rng.bit_generator.state, "torch_rng": torch.get_rng_state(), "epoch": epoch,
+              "history": history, "best": best, "best_epoch": best_epoch, "bad_epochs": bad,
+              "best_state": best_state, "train_config": asdict(cfg)}
+        extra = dict(summary_extra, best_epoch=best_epoch, best_valid_mse_m2=best,
+                     windows_per_s=history[-1]["windows_per_s"] if history else None)
+        ckpt.save(model_path, model_name=model_name, config=mcfg, state_dict=best_state, data_file=data,
+                  split=split_name, seed=seed, norm=norm or None,
+                  features=list(TOOLS) if model_name == "dense" else [*TOOLS, ECM + "(t-1)"],
+                  extra=extra, train_state=ts, force=True)
+        _curves(out, history, model_name)
+
+    out.mkdir(parents=True, exist_ok=True)
+    model.train()
+    stopped = bad >= cfg.patience
+    for epoch in range(epoch0 + 1, cfg.epochs + 1):
+        if stopped:
+            break
+        t0 = time.perf_counter()
+        tot, cnt = 0.0, 0
+        if model_name == "dense":
+            sel = rng.permutation(len(xtr))
+            if n_target != len(sel):
+                sel = np.resize(sel, n_target)
+            for sl in _batches(len(sel), cfg.batch_size):
+                i = sel[sl]
+                xb, yb = torch.from_numpy(xtr[i]), torch.from_numpy(ytr[i])
+                loss = torch.mean((model.raw(xb) - model.target_units(yb)) ** 2)  # MSE
+                opt.zero_grad(set_to_none=True)
+                loss.backward()
+                opt.step()
+                with torch.no_grad():
+                    tot += float(torch.sum((model(xb) - yb).double() ** 2))
+                cnt += yb.numel()
+            n_windows = len(sel)
+        else:
+            n_seg = max(1, math.ceil(n_target / k_scored))
+            starts = gtr.sample_starts(rng, n_seg, seg)
+            scored_t = torch.from_numpy(scored)
+            for sl in _batches(n_seg, cfg.batch_size):
+                xb_np, yb_np = gtr.segments(starts[sl], seg)
+                xb_np = _perturb_ecm(xb_np, rng, cfg)
+                xb = torch.from_numpy(xb_np.astype(np.float32))
+                yb = torch.from_numpy(((yb_np - xb_np[..., 6:9]) / mcfg.out_scale_m).astype(np.float32))
+                st = None
+                for c0 in range(0, seg, cfg.tbptt):  # truncated BPTT, state carried over
+                    c1 = min(seg, c0 + cfg.tbptt)
+                    raw, st = model.forward_seq_raw(xb[:, c0:c1], st)
+                    st = tuple(h.detach() for h in st)
+                    m = scored_t[c0:c1]
+                    if not bool(m.any()):
+                        continue
+                    err = (raw - yb[:, c0:c1])[:, m]
+                    loss = torch.mean(err ** 2)  # MSE on the scored steps
+                    opt.zero_grad(set_to_none=True)
+                    loss.backward()
+                    opt.step()
+                    tot += float(loss.detach()) * err.numel() * mcfg.out_scale_m ** 2
+                    cnt += err.numel()
+            n_windows = n_seg * k_scored
+        t_train = time.perf_counter() - t0
+        vl = valid_loss()
+        if vl < best:
+            best, best_epoch, bad = vl, epoch, 0
+            best_state = copy.deepcopy(model.state_dict())
+        else:
+            bad += 1
+        history.append({"epoch": epoch, "train_mse_m2": tot / max(cnt, 1), "valid_mse_m2": vl,
+                        "valid_rmse_mm": 1000 * math.sqrt(vl * 3), "windows_per_s": n_windows / t_train,
+                        "seconds": time.perf_counter() - t0})
+        log(f"epoch {epoch}: train {tot / max(cnt, 1):.3g} m2, valid {vl:.3g} m2 "
+            f"({1000 * math.sqrt(vl * 3):.3f} mm rms), {n_windows / t_train:,.0f} windows/s"
+            + ("  *" if bad == 0 else ""))
+        stopped = bad >= cfg.patience
+        save(epoch, t_train)
+    if not history:
+        raise SurgkitError("no epochs ran (the run had already finished; raise --epochs to continue)", path=out,
+                           field="--epochs")
+    return {"run": str(out), "model": model_name, "epochs": history[-1]["epoch"], "best_epoch": best_epoch,
+            "best_valid_mse_m2": best, "early_stopped": bool(stopped),
+            "windows_per_s": float(np.median([h["windows_per_s"] for h in history])),
+            "train_seconds": float(sum(h["seconds"] for h in history)), "split": split_name}
