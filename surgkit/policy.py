@@ -27,6 +27,7 @@ class Policy(Protocol):
 
 # controller name -> "module:factory"; factory(**kwargs) -> Policy
 CONTROLLERS: dict[str, str] = {
+    "grace": "surgkit.controllers.grace:make",
     "static": "surgkit.controllers.static:make",
     "autocamera": "surgkit.controllers.autocamera:make", "scan": "surgkit.controllers.scan:make", "joystick": "surgkit.controllers.joystick:make",
     "dense": "surgkit.controllers.learned_camera:dense_policy", "gru": "surgkit.controllers.learned_camera:gru_policy",

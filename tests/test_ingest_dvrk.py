@@ -390,8 +390,6 @@ def _validate_ok(path: Path) -> None:
 
 
 def test_real_bag(real_bag_file):
-    import h5py
-
     f = open_file(real_bag_file)
     eid = "pitch_exp_traj_01_test_cropped"
     assert f.episode_ids() == [eid]
@@ -406,9 +404,23 @@ def test_real_bag(real_bag_file):
     assert all(abs(s - 0.01007) < 2e-4 for s in steps.values())
     tip = f.stream(eid, "psm2_tip_m")
     assert tip.shape == (len(t), 3) and np.isfinite(tip).all()
-    # the resampled tip stays within the raw measured_cp samples' range
-    with h5py.File(real_bag_file) as h5:
-        assert h5[f"episodes/{eid}/streams/psm2_measured_js_pos"].shape == (len(t), 6)
+    assert f.stream(eid, "psm2_measured_js_pos").shape == (len(t), 6)
+    # independent read of the raw messages: counts match, and linear interpolation never
+    # leaves the range of the raw measured_cp positions
+    from rosbags.highlevel import AnyReader
+
+    bag = Path(a["source_file"])
+    raw_counts: dict[str, int] = {}
+    raw_pos = []
+    with AnyReader([bag]) as r:
+        for c, _, data in r.messages():
+            raw_counts[c.topic] = raw_counts.get(c.topic, 0) + 1
+            if c.topic == "/PSM2/measured_cp":
+                p = r.deserialize(data, c.msgtype).pose.position
+                raw_pos.append((p.x, p.y, p.z))
+    assert raw_counts == counts
+    raw_pos = np.asarray(raw_pos)
+    assert (tip >= raw_pos.min(0) - 1e-12).all() and (tip <= raw_pos.max(0) + 1e-12).all()
     _validate_ok(real_bag_file)
 
 

@@ -235,3 +235,42 @@ def test_threads_and_levels_store_the_same_pixels(tmp_path):
             assert d.shape[0] == 13 and (d.compression == "gzip") == (level > 0)
             got.append(d[()])
     assert all(np.array_equal(got[0], g) for g in got[1:])
+
+
+def _fake_jigsaws(root, trials=("B001", "B002"), n=30):
+    """A flat folder of 76-column kinematics files (identity rotations) like other_tasks/."""
+    block = np.r_[np.zeros(3), np.eye(3).ravel(), np.zeros(7)]  # xyz, R, v, w, gripper
+    root.mkdir()
+    for k, tr in enumerate(trials):
+        rows = np.tile(np.tile(block, 4), (n, 1))
+        rows[:, 38:41] = np.linspace(0, 0.01, n)[:, None] * (k + 1)  # slave left xyz moves
+        np.savetxt(root / f"Suturing_{tr}.txt", rows, fmt="%.6f")
+    return root
+
+
+def test_jigsaws_video_option(tmp_path):
+    root = _fake_jigsaws(tmp_path / "jig")
+    vdir = tmp_path / "video"
+    vdir.mkdir()
+    make_video(vdir / "Suturing_B001_capture1.avi", n=40)
+    make_video(vdir / "Suturing_B001_capture2.avi", n=33)
+    out = tmp_path / "j.h5"
+    code, msg, err = run_cli("ingest", "jigsaws", root, "--video", vdir, "-o", out, "--json")
+    assert code == 0, err
+    s = json.loads(msg)
+    v = {e["id"]: e.get("video") for e in s["episodes"]}
+    assert v["Suturing_B002"] == {}
+    assert v["Suturing_B001"]["left"]["mismatch_frames"] == 10 and v["Suturing_B001"]["right"]["video_frames"] == 33
+    warn = [line for line in err.splitlines() if "capture1/2" in line]
+    assert len(warn) == 1 and "1 of 2 trials" in warn[0] and "Suturing_B002" in warn[0]
+    with h5py.File(out) as f:
+        g = f["episodes/Suturing_B001/images"]
+        assert g["left/rgb"].shape == (40, H, W, 3) and g["right/rgb"].shape == (33, H, W, 3)
+        assert g["right/frame_index"][()].tolist() == list(range(30)) + [-1] * 3
+        assert "images" not in f["episodes/Suturing_B002"] or len(f["episodes/Suturing_B002/images"]) == 0
+    # a broken capture aborts the whole ingest and writes nothing
+    (vdir / "Suturing_B001_capture2.avi").write_bytes((vdir / "Suturing_B001_capture1.avi").read_bytes()[:3000])
+    code, _, err = run_cli("ingest", "jigsaws", root, "--video", vdir, "-o", tmp_path / "k.h5")
+    assert code == 2 and "capture2" in err and not (tmp_path / "k.h5").exists()
+    code, _, err = run_cli("ingest", "jigsaws", root, "--video", tmp_path / "nope", "-o", tmp_path / "k.h5")
+    assert code == 2 and "--video" in err

@@ -2,8 +2,33 @@
 from __future__ import annotations
 
 from pathlib import Path
-from typing import List, Optional
+from typing import Optional
 
 import typer
 
 from .bench import app
+
+
+@app.command("latency")
+def latency_cmd(
+    checkpoint_dense: Optional[Path] = typer.Option(None, "--checkpoint-dense", help="Dense run directory (default: an untrained net; latency does not depend on weights)."),
+    checkpoint_gru: Optional[Path] = typer.Option(None, "--checkpoint-gru", help="GRU run directory (default: an untrained net)."),
+    data: Optional[Path] = typer.Option(None, "--data", help="Drive the bench with this file's test episodes (default: a synthetic walk)."),
+    ticks: int = typer.Option(3000, "--ticks", help="Timed 100 Hz ticks (after 200 warm-up ticks)."),
+    seed: int = typer.Option(0, "--seed", help="Seed for the synthetic stream and untrained weights."),
+    json_out: Optional[Path] = typer.Option(None, "--json-out", help="Write the results as JSON here (stdout if omitted)."),
+    force: bool = typer.Option(True, "--force/--no-force", help="Overwrite an existing --json-out."),
+) -> None:
+    """Per-tick latency, one thread: dense, GRU windowed (50-step re-run) and GRU streaming (state carried)."""
+    from ..bench.latency import run
+    from ._common import console, write_json
+
+    res = run(checkpoint_dense, checkpoint_gru, data=data, ticks=ticks, seed=seed)
+    con = console()
+    for k in ("dense", "gru_windowed", "gru_streaming", "dense_torch", "gru_streaming_torch"):
+        d = res["detail"][k]
+        con.print(f"{k:>20}: median {d['median_ms']:.4f} ms, p99 {d['p99_ms']:.4f} ms", highlight=False)
+    con.print(f"streaming speed-up over windowed: {res['streaming_speedup']:.1f}x; "
+              f"streaming vs windowed output: median {res['streaming_vs_windowed_mm']['median']:.4f} mm, "
+              f"p99 {res['streaming_vs_windowed_mm']['p99']:.4f} mm", highlight=False)
+    write_json(res, json_out, force=force)

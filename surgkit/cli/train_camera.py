@@ -7,3 +7,50 @@ from typing import List, Optional
 import typer
 
 from .train import app
+
+
+def _train(model: str, data: Path, split: Optional[str], out: Path, seed: int, lr: float, epochs: int,
+           batch_size: int, patience: int, normalize: bool, resume: bool, windows_per_epoch: int,
+           valid_windows: int, ecm_noise_p: float, ecm_noise_mm: float, threads: int, force: bool) -> None:
+    import json
+
+    from ..train.camera import TrainConfig, train
+    from ._common import console
+
+    con = console()
+    cfg = TrainConfig(lr=lr, epochs=epochs, batch_size=batch_size, patience=patience, normalize=normalize,
+                      windows_per_epoch=windows_per_epoch, valid_windows=valid_windows,
+                      ecm_noise_p=ecm_noise_p, ecm_noise_mm=ecm_noise_mm, threads=threads)
+    summary = train(model, data, out, seed=seed, split=split, cfg=cfg, resume=resume, force=force,
+                    log=lambda m: con.print(m, highlight=False))
+    typer.echo(json.dumps(summary, indent=2))
+
+
+def _command(model: str, doc: str):
+    def cmd(
+        data: Path = typer.Option(..., "--data", "-d", help="surgkit HDF5 file with psm1_tip_m, psm2_tip_m, ecm_tip_m."),
+        split: Optional[str] = typer.Option(None, "--split", help="Training split name (its '...valid' partner validates). Default: train (dense) or gru/train (GRU), else a seeded split by episode."),
+        out: Path = typer.Option(..., "--out", "-o", help="Run directory (model.pt, loss.csv, loss.png)."),
+        seed: int = typer.Option(0, "--seed", help="Seed for initialisation, sampling and noise."),
+        lr: float = typer.Option(1e-5, "--lr", help="Adam learning rate (paper: 1e-5)."),
+        epochs: int = typer.Option(1000, "--epochs", help="Most epochs (total, also on --resume); early stopping usually ends sooner."),
+        batch_size: int = typer.Option(50, "--batch-size", help="Frames (dense) or 6 s segments (GRU) per step (paper: 50)."),
+        patience: int = typer.Option(10, "--patience", help="Stop after this many epochs without a better validation loss."),
+        normalize: bool = typer.Option(False, "--normalize", help="Standardise inputs (and dense targets) with training statistics; the paper did not."),
+        resume: bool = typer.Option(False, "--resume", help="Continue the run in --out exactly where it stopped."),
+        windows_per_epoch: int = typer.Option(0, "--windows-per-epoch", help="Training targets drawn at random per epoch (0: as many as training frames)."),
+        valid_windows: int = typer.Option(100_000, "--valid-windows", help="Validation targets scored per epoch (a fixed seeded subset; 0: all)."),
+        ecm_noise_p: float = typer.Option(0.5, "--ecm-noise-p", help="GRU: fraction of segments trained on a perturbed ECM history (closed-loop stability)."),
+        ecm_noise_mm: float = typer.Option(0.5, "--ecm-noise-mm", help="GRU: std (mm) of the slow ECM-history perturbation."),
+        threads: int = typer.Option(1, "--threads", help="torch CPU threads."),
+        force: bool = typer.Option(False, "--force", help="Overwrite an existing run in --out."),
+    ) -> None:
+        _train(model, data, split, out, seed, lr, epochs, batch_size, patience, normalize, resume,
+               windows_per_epoch, valid_windows, ecm_noise_p, ecm_noise_mm, threads, force)
+
+    cmd.__doc__ = doc
+    return cmd
+
+
+app.command("dense")(_command("dense", "Train seed 000's dense camera network (tools at t -> ECM at t)."))
+app.command("gru")(_command("gru", "Train seed 000's GRU camera network (50x9 history -> ECM at t, residual)."))

@@ -215,7 +215,8 @@ class _Renderer:
         lines: list[tuple[str, tuple[int, int, int]]] = []
         t = float(self.t[j])
         where = f"frame {j}/{self.n}" if self.rgb is not None else f"row {j}/{self.n}"
-        lines.append((f"{self.episode}  t={t:.3f} s  {where}  "
+        cam = f" [{self.camera}]" if self.camera else ""
+        lines.append((f"{self.episode}{cam}  t={t:.3f} s  {where}  "
                       + (f"kin row {row}" if row >= 0 else "no kinematics at this frame"), (255, 255, 255)))
         for name, (codes, names) in self.labels.items():
             k = int(codes[row]) if 0 <= row < len(codes) else -1

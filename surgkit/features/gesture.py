@@ -43,6 +43,10 @@ GRACE_GROUPS: list[tuple[str, int]] = [
 JIGSAWS_GROUPS: list[tuple[str, int]] = [g for g in GRACE_GROUPS if g[0] != "jaw_effort"]
 GROUPS = {"grace": GRACE_GROUPS, "jigsaws": JIGSAWS_GROUPS}
 
+# every stream the features read or derive from
+_SOURCE_SUFFIXES = ("tip_m", "quat_xyzw", "rotmat", "linvel_mps", "angvel_radps", "jaw_rad", "jaw_vel_radps",
+                    "jaw_effort")
+
 # the label stream each side trains on by default
 DEFAULT_LABEL = {"right": S.GESTURE_RIGHT, "left": S.GESTURE_LEFT, "both": S.GESTURE}
 
@@ -177,11 +181,7 @@ def raw_features(streams: Mapping[str, np.ndarray], spec: FeatureSpec, *, where:
 def episode_streams(f, eid: str, spec: FeatureSpec) -> dict[str, np.ndarray]:
     """Read the streams the spec may need from an open :class:`SurgFile`."""
     have = set(f.stream_names(eid))
-    want = {S.TOOL_DISTANCE}
-    for arm in S.ARMS:
-        for suffix in ("tip_m", "quat_xyzw", "rotmat", "linvel_mps", "angvel_radps", "jaw_rad",
-                       "jaw_vel_radps", "jaw_effort"):
-            want.add(f"{arm}_{suffix}")
+    want = {S.TOOL_DISTANCE} | {f"{a}_{s}" for a in S.ARMS for s in _SOURCE_SUFFIXES}
     return {name: f.stream(eid, name) for name in sorted(want & have)}
 
 
@@ -215,7 +215,9 @@ def fit_norm(w: np.ndarray, spec: FeatureSpec) -> None:
 def normalise(w: np.ndarray, spec: FeatureSpec) -> np.ndarray:
     if not spec.standardise or spec.mean is None:
         return w
-    return ((w - np.asarray(spec.mean, np.float32)) / np.asarray(spec.std, np.float32)).astype(np.float32)
+    mean = np.asarray(spec.mean, np.float32)
+    std = np.asarray(spec.std, np.float32)
+    return ((w - mean) / std).astype(np.float32)
 
 
 class OnlineWindow:
@@ -228,6 +230,8 @@ class OnlineWindow:
 
     def __init__(self, spec: FeatureSpec):
         self.spec = spec
+        self._tc = spec.tip_columns
+        self._keys = {S.TOOL_DISTANCE} | {f"{a}_{s}" for a in S.ARMS for s in _SOURCE_SUFFIXES}
         self.reset()
 
     def reset(self) -> None:
@@ -236,8 +240,9 @@ class OnlineWindow:
 
     def _row(self, obs: Mapping[str, Any]) -> np.ndarray:
         cur: dict[str, np.ndarray] = {}
-        for k, v in obs.items():
-            if isinstance(v, (np.ndarray, list, tuple, float, int, np.floating)):
+        for k in self._keys:
+            v = obs.get(k)
+            if v is not None:
                 cur[k] = np.asarray(v, dtype=np.float64).reshape(1, -1)
         # derived rates need the previous frame: feed a two-row history and keep the last row
         if self._prev:
@@ -257,6 +262,5 @@ class OnlineWindow:
             self._rows = self._rows[1:] + [row]
         w = np.stack(self._rows)[None].astype(np.float32)
         if self.spec.relative:
-            tc = self.spec.tip_columns
-            w[:, :, tc] -= w[:, :1, tc]
+            w[:, :, self._tc] -= w[:, :1, self._tc]
         return normalise(w, self.spec)[0]

@@ -172,7 +172,7 @@ class _Collector:
         else:  # JointState
             i = len(self.rows)
             names = [str(n) for n in msg.name]
-            if self.names is None:
+            if not self.names:
                 self.names = names
             elif names and names != self.names:
                 raise SurgkitError(f"joint names change at message {i} ({self.names} then {names})",
