@@ -33,3 +33,31 @@ bench: bench-ingest
 
 clean-demo:
 	rm -rf data/demo checkpoints/demo
+
+## video (docs/VIDEO.md): real JIGSAWS D001 kinematics + both endoscope videos, checked and previewed
+.PHONY: reproduce-video bench-video
+REALDATA ?= ../shared/realdata
+JIG_VIDEO := $(REALDATA)/jigsaws/Suturing/video
+reproduce-video: venv
+	$(SURGKIT) ingest jigsaws $(REALDATA)/jigsaws --trial D001 --video $(JIG_VIDEO) \
+	    -o data/jigsaws_D001_video.h5 --force --json > data/reproduce_video.json
+	$(SURGKIT) data info data/jigsaws_D001_video.h5 --json > data/jigsaws_D001_video_info.json
+	$(SURGKIT) data validate data/jigsaws_D001_video.h5
+	$(SURGKIT) data preview data/jigsaws_D001_video.h5 --episode Suturing_D001 -o data/preview_D001.png --frame 1500 --force
+	$(SURGKIT) data preview data/jigsaws_D001_video.h5 --episode Suturing_D001 -o data/preview_D001.mp4 --force
+
+## bench-video: video ingest frames/s vs bare OpenCV decode; peak RSS full video vs a 10% clip (/usr/bin/time -v)
+bench-video: venv
+	$(SURGKIT) bench video $(JIG_VIDEO)/Suturing_D001_capture1.avi --json-out data/bench_video.json
+
+## reproduce-gestures (docs/GESTURES.md): GRACE LOUO on real GRACE (users 1,3,6) + JIGSAWS Suturing + synthetic, closed loop grace vs scan; < 45 min
+.PHONY: reproduce-gestures
+reproduce-gestures: venv
+	$(PY) -m surgkit.eval.gesture_reproduce --realdata $(REALDATA) --work data/reproduce_gestures --out data/reproduce_gestures.json
+
+## reproduce-closed-loop (docs/SIM.md): static/autocamera/scan/dense/gru(/grace) in headless MuJoCo on
+## synthetic test episodes, the real GRACE trials and the real dVRK PSM2 bag; uses checkpoints/reproduce-camera; < 45 min
+.PHONY: reproduce-closed-loop
+reproduce-closed-loop: venv
+	nice -n 10 $(PY) -m surgkit.sim.reproduce --realdata $(REALDATA) --checkpoints checkpoints/reproduce-camera \
+	    --work data/closed_loop --out data/reproduce_closed_loop.json

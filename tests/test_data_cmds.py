@@ -414,3 +414,23 @@ def test_merge_keeps_splits_and_bad_inputs(tmp_path):
     assert code == 2 and "twice" in err
     code, o, err = run_cli("data", "merge", a, b, "-o", tmp_path / "y.h5", "--on-clash", "skip")
     assert code == 2 and "--on-clash" in err
+
+
+def test_fast_attribute_writes_match_h5py(tmp_path):
+    from surgkit.data.format import _set_attr
+
+    values = {"s": "m", "u": "Ünïcode ✓", "empty": "", "i": 3, "neg": -1, "big": 2 ** 70, "f": 30.0,
+              "b": True, "j": json.dumps(["x", "y"]), "arr": np.arange(3)}
+    with h5py.File(tmp_path / "a.h5", "w") as h:
+        a, b = h.create_group("a"), h.create_group("b")
+        for k, v in values.items():
+            if k == "big":
+                continue  # h5py itself cannot store it; _set_attr falls back and raises the same way
+            a.attrs[k] = v
+            _set_attr(b, k, v)
+        _set_attr(b, "s", "replaced")
+        a.attrs["s"] = "replaced"
+        for k in a.attrs:
+            va, vb = a.attrs[k], b.attrs[k]
+            assert type(va) is type(vb) and np.array_equal(va, vb), k
+            assert a.attrs.get_id(k).dtype == b.attrs.get_id(k).dtype, k

@@ -195,7 +195,7 @@ def test_non_numeric_and_nan_cells(tmp_path):
     assert math.isnan(open_file(tmp_path / "ok.h5").stream("opA_1", "psm1_tip_m")[2, 1])
 
 
-def test_bad_label_code_and_unknown_name(tmp_path):
+def test_bad_label_code(tmp_path):
     p = tmp_path / "opA_1.csv"
     write_csv(p, codes=["0", "1", "7"] + ["0"] * 9)
     line = _fails(tmp_path, p)

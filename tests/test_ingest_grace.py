@@ -251,3 +251,13 @@ def test_every_real_grace_file(realdata, tmp_path):
         np.testing.assert_allclose(ep.streams["tool_distance_m"], df["Distance"].to_numpy())
     report = validate_file(out)
     assert report.ok, report.format()
+    code, stdout, err = run_cli("data", "info", out, "--json")
+    assert code == 0, err
+    info = {e["id"]: e for e in json.loads(stdout)["episodes"]}
+    for path in files:
+        df = pd.read_csv(path)
+        assert info[path.stem]["frames"] == len(df)
+        if "SX Gesture" in df:
+            counts = info[path.stem]["label_counts"]
+            assert counts["gesture_left"] == df["SX Gesture"].value_counts().to_dict()
+            assert counts["gesture_right"] == df["DX Gesture"].value_counts().to_dict()

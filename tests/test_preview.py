@@ -105,3 +105,25 @@ def test_bad_input(with_video, tmp_path):
     assert hashlib.sha256(with_video.read_bytes()).hexdigest() == before
     left = sorted(p.name for p in tmp_path.iterdir())
     assert left == ["k.h5", "old.png", "v.avi"]  # nothing half-written, no temp files
+
+
+def test_ecm_is_drawn_and_bare_video_works(tmp_path):
+    h5p = make_h5(tmp_path / "k.h5", ecm=True)
+    png = tmp_path / "e.png"
+    assert run_cli("data", "preview", h5p, "--episode", "ep1", "-o", png, "--frame", "3")[0] == 0
+    img = cv2.imread(str(png)).astype(int)
+    green = (img[..., 1] - img[..., 0] > 80) & (img[..., 1] - img[..., 2] > 80)
+    assert green[60:440].sum() > 10  # the ECM marker (no gesture colour is drawn there)
+    # an episode with video but no labels and no tip streams still previews
+    from surgkit.data import Episode, write_file
+
+    bare = write_file(tmp_path / "b.h5", [Episode(id="e", time_s=np.arange(30) / 30.0,
+                                                   attrs={"rate_hz": 30.0, "source_file": "x"})], "test")
+    assert run_cli("ingest", "video", make_video(tmp_path / "v.avi"), "--into", bare, "--episode", "e")[0] == 0
+    code, msg, err = run_cli("data", "preview", bare, "--episode", "e", "-o", tmp_path / "b.png")
+    assert code == 0, err
+    assert cv2.imread(str(tmp_path / "b.png")).shape == (480, 640, 3)
+    # without video and without tips there is nothing to show: a clear error
+    empty = write_file(tmp_path / "n.h5", [Episode(id="e", time_s=np.arange(5) / 30.0)], "test")
+    code, _, err = run_cli("data", "preview", empty, "--episode", "e", "-o", tmp_path / "n.png")
+    assert code == 2 and "neither video nor tip streams" in err

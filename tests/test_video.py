@@ -29,10 +29,13 @@ def make_video(path, n=40, fps=30.0, fourcc="MJPG", size=(W, H), first=0):
     return path
 
 
-def make_h5(path, n=30, rate=30.0, eid="ep1"):
+def make_h5(path, n=30, rate=30.0, eid="ep1", ecm=False):
     t = np.arange(n) / rate
     p1 = np.stack([np.sin(t), np.cos(t), 0.1 * t], 1) * 0.02
-    ep = Episode(id=eid, time_s=t, streams={"psm1_tip_m": p1, "psm2_tip_m": p1 + 0.03},
+    streams = {"psm1_tip_m": p1, "psm2_tip_m": p1 + 0.03}
+    if ecm:
+        streams["ecm_tip_m"] = np.tile([0.015, -0.03, 0.05], (n, 1))
+    ep = Episode(id=eid, time_s=t, streams=streams,
                  stream_attrs={"psm1_tip_m": {"unit": "m", "columns": ["x", "y", "z"]},
                                "psm2_tip_m": {"unit": "m", "columns": ["x", "y", "z"]}},
                  labels={"gesture": (np.arange(n) // 10).astype(np.int16)},
@@ -266,6 +269,7 @@ def test_jigsaws_video_option(tmp_path):
     with h5py.File(out) as f:
         g = f["episodes/Suturing_B001/images"]
         assert g["left/rgb"].shape == (40, H, W, 3) and g["right/rgb"].shape == (33, H, W, 3)
+        assert g["left/rgb"].compression == "gzip"  # frames compressed even when kinematics are not
         assert g["right/frame_index"][()].tolist() == list(range(30)) + [-1] * 3
         assert "images" not in f["episodes/Suturing_B002"] or len(f["episodes/Suturing_B002/images"]) == 0
     # a broken capture aborts the whole ingest and writes nothing

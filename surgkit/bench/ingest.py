@@ -53,6 +53,10 @@ def bare_parse(files: Sequence[Path]) -> int:
     return rows
 
 
+_ENTRY_POINTS = {("read_csv", "readers.py"), ("create_dataset", "group.py"), ("create_group", "group.py"),
+                 ("__setitem__", "attrs.py"), ("replace", "posixpath.py")}
+
+
 def profile_ingest(ingest: Callable[[], Any], top: int = 12) -> dict[str, Any]:
     """cProfile one ingest; return total time and the surgkit/h5py/pandas calls that dominate it.
 
@@ -71,7 +75,9 @@ def profile_ingest(ingest: Callable[[], Any], top: int = 12) -> dict[str, Any]:
     total = sum(v[2] for v in st.stats.values())  # type: ignore[attr-defined]
     rows = []
     for (fname, line, func), (cc, nc, tt, ct, _callers) in st.stats.items():  # type: ignore[attr-defined]
-        if not any(k in fname for k in ("surgkit", "h5py", "pandas/io")):
+        # surgkit's own functions plus the library entry points they spend time in
+        keep = ("surgkit" in fname and "bench" not in fname) or (func, fname.rsplit("/", 2)[-1]) in _ENTRY_POINTS
+        if not keep:
             continue
         short = fname.split("site-packages/")[-1].split("/work/main/")[-1]
         rows.append({"function": f"{short}:{line}({func})", "calls": nc, "cumulative_s": round(ct, 4),
@@ -116,13 +122,18 @@ def window_reads(path: Path, episodes: Sequence[str], streams: Sequence[str], n_
         sf.close()
         return s
 
-    def from_dataset() -> float:
-        ds = WindowDataset(path, episodes, streams, window=window)
+    def from_dataset(ds: WindowDataset | None = None) -> float:
+        fresh = ds is None
+        ds = ds if ds is not None else WindowDataset(path, episodes, streams, window=window)
         s = 0.0
         for j in picks:
             s += float(ds[int(j)][0, 0])
-        ds.file.close()
+        if fresh:
+            ds.file.close()
         return s
+
+    warm = WindowDataset(path, episodes, streams, window=window)
+    from_dataset(warm)  # fill its per-episode cache: the steady state of a long training run
 
     # Same windows, same values: a benchmark that reads the wrong rows would be meaningless.
     ref = from_numpy()
@@ -130,11 +141,13 @@ def window_reads(path: Path, episodes: Sequence[str], streams: Sequence[str], n_
         got = fn()
         if not np.isclose(got, ref, rtol=1e-5, atol=1e-6):
             raise RuntimeError(f"{fn.__name__} read different values ({got} != {ref})")
-    times: dict[str, list[float]] = {"numpy": [], "h5py": [], "window_dataset": []}
+    times: dict[str, list[float]] = {"numpy": [], "h5py": [], "window_dataset": [], "window_dataset_warm": []}
     for _ in range(repeats):
         times["numpy"].append(_time(from_numpy))
         times["h5py"].append(_time(from_h5py))
         times["window_dataset"].append(_time(from_dataset))
+        times["window_dataset_warm"].append(_time(lambda: from_dataset(warm)))
+    warm.file.close()
     out: dict[str, Any] = {"n": n_windows, "window": window, "columns": cols, "streams": list(streams),
                            "mb_read": mb}
     base = statistics.median(times["numpy"])
@@ -171,6 +184,8 @@ def run(data_dir: str | Path, *, repeats: int = 5, windows: int = 2000, window: 
         out = Path(tmp) / "jigsaws.h5"
 
         def ingest() -> Any:
+            # A fresh output each time: replacing an old 50 MB file would add its unlink.
+            out.unlink(missing_ok=True)
             return ingest_fn(root, out, **kw)
 
         rows = bare_parse(files)  # warm-up: page cache and pandas' first-call costs
@@ -178,7 +193,8 @@ def run(data_dir: str | Path, *, repeats: int = 5, windows: int = 2000, window: 
         bare_t, ingest_t = [], []
         for _ in range(repeats):
             bare_t.append(_time(lambda: bare_parse(files)))
-            ingest_t.append(_time(ingest))
+            out.unlink(missing_ok=True)
+            ingest_t.append(_time(lambda: ingest_fn(root, out, **kw)))
         ratio = statistics.median(ingest_t) / statistics.median(bare_t)
         from ..data.format import SurgFile
 
@@ -207,7 +223,8 @@ def run(data_dir: str | Path, *, repeats: int = 5, windows: int = 2000, window: 
         if isinstance(summary, dict) and "warnings" in summary:
             res["reader_warnings"] = list(summary["warnings"])[:10]
         if profile or (profile is None and ratio > GOAL_RATIO):
-            res["profile"] = profile_ingest(ingest)
+            out.unlink(missing_ok=True)
+            res["profile"] = profile_ingest(lambda: ingest_fn(root, out, **kw))
             res["profile"]["bare_read_csv_s"] = round(_time(lambda: bare_parse(files)), 4)
     res["machine"] = _machine()
     return res
@@ -237,7 +254,9 @@ def table(res: dict[str, Any]) -> list[tuple[str, str, str]]:
         (f"{w['window']}-frame windows, numpy", f"{w['numpy']['windows_per_s']:.0f} win/s", "1.00x (baseline)"),
         ("windows, SurgFile/h5py slices", f"{w['h5py']['windows_per_s']:.0f} win/s",
          f"{w['h5py']['slowdown_vs_numpy']:.1f}x the numpy time"),
-        ("windows, WindowDataset", f"{w['window_dataset']['windows_per_s']:.0f} win/s",
+        ("windows, WindowDataset (fresh)", f"{w['window_dataset']['windows_per_s']:.0f} win/s",
          f"{w['window_dataset']['slowdown_vs_numpy']:.1f}x the numpy time"),
+        ("windows, WindowDataset (cached)", f"{w['window_dataset_warm']['windows_per_s']:.0f} win/s",
+         f"{w['window_dataset_warm']['slowdown_vs_numpy']:.1f}x the numpy time"),
     ]
     return rows

@@ -26,6 +26,7 @@ from typing import Any
 import numpy as np
 
 from ..errors import SurgkitError
+from ..models.gru import REL_SCALE_M, STEP_SCALE_M
 
 
 def _obs_xyz(obs: dict, key: str) -> np.ndarray:
@@ -95,6 +96,7 @@ class GRUPolicy:
         self._buf = np.zeros((self.cfg.window, 9), dtype=np.float32)
         self._h0 = np.zeros(H, dtype=np.float32)
         self._h1 = np.zeros(H, dtype=np.float32)
+        self._zp = None
         self._started = False
         self.last: np.ndarray | None = None
         if mode == "windowed":
@@ -107,6 +109,7 @@ class GRUPolicy:
     def reset(self) -> None:
         self._h0[:] = 0.0
         self._h1[:] = 0.0
+        self._zp = None
         self._started = False
         self.last = None
 
@@ -122,6 +125,12 @@ class GRUPolicy:
 
     def _advance(self, x: np.ndarray) -> None:
         w, H = self.w, self.H
+        if self.cfg.input_frame == "camera":
+            prev = x if self._zp is None else self._zp
+            self._zp = x.copy()
+            e = x[6:9]
+            f = np.concatenate([(x[:3] - e) / REL_SCALE_M, (x[3:6] - e) / REL_SCALE_M, (e - prev[6:9]) / STEP_SCALE_M])
+            x = ((f - w["in_mean"]) / w["in_std"]).astype(np.float32)
         self._h0 = self._gru_cell(x, self._h0, w["gru.weight_ih_l0"], w["gru.weight_hh_l0"],
                                   w["gru.bias_ih_l0"], w["gru.bias_hh_l0"], H)
         a = np.maximum(w["dense.weight"] @ x + w["dense.bias"], 0.0) + self._h0  # Table 1 "add"
@@ -156,7 +165,7 @@ class GRUPolicy:
                 self._buf[:-1] = self._buf[1:]
                 self._buf[-1] = row
             with self._torch.inference_mode():
-                z = (self._in - self.model.in_mean) / self.model.in_std
+                z, _ = self.model.inputs(self._in)
                 g, _ = self.model.gru(z)
                 a = self._torch.relu(self.model.dense(z)) + g
                 _, h1 = self.model.gru_1(a)

@@ -123,6 +123,42 @@ def _attr_value(v: Any) -> Any:
     return v
 
 
+_SCALAR_SPACE = None
+_ATTR_TYPES: dict[type, tuple[Any, Any, Any]] = {}
+
+
+def _set_attr(obj: h5py.HLObject, name: str, value: Any) -> None:
+    """``obj.attrs[name] = value`` for the common scalar cases (str, int, float), 2-3x faster.
+
+    h5py's ``AttributeManager.__setitem__`` spends ~0.3 ms in Python per attribute; a
+    JIGSAWS ingest writes ~1,500 of them (unit and columns of every stream), which cost
+    as much as writing the data.  This does the same low-level calls with cached types,
+    so the stored attribute is identical (vlen UTF-8 str, int64, float64 scalars).
+    """
+    global _SCALAR_SPACE
+    kind = type(value)
+    if kind not in (str, int, float):  # bool, arrays, bytes...: the general path
+        obj.attrs[name] = value
+        return
+    if not _ATTR_TYPES:
+        for t, dt in ((str, STR_DTYPE), (int, np.dtype("i8")), (float, np.dtype("f8"))):
+            _ATTR_TYPES[t] = (dt, h5py.h5t.py_create(dt, logical=True), h5py.h5t.py_create(dt))
+        _SCALAR_SPACE = h5py.h5s.create(h5py.h5s.SCALAR)
+    if kind is int and not (-(2 ** 63) <= value < 2 ** 63):
+        obj.attrs[name] = value
+        return
+    dt, htype, mtype = _ATTR_TYPES[kind]
+    key = name.encode("utf-8")
+    with h5py._objects.phil:
+        if h5py.h5a.exists(obj.id, key):
+            h5py.h5a.delete(obj.id, key)
+        attr = h5py.h5a.create(obj.id, key, htype, _SCALAR_SPACE)
+        try:
+            attr.write(np.array(value, dtype=dt), mtype=mtype)
+        finally:
+            attr.close()
+
+
 def _read_attr(v: Any) -> Any:
     if isinstance(v, bytes):
         v = v.decode()
@@ -269,7 +305,7 @@ def write_episode(h5: h5py.File, ep: Episode, level: int = 4) -> h5py.Group:
     g = eps.create_group(ep.id)
     g.create_dataset("time_s", data=t)
     for k, v in ep.attrs.items():
-        g.attrs[k] = _attr_value(v)
+        _set_attr(g, k, _attr_value(v))
     sg = g.create_group("streams")
     for name, arr in ep.streams.items():
         arr = np.asarray(arr)
@@ -278,7 +314,7 @@ def write_episode(h5: h5py.File, ep: Episode, level: int = 4) -> h5py.Group:
                                path=ep.attrs.get("source_file", ep.id), field=name)
         d = _create(sg, name, arr, level)
         for k, v in ep.stream_attrs.get(name, {}).items():
-            d.attrs[k] = _attr_value(v)
+            _set_attr(d, k, _attr_value(v))
     lg = g.create_group("labels")
     for name, codes in ep.labels.items():
         codes = np.asarray(codes, dtype=np.int16)
@@ -286,8 +322,8 @@ def write_episode(h5: h5py.File, ep: Episode, level: int = 4) -> h5py.Group:
             raise SurgkitError(f"labels have shape {codes.shape}, expected ({len(t)},)",
                                path=ep.attrs.get("source_file", ep.id), field=name)
         d = _create(lg, name, codes, level)
-        d.attrs["names"] = json.dumps(list(ep.label_names.get(name, [])))
-        d.attrs["unlabelled_code"] = UNLABELLED
+        _set_attr(d, "names", json.dumps(list(ep.label_names.get(name, []))))
+        _set_attr(d, "unlabelled_code", UNLABELLED)
     for cam, im in ep.images.items():
         write_images(g, cam, im, level=level)
     if ep.annotations is not None:
@@ -369,6 +405,9 @@ class SurgFile:
             raise SurgkitError("no such file", path=self.path)
         self._h5: h5py.File | None = None
         self._pid: int | None = None
+        # Per-process caches of opened groups/datasets: opening one costs ~0.1-0.4 ms in h5py,
+        # 30x more than slicing 50 rows, so window reads would be dominated by lookups.
+        self._nodes: dict[tuple[str, ...], Any] = {}
 
     # -- pickling: never carry an open handle across processes
     def __getstate__(self) -> dict:
@@ -378,6 +417,7 @@ class SurgFile:
         self.path = state["path"]
         self._h5 = None
         self._pid = None
+        self._nodes = {}
 
     @property
     def h5(self) -> h5py.File:
@@ -399,12 +439,14 @@ class SurgFile:
                     path=self.path, field="format_version")
             self._h5 = h5
             self._pid = os.getpid()
+            self._nodes = {}
         return self._h5
 
     def close(self) -> None:
         if self._h5 is not None and self._pid == os.getpid():
             self._h5.close()
         self._h5 = None
+        self._nodes = {}
 
     def __enter__(self) -> "SurgFile":
         _ = self.h5
@@ -426,10 +468,26 @@ class SurgFile:
         return list(self.h5["episodes"].keys())
 
     def group(self, eid: str) -> h5py.Group:
-        try:
-            return self.h5["episodes"][eid]
-        except KeyError:
-            raise SurgkitError(f"no episode {eid!r}", path=self.path, field="episode") from None
+        h5 = self.h5  # (re)opens in this process and resets the caches when needed
+        g = self._nodes.get((eid,))
+        if g is None:
+            try:
+                g = h5["episodes"][eid]
+            except KeyError:
+                raise SurgkitError(f"no episode {eid!r}", path=self.path, field="episode") from None
+            self._nodes[(eid,)] = g
+        return g
+
+    def _dataset(self, eid: str, kind: str, name: str) -> h5py.Dataset | None:
+        """``episodes/<eid>/<kind>/<name>`` opened once per process, or None when absent."""
+        g = self.group(eid)
+        key = (eid, kind, name)
+        d = self._nodes.get(key)
+        if d is None:
+            if kind not in g or name not in g[kind]:
+                return None
+            d = self._nodes[key] = g[kind][name]
+        return d
 
     def episode_attrs(self, eid: str) -> dict[str, Any]:
         return {k: _read_attr(v) for k, v in self.group(eid).attrs.items()}
@@ -448,17 +506,16 @@ class SurgFile:
         return self.group(eid)["time_s"][()]
 
     def stream(self, eid: str, name: str, sl: slice | None = None) -> np.ndarray:
-        g = self.group(eid)
-        if "streams" not in g or name not in g["streams"]:
+        d = self._dataset(eid, "streams", name)
+        if d is None:
             raise SurgkitError(f"episode {eid!r} has no stream {name!r}", path=self.path, field=name)
-        d = g["streams"][name]
         return d[sl] if sl is not None else d[()]
 
-    def labels(self, eid: str, name: str) -> np.ndarray:
-        g = self.group(eid)
-        if "labels" not in g or name not in g["labels"]:
+    def labels(self, eid: str, name: str, sl: slice | None = None) -> np.ndarray:
+        d = self._dataset(eid, "labels", name)
+        if d is None:
             raise SurgkitError(f"episode {eid!r} has no label stream {name!r}", path=self.path, field=name)
-        return g["labels"][name][()]
+        return d[sl] if sl is not None else d[()]
 
     # -- splits
     def splits(self) -> list[str]:

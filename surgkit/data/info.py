@@ -227,7 +227,7 @@ def _fmt(v: Any) -> str:
     return str(v)
 
 
-def _vec(vals: list | None, limit: int = 4) -> str:
+def _vec(vals: list | None, limit: int = 3) -> str:
     if not vals:
         return "-"
     s = ", ".join(_fmt(v) for v in vals[:limit])

@@ -192,8 +192,11 @@ class _Renderer:
                                     "top view x-y")
             self.main = None
         else:
-            self.main = _make_plot(cv2, self.tips, (0, 1), (0, 0, W, H - 16), "synthetic view: top x-y (no video)")
             s = int(0.28 * W)
+            # below the text band and left of the side-view inset, so nothing hides a tip
+            top = 50
+            self.main = _make_plot(cv2, self.tips, (0, 1), (0, top, W - s - 12, H - 16 - top),
+                                   "synthetic view: top x-y (no video)")
             self.inset = _make_plot(cv2, self.tips, (0, 2), (W - s - 6, self.timeline_y - s - 4, s, s),
                                     "side view x-z")
         self.primary = next((k for k in ("gesture", "gesture_right", "gesture_left") if k in self.labels),

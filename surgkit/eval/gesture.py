@@ -252,3 +252,25 @@ def evaluate(checkpoint: str | Path, data: str | Path, split: str | None = None,
             Path(str(tmp) + ".png").rename(tmp)
         result["confusion_png"] = str(png)
     return result
+
+
+def demo_step(out: Path, ckpt: Path, seed: int) -> dict:
+    """``make demo`` step: synth suturing -> train one LOUO fold briefly -> online F1 (about a minute)."""
+    from ..synth.suturing import write
+    from ..train.gesture import TrainConfig, train
+
+    data = Path(out) / "synth_suturing.h5"
+    write(data, users=3, trials=1, seed=seed, stitches=3, force=True)
+    run = Path(ckpt) / "gesture"
+    man = train(data, run, fold="louo:1", tc=TrainConfig(epochs=4, stride=2, batch_size=256), seed=seed, force=True)
+    res = evaluate(run, data, json_out=Path(out) / "gesture_f1.json")
+    from ..cli._common import write_json
+
+    write_json(res, Path(out) / "gesture_f1.json")
+    s = man["folds"]["louo_1"]["summary"]
+    return {"data": str(data), "run": str(run), "right_macro_f1": round(res["right"]["macro_f1"], 3),
+            "left_macro_f1": round(res["left"]["macro_f1"], 3),
+            "fused_macro_f1_max_conf": round(res["variants"]["max_conf+ema0s"]["fused"]["macro_f1"], 3),
+            "fused_macro_f1_joint": round(res["variants"]["joint+ema0s"]["fused"]["macro_f1"], 3),
+            "n": res["n"], "train_windows_per_s": s["right"]["train_windows_per_s"],
+            "online_step_ms": round(res["timing"]["step_ms_mean"], 2)}

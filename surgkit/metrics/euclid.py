@@ -123,5 +123,6 @@ def terminal_histogram(err_mm: np.ndarray, edges_mm: Sequence[float] = (0.1, 0.3
         label = f"<= {b:g} mm" if a == 0 else (f"> {a:g} mm" if b == float("inf") else f"{a:g}-{b:g} mm")
         bar = "#" * int(round(width * c / peak))
         frac = c / e.size if e.size else 0.0
-        lines.append(f"{label:>12} {bar:<{width}} {c:>9,} ({frac:6.1%})")
+        pct = f"({frac:.1%})"
+        lines.append(f"{label:>12} {bar:<{width}} {c:>9,} {pct:>8}")
     return "\n".join(lines)

@@ -255,7 +255,7 @@ class EcmKinematics:
         clamped one by one, so an unreachable pose gives the nearest pose along each joint.
         """
         p = T[:3, 3]
-        dist = float(np.linalg.norm(p))
+        dist = math.sqrt(float(p @ p))
         d = p / dist if dist > 1e-9 else T[:3, 2]
         q1, q2 = self._solve_direction(d)
         q3 = dist - self.insertion_offset_m

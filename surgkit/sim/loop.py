@@ -38,13 +38,16 @@ from .replay import ToolMotion
 
 def _shaft_quat(tip: np.ndarray, port: np.ndarray) -> np.ndarray:
     """Quaternion (w, x, y, z) turning +z onto the tip->port direction (shortest arc)."""
-    d = unit(np.asarray(port, float) - tip)
-    # shortest rotation from e_z to d: axis e_z x d, half-angle form
-    w = 1.0 + d[2]
+    # scalar math: this runs twice per tick and numpy's per-call overhead dominates 3-vectors
+    dx, dy, dz = float(port[0] - tip[0]), float(port[1] - tip[1]), float(port[2] - tip[2])
+    n = math.sqrt(dx * dx + dy * dy + dz * dz) or 1.0
+    dx, dy, dz = dx / n, dy / n, dz / n
+    # shortest rotation from e_z to d: q = (1 + e_z.d, e_z x d), normalised
+    w = 1.0 + dz
     if w < 1e-9:
         return np.array([0.0, 1.0, 0.0, 0.0])
-    q = np.array([w, -d[1], d[0], 0.0])
-    return q / math.sqrt(float(q @ q))
+    s = math.sqrt(w * w + dx * dx + dy * dy)
+    return np.array([w / s, -dy / s, dx / s, 0.0])
 
 
 class CameraSim:

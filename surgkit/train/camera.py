@@ -20,10 +20,13 @@ it was trained. Each row costs one GRU step instead of the 50 a windowed sample
 costs. ``--windows-per-epoch`` counts scored targets, drawn as random segments.
 
 Closed-loop stability. In a live loop the GRU's own outputs become its ECM
-history. A fraction ``ecm_noise_p`` of segments therefore carry an ECM history
-perturbed by a slowly varying (Ornstein-Uhlenbeck, ~1 s) offset plus jitter,
-while the target stays the clean recorded ECM: the net learns to pull a drifted
-history back rather than copy it (noise injection with clean labels).
+history, so small errors come back as inputs. A fraction ``ecm_noise_p`` of
+segments therefore carry an ECM history perturbed by a slowly varying
+(Ornstein-Uhlenbeck, ~1 s) offset plus white jitter. The target keeps the slow
+offset but not the jitter: the net learns that a drifted history is a valid
+state to carry on from (the teacher's zoom has no memory but the insertion
+itself, so it would do the same) and that jitter is to be smoothed, never
+echoed, so its own errors neither amplify nor feed back as motion.
 
 Splits are by episode (``train``/``valid`` 70:20:10 for dense, ``gru/train``/
 ``gru/valid`` 60:30:10 for the GRU, read from the file; a file without splits is
@@ -80,7 +83,7 @@ class TrainConfig:
     tbptt: int = 50
     ecm_noise_p: float = 0.5
     ecm_noise_mm: float = 0.5
-    ecm_noise_jitter_mm: float = 0.05
+    ecm_noise_jitter_mm: float = 0.02
     threads: int = 1
 
 
@@ -218,10 +221,18 @@ def _batches(n: int, bs: int):
         yield slice(i, min(n, i + bs))
 
 
-def _perturb_ecm(x: np.ndarray, rng: np.random.Generator, cfg: TrainConfig, rate_hz: float = 100.0) -> np.ndarray:
-    """Offset the ECM columns of a fraction of the segments by a slow OU process plus jitter (mm -> m)."""
+def _perturb_ecm(x: np.ndarray, rng: np.random.Generator, cfg: TrainConfig,
+                 rate_hz: float = 100.0) -> tuple[np.ndarray, np.ndarray]:
+    """Perturb the ECM columns of a fraction of the segments: a slow OU offset plus white jitter (mm -> m).
+
+    Returns the perturbed rows and the jitter alone. The training target keeps the
+    slow offset (a camera that has drifted should carry on from where it is, as
+    the teacher would: its zoom has no other memory) but not the jitter (which
+    the net should smooth away rather than echo).
+    """
+    jitter = np.zeros(x.shape[:2] + (3,))
     if cfg.ecm_noise_p <= 0:
-        return x
+        return x, jitter
     b, s, _ = x.shape
     pick = np.flatnonzero(rng.random(b) < cfg.ecm_noise_p)
     rho = math.exp(-1.0 / rate_hz)  # ~1 s correlation time
@@ -231,10 +242,10 @@ def _perturb_ecm(x: np.ndarray, rng: np.random.Generator, cfg: TrainConfig, rate
     q = math.sqrt(1.0 - rho * rho)
     for k in range(1, s):
         w[:, k] = rho * w[:, k - 1] + q * eps[:, k]
-    noise = 1e-3 * (cfg.ecm_noise_mm * w + rng.normal(0.0, cfg.ecm_noise_jitter_mm, w.shape))
+    jitter[pick] = 1e-3 * rng.normal(0.0, cfg.ecm_noise_jitter_mm, w.shape)
     x = x.copy()
-    x[pick, :, 6:9] += noise
-    return x
+    x[pick, :, 6:9] += 1e-3 * cfg.ecm_noise_mm * w + jitter[pick]
+    return x, jitter
 
 
 def _curves(out: Path, history: list[dict], model_name: str) -> None:
@@ -266,7 +277,7 @@ def _curves(out: Path, history: list[dict], model_name: str) -> None:
 
 def train(model_name: str, data: str | Path, out: str | Path, *, seed: int = 0, split: str | None = None,
           cfg: TrainConfig | None = None, resume: bool = False, force: bool = False,
-          log=None) -> dict:
+          model_config: dict | None = None, log=None) -> dict:
     """Train ``dense`` or ``gru`` on ``data``; write ``<out>/model.pt`` and loss curves; return a summary."""
     import torch
 
@@ -287,6 +298,7 @@ def train(model_name: str, data: str | Path, out: str | Path, *, seed: int = 0, 
         cfg = TrainConfig(**{**asdict(TrainConfig(**state["train_config"])),
                              "epochs": cfg.epochs})  # only the epoch budget may change on resume
         seed, split = payload["seed"], payload["split"]
+        model_config = payload["config"]
     elif model_path.exists() and not force:
         raise SurgkitError("run directory already has a model.pt; pass --force to overwrite or --resume", path=out)
     torch.set_num_threads(max(1, cfg.threads))
@@ -298,7 +310,10 @@ def train(model_name: str, data: str | Path, out: str | Path, *, seed: int = 0, 
     tr_eps, va_eps = load_episodes(data, train_ids), load_episodes(data, valid_ids)
 
     torch.manual_seed(seed)
-    mcfg, model = registry.build(model_name, {})
+    try:
+        mcfg, model = registry.build(model_name, model_config or {})
+    except (TypeError, ValueError) as e:
+        raise SurgkitError(f"bad model option ({e})", field="model") from None
     rng = np.random.default_rng(seed)
     norm: dict[str, list[float]] = {}
 
@@ -321,9 +336,11 @@ def train(model_name: str, data: str | Path, out: str | Path, *, seed: int = 0, 
             raise SurgkitError(f"episodes are too short for a {mcfg.window}-step window", path=data, field="episodes")
         scored = np.arange(seg) >= mcfg.window - 1  # warm-up rows are not scored
         k_scored = int(scored.sum())
-        if cfg.normalize:
-            real = gtr.rows[gtr.ends]
-            norm = {"in_mean": real.mean(0).tolist(), "in_std": (real.std(0) + 1e-6).tolist()}
+        if cfg.normalize:  # statistics of the features the layers see (after the input frame)
+            with torch.no_grad():
+                fts = np.concatenate([model.features(torch.from_numpy(gtr.rows[s0:s0 + n][None])).numpy()[0]
+                                      for s0, n in zip(gtr.ep_start, gtr.ep_len)])
+            norm = {"in_mean": fts.mean(0).tolist(), "in_std": (fts.std(0) + 1e-6).tolist()}
         n_train_total = len(gtr.ends)
     with torch.no_grad():
         for k, v in norm.items():
@@ -356,6 +373,10 @@ def train(model_name: str, data: str | Path, out: str | Path, *, seed: int = 0, 
         xv = torch.from_numpy(xv_np.astype(np.float32))
         yv = torch.from_numpy(((yv_np - xv_np[..., 6:9]) / mcfg.out_scale_m).astype(np.float32))
 
+    # the loss of "no change" (persistence) on the same validation targets, for scale
+    valid_zero = None if model_name == "dense" else float(
+        (yv[:, torch.from_numpy(scored)].double() ** 2).mean()) * mcfg.out_scale_m ** 2
+
     def valid_loss() -> float:
         model.eval()
         tot, cnt = 0.0, 0
@@ -380,7 +401,7 @@ def train(model_name: str, data: str | Path, out: str | Path, *, seed: int = 0, 
               "np_rng": rng.bit_generator.state, "torch_rng": torch.get_rng_state(), "epoch": epoch,
               "history": history, "best": best, "best_epoch": best_epoch, "bad_epochs": bad,
               "best_state": best_state, "train_config": asdict(cfg)}
-        extra = dict(summary_extra, best_epoch=best_epoch, best_valid_mse_m2=best,
+        extra = dict(summary_extra, best_epoch=best_epoch, best_valid_mse_m2=best, valid_persistence_mse_m2=valid_zero,
                      windows_per_s=history[-1]["windows_per_s"] if history else None)
         ckpt.save(model_path, model_name=model_name, config=mcfg, state_dict=best_state, data_file=data,
                   split=split_name, seed=seed, norm=norm or None,
@@ -417,9 +438,12 @@ def train(model_name: str, data: str | Path, out: str | Path, *, seed: int = 0, 
             scored_t = torch.from_numpy(scored)
             for sl in _batches(n_seg, cfg.batch_size):
                 xb_np, yb_np = gtr.segments(starts[sl], seg)
-                xb_np = _perturb_ecm(xb_np, rng, cfg)
-                xb = torch.from_numpy(xb_np.astype(np.float32))
+                # residual target from the clean history (minus the jitter): see _perturb_ecm
                 yb = torch.from_numpy(((yb_np - xb_np[..., 6:9]) / mcfg.out_scale_m).astype(np.float32))
+                xb_np, jitter = _perturb_ecm(xb_np, rng, cfg)
+                if cfg.ecm_noise_p > 0:
+                    yb -= torch.from_numpy((jitter / mcfg.out_scale_m).astype(np.float32))
+                xb = torch.from_numpy(xb_np.astype(np.float32))
                 st = None
                 for c0 in range(0, seg, cfg.tbptt):  # truncated BPTT, state carried over
                     c1 = min(seg, c0 + cfg.tbptt)
@@ -448,7 +472,7 @@ def train(model_name: str, data: str | Path, out: str | Path, *, seed: int = 0, 
                         "seconds": time.perf_counter() - t0})
         log(f"epoch {epoch}: train {tot / max(cnt, 1):.3g} m2, valid {vl:.3g} m2 "
             f"({1000 * math.sqrt(vl * 3):.3f} mm rms), {n_windows / t_train:,.0f} windows/s"
-            + ("  *" if bad == 0 else ""))
+            + (f" (persistence {valid_zero:.3g})" if valid_zero is not None else "") + ("  *" if bad == 0 else ""))
         stopped = bad >= cfg.patience
         save(epoch, t_train)
     if not history:

@@ -164,6 +164,10 @@ def read_table(path: str | Path, *, sep: str = ",", header: bool = True, n_colum
         text = _last_line(p)
         got = len(_split_fields(text, sep))
         if text and got < expect:
+            first = next(iter(_data_lines(p, header, comment)), (0, ""))
+            if len(_split_fields(first[1], sep)) == got:  # every row is short: wrong layout, not truncation
+                raise SurgkitError(f"rows have {got} fields, expected {expect}", path=p,
+                                   field=f"line {first[0]}")
             raise SurgkitError(f"last row has {got} of {expect} fields (truncated file?)",
                                path=p, field=f"line {_line_count(p)} (row {len(df)})")
     return df
@@ -257,7 +261,13 @@ def label_codes(values, names: Sequence[str], path: Path, column: str, *,
     """
     import pandas as pd
 
-    s = as_label_strings(values)
+    raw = pd.Series(values)
+    if raw.dtype.kind in "OUT" or isinstance(raw.dtype, pd.StringDtype):
+        # Fast path: every cell is already exactly one of the names (hash lookup, no string ops).
+        fast = pd.Index(list(names)).get_indexer(raw)
+        if (fast >= 0).all():
+            return fast.astype(np.int16)
+    s = as_label_strings(raw)
     if aliases:
         s = s.replace(dict(aliases))
     missing = s.isna().to_numpy() | (s == "").fillna(False).to_numpy()

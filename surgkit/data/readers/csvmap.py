@@ -327,7 +327,7 @@ def _codes(col, lab: LabelSpec, names: Sequence[str], path: Path, key: str, m: C
     ok = ~bad_text & (missing | ((v == np.round(v)) & (v >= -1) & (v < len(names))))
     if not ok.all():
         r = int(np.argmax(~ok))
-        raise SurgkitError(f"label code {col.iloc[r]!r} is not -1 or 0..{len(names) - 1}", path=path,
+        raise SurgkitError(f"label code {str(col.iloc[r])!r} is not -1 or 0..{len(names) - 1}", path=path,
                            field=where(path, r, key, header=m.header, comment=m.comment))
     if missing.any() and not allow_nan:
         r = int(np.argmax(missing))

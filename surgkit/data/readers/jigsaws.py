@@ -176,8 +176,11 @@ class RotationError(ValueError):
         self.row = row
 
 
-def rotmat_to_quat(rot9: np.ndarray) -> np.ndarray:
+def rotmat_to_quat(rot9: np.ndarray, segment: int | None = None) -> np.ndarray:
     """(N, 9) row-major matrices -> (N, 4) xyzw unit quaternions, sign-continuous in time.
+
+    :param segment: the rows are several time series of this length stacked (one
+        call for all arms of a file); continuity is made within each.
 
     The matrices are orthonormalised first, then converted with Markley's method
     (pick the largest of the trace and the diagonal to divide by, for accuracy).
@@ -195,27 +198,44 @@ def rotmat_to_quat(rot9: np.ndarray) -> np.ndarray:
     if not ok.all():  # only reachable with allow_nan: NaN matrices give NaN quaternions
         q = np.full((n, 4), np.nan)
         try:
-            q[ok] = rotmat_to_quat(rot9[ok])
+            q[ok] = rotmat_to_quat(rot9[ok])  # continuity across NaN gaps only; fine for NaN rows
         except RotationError as e:
             raise RotationError(int(np.flatnonzero(ok)[e.row]), str(e)) from None
         return q
     r = orthonormalise(rot9).T  # (9, N)
     r00, r01, r02, r10, r11, r12, r20, r21, r22 = r
     tr = r00 + r11 + r22
-    # Each candidate is 4*q_k times q (xyzw) for the component k it is built around.
-    cands = np.stack([
-        np.stack([r21 - r12, r02 - r20, r10 - r01, 1.0 + tr]),          # w largest
-        np.stack([1.0 + r00 - r11 - r22, r01 + r10, r02 + r20, r21 - r12]),  # x largest
-        np.stack([r01 + r10, 1.0 - r00 + r11 - r22, r12 + r21, r02 - r20]),  # y largest
-        np.stack([r02 + r20, r12 + r21, 1.0 - r00 - r11 + r22, r10 - r01]),  # z largest
-    ])  # (4 cases, 4 components, N)
     pick = np.argmax(np.stack([tr, r00, r11, r22]), axis=0)
-    q = cands[pick, :, np.arange(n)]  # (N, 4)
-    q /= np.linalg.norm(q, axis=1, keepdims=True)
-    if n > 1:
+    q = np.empty((4, n))
+    for case in range(4):
+        rows = np.flatnonzero(pick == case)
+        if rows.size == 0:
+            continue
+        a00, a01, a02, a10, a11, a12, a20, a21, a22 = r[:, rows]
+        # 4*q_k times q (xyzw), built around the component k that is largest for these rows
+        if case == 0:    # w
+            c = (a21 - a12, a02 - a20, a10 - a01, 1.0 + a00 + a11 + a22)
+        elif case == 1:  # x
+            c = (1.0 + a00 - a11 - a22, a01 + a10, a02 + a20, a21 - a12)
+        elif case == 2:  # y
+            c = (a01 + a10, 1.0 - a00 + a11 - a22, a12 + a21, a02 - a20)
+        else:            # z
+            c = (a02 + a20, a12 + a21, 1.0 - a00 - a11 + a22, a10 - a01)
+        for j in range(4):
+            q[j, rows] = c[j]
+    q /= np.sqrt(np.einsum("ij,ij->j", q, q))
+    q = np.ascontiguousarray(q.T)
+    for lo in range(0, n, segment or n):
+        make_continuous(q[lo:lo + (segment or n)])
+    return q
+
+
+def make_continuous(q: np.ndarray) -> np.ndarray:
+    """Flip quaternion signs in place so consecutive rows have a positive dot product."""
+    if len(q) > 1:
         flips = np.einsum("ij,ij->i", q[1:], q[:-1]) < 0
-        sign = np.concatenate([[1.0], np.where(np.cumsum(flips) % 2 == 1, -1.0, 1.0)])
-        q *= sign[:, None]
+        if flips.any():
+            q[1:][np.cumsum(flips) % 2 == 1] *= -1.0
     return q
 
 
@@ -237,14 +257,21 @@ def kinematics_streams(kin: np.ndarray, path: Path | None = None) -> tuple[dict[
             x = kin[:, base + a: base + b]
             streams[name] = np.ascontiguousarray(x[:, 0] if b - a == 1 else x)
             attrs[name] = S.stream_attrs(name)
+    # One conversion for all four arms (stacked), continuity kept per arm.
+    n = len(kin)
+    stacked = np.concatenate([streams[S.arm_stream(arm, "rotmat")] for arm, _ in ARMS])
+    try:
+        quats = rotmat_to_quat(stacked, segment=n)
+    except RotationError as e:
+        arm_i, row = divmod(e.row, n)
+        base = ARMS[arm_i][1]
+        if path is None:
+            raise
+        loc = where(path, row, header=False)
+        raise SurgkitError(str(e), path=path, field=f"{loc}, columns {base + 4}-{base + 12}") from None
+    for i, (arm, _) in enumerate(ARMS):
         qn = S.arm_stream(arm, "quat_xyzw")
-        try:
-            streams[qn] = rotmat_to_quat(streams[S.arm_stream(arm, "rotmat")])
-        except RotationError as e:
-            if path is None:
-                raise
-            loc = where(path, e.row, header=False)
-            raise SurgkitError(str(e), path=path, field=f"{loc}, columns {base + 4}-{base + 12}") from None
+        streams[qn] = quats[i * n:(i + 1) * n]
         attrs[qn] = S.stream_attrs(qn)
     return streams, attrs
 
@@ -260,14 +287,13 @@ def read_trial(kin_file: Path, *, task: str, transcription: Path | None, meta: d
     kin = read_kinematics(kin_file, allow_nan=allow_nan)
     n = len(kin)
     streams, stream_attrs = kinematics_streams(kin, kin_file)
-    attrs: dict = {"user": user, "trial": trial, "operator": user, "task": task, "source_file": kin_file.name,
+    attrs: dict = {"user": user, "trial": trial, "task": task, "source_file": kin_file.name,
                    "rate_hz": RATE_HZ, "frame": "jigsaws"}
     if meta and eid in meta:
         attrs.update(meta[eid])
     labels, label_names = {}, {}
     if transcription is not None:
         labels[S.GESTURE] = read_transcription(transcription, n)
-        attrs["transcription_file"] = transcription.name
     elif labelled_task:
         # Keep every episode of a labelled task with the same label stream.
         labels[S.GESTURE] = np.full(n, -1, dtype=np.int16)
@@ -336,8 +362,9 @@ def ingest_jigsaws(root: str | Path, out: str | Path, *, task: str = "Suturing",
             if video_dir is not None:
                 from .video import attach_jigsaws_video
 
+                # Kinematics default to level 0 (uncompressed); frames never should be (~2.6 GB a trial).
                 summaries[-1]["video"] = attach_jigsaws_video(w.h5["episodes"][ep.id], video_dir, ep.id, warnings,
-                                                              level=compression_level)
+                                                              level=max(1, compression_level))
     if video_dir is not None:
         from .video import video_coverage_warnings
 

@@ -328,6 +328,7 @@ def write_video_stream(ep_group: h5py.Group, camera: str, videos: Sequence[str |
     unmatched = int((align_frames(t_all, kin_t) < 0).sum())
     attrs: dict[str, Any] = {
         "source_kind": "video", "camera": camera, "color": "rgb",
+        "layout": "native" if (h, w) == tuple(src_hw or (h, w)) else "resized",
         "source_files": [str(v) for v in videos], "video_file_frames": per_file,
         "fps": fps, "stride": int(stride), "video_frames": int(n_video), "stored_frames": int(len(fi)),
         "video_size_hw": list(src_hw or (h, w)), "stored_size_hw": [int(h), int(w)],

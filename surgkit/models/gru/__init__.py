@@ -49,6 +49,8 @@ class Config:
     :param hidden: units of dense/gru/gru_1 (Table 1: 128).
     :param residual: output is the change from the last ECM position (True) or absolute.
     :param out_scale_m: metres per unit of the head's output (residual: 1 mm).
+    :param input_frame: ``absolute``: the rows as they are (the paper's); ``camera``: each row
+        re-coded as the tools relative to the ECM and the ECM's last displacement (see the module doc).
     """
 
     window: int = 50
@@ -56,11 +58,18 @@ class Config:
     hidden: int = 128
     residual: bool = True
     out_scale_m: float = 1e-3
+    input_frame: str = "absolute"
+
+
+REL_SCALE_M = 0.05  # camera frame: tool offsets from the ECM in units of 5 cm
+STEP_SCALE_M = 0.5e-3  # camera frame: the ECM's displacement per tick in units of 0.5 mm
 
 
 class Model(nn.Module):
     def __init__(self, cfg: Config):
         super().__init__()
+        if cfg.input_frame not in ("absolute", "camera"):
+            raise ValueError(f"input_frame must be 'absolute' or 'camera', got {cfg.input_frame!r}")
         self.cfg = cfg
         h = cfg.hidden
         self.dense = nn.Linear(cfg.n_features, h)
@@ -70,6 +79,11 @@ class Model(nn.Module):
         self.dense_2 = nn.Linear(3 * h, h)
         self.dense_3 = nn.Linear(2 * h, h)
         self.dense_4 = nn.Linear(h, 3)
+        if cfg.residual:
+            # start as the persistence baseline (zero change): the net then only has to
+            # learn what moves, instead of first unlearning a random 0.1 mm output bias
+            nn.init.zeros_(self.dense_4.weight)
+            nn.init.zeros_(self.dense_4.bias)
         # identity unless trained with --normalize (buffers: not counted as parameters)
         self.register_buffer("in_mean", torch.zeros(cfg.n_features))
         self.register_buffer("in_std", torch.ones(cfg.n_features))
@@ -81,14 +95,27 @@ class Model(nn.Module):
         d3 = torch.relu(self.dense_3(torch.cat([d2, s], -1)))
         return self.dense_4(d3)
 
+    def features(self, x: torch.Tensor, x_prev: torch.Tensor | None = None) -> torch.Tensor:
+        """Rows (B, T, 9) in m -> the 9 features the layers see (before normalisation)."""
+        if self.cfg.input_frame == "absolute":
+            return x
+        prev = torch.cat([x[:, :1] if x_prev is None else x_prev, x[:, :-1]], 1)
+        e = x[..., 6:9]
+        return torch.cat([(x[..., 0:3] - e) / REL_SCALE_M, (x[..., 3:6] - e) / REL_SCALE_M,
+                          (e - prev[..., 6:9]) / STEP_SCALE_M], -1)
+
+    def inputs(self, x: torch.Tensor, x_prev: torch.Tensor | None = None):
+        """Normalised features, and the last raw row (the state the ``camera`` frame carries)."""
+        return (self.features(x, x_prev) - self.in_mean) / self.in_std, x[:, -1:]
+
     def forward_seq_raw(self, x: torch.Tensor, state: tuple | None = None):
-        """(B, T, 9) -> raw head output at every step (B, T, 3) and the final (h0, h1)."""
-        z = (x - self.in_mean) / self.in_std
-        h0, h1 = state if state is not None else (None, None)
-        g, h0n = self.gru(z, h0)
-        a = torch.relu(self.dense(z)) + g  # Table 1 "add"
+        """(B, T, 9) -> raw head output at every step (B, T, 3) and the final state (h0, h1, z_last)."""
+        h0, h1, zp = state if state is not None else (None, None, None)
+        u, zl = self.inputs(x, zp)
+        g, h0n = self.gru(u, h0)
+        a = torch.relu(self.dense(u)) + g  # Table 1 "add"
         s, h1n = self.gru_1(a, h1)
-        return self.head(s), (h0n, h1n)
+        return self.head(s), (h0n, h1n, zl)
 
     def to_position(self, raw: torch.Tensor, x: torch.Tensor) -> torch.Tensor:
         """Raw head output -> ECM tip in m, using the ECM column (last 3) of the same rows."""
@@ -101,7 +128,7 @@ class Model(nn.Module):
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
         """(B, T, 9) windows -> (B, 3) ECM tip at the last step (the paper's usage)."""
-        z = (x - self.in_mean) / self.in_std
+        z, _ = self.inputs(x)
         g, _ = self.gru(z)
         a = torch.relu(self.dense(z)) + g
         _, h1 = self.gru_1(a)
@@ -110,8 +137,11 @@ class Model(nn.Module):
 
 
 def numpy_weights(model: Model) -> dict[str, np.ndarray]:
-    """float32 numpy copies of every weight, with the input normalisation folded into ``dense``/``gru``."""
+    """float32 numpy copies of every weight, with the input normalisation folded into ``dense``/``gru``
+    for the ``absolute`` frame (the ``camera`` frame is not affine in one row, so keeps ``in_mean``/``in_std``)."""
     sd = {k: v.detach().cpu().numpy().astype(np.float32) for k, v in model.state_dict().items()}
+    if model.cfg.input_frame != "absolute":
+        return sd
     mean, std = sd.pop("in_mean"), sd.pop("in_std")
     # W @ ((x - m) / s) + b == (W / s) @ x + (b - (W / s) @ m)
     for w, b in (("dense.weight", "dense.bias"), ("gru.weight_ih_l0", "gru.bias_ih_l0")):

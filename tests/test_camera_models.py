@@ -1,0 +1,217 @@
+"""seed 000 camera networks: Table 1 counts, policies vs torch, tiny train -> eval, resume, errors."""
+import json
+
+import numpy as np
+import pytest
+import torch
+
+from conftest import run_cli
+from surgkit.camera import KEYHOLE_M
+from surgkit.data.format import Episode, write_file
+
+
+def stand_in_episodes(n_eps=8, n=400, seed=0):
+    """A tiny stand-in for `surgkit synth camera` (not a simulator): tools on smooth curves, an ECM
+    that follows the keyhole->midpoint line with a first-order lag, so history helps."""
+    rng = np.random.default_rng(seed)
+    eps = []
+    for e in range(n_eps):
+        t = np.arange(n) / 100.0
+        ph = rng.uniform(0, 6, 4)
+        mid = np.stack([0.03 * np.sin(1.5 * t + ph[0]), 0.03 * np.sin(1.1 * t + ph[1]),
+                        0.005 * np.sin(0.7 * t + ph[2])], 1)
+        sep = np.stack([0.02 + 0.01 * np.sin(0.9 * t + ph[3]), 0 * t, 0 * t], 1)
+        p1, p2 = mid + sep, mid - sep
+        u = (mid - KEYHOLE_M) / np.linalg.norm(mid - KEYHOLE_M, axis=1, keepdims=True)
+        cmd = mid - 0.1 * u
+        ecm = np.empty_like(cmd)
+        ecm[0] = cmd[0]
+        for k in range(1, n):
+            ecm[k] = ecm[k - 1] + 0.3 * (cmd[k] - ecm[k - 1])
+        step = np.r_[0.0, np.linalg.norm(np.diff(cmd, axis=0), axis=1)]
+        eps.append(Episode(
+            id=f"ep{e:02d}", time_s=t,
+            streams={"psm1_tip_m": p1, "psm2_tip_m": p2, "ecm_tip_m": ecm, "ecm_cmd_m": cmd,
+                     "teacher_active": (step > 2e-4).astype(np.float32)},
+            attrs={"operator": "autocamera" if e % 4 else "joystick", "rate_hz": 100.0, "frame": "scene"}))
+    return eps
+
+
+@pytest.fixture(scope="module")
+def camfile(tmp_path_factory):
+    ids = [f"ep{e:02d}" for e in range(8)]
+    p = tmp_path_factory.mktemp("cam") / "cam.h5"
+    write_file(p, stand_in_episodes(), "test stand-in",
+               splits={"train": ids[:5], "valid": ids[5:7], "test": ids[7:],
+                       "gru/train": ids[:5], "gru/valid": ids[5:7], "gru/test": ids[7:]})
+    return p
+
+
+def _count(module):
+    return sum(p.numel() for p in module.parameters())
+
+
+def test_parameter_counts_match_the_paper():
+    from surgkit.models import registry
+
+    _, dense = registry.build("dense")
+    assert _count(dense) == 134_147  # seed 000 §3.3
+    _, gru = registry.build("gru")
+    assert _count(gru) == 269_315  # seed 000 Table 1
+    table1 = {"dense": 1280, "gru": 53_376, "gru_1": 99_072, "dense_1": 33_024, "dense_2": 49_280,
+              "dense_3": 32_896, "dense_4": 387}
+    assert {k: _count(getattr(gru, k)) for k in table1} == table1
+
+
+def test_unknown_model_is_a_clear_error():
+    from surgkit.errors import SurgkitError
+    from surgkit.models import registry
+
+    with pytest.raises(SurgkitError, match="unknown model"):
+        registry.get("nope")
+    code, _, err = run_cli("train", "nope", "--data", "x.h5", "--out", "y")
+    assert code == 2
+
+
+@pytest.mark.parametrize("frame", ["absolute", "camera"])
+def test_gru_policies_match_torch_and_are_never_blind(frame):
+    from surgkit.controllers.learned_camera import GRUPolicy
+    from surgkit.models.gru import Config, Model
+    from surgkit.train.camera import gru_rows
+
+    torch.manual_seed(0)
+    m = Model(Config(input_frame=frame)).eval()
+    with torch.no_grad():  # non-trivial head (it starts at zero) and normalisation
+        m.dense_4.weight.normal_(0, 0.3)
+        m.in_mean.copy_(torch.linspace(-0.01, 0.01, 9))
+        m.in_std.copy_(torch.full((9,), 0.02))
+    ep = stand_in_episodes(1, 120, seed=3)[0]
+    p1, p2, ecm = ep.streams["psm1_tip_m"], ep.streams["psm2_tip_m"], ep.streams["ecm_tip_m"]
+    rows = gru_rows(p1, p2, ecm)
+    padded = np.concatenate([np.repeat(rows[:1], 49, 0), rows])
+    with torch.no_grad():
+        seq, _ = m.forward_seq(torch.tensor(padded, dtype=torch.float32)[None])
+        seq = seq[0, 49:].double().numpy()
+        win = np.lib.stride_tricks.sliding_window_view(padded, 50, axis=0).transpose(0, 2, 1)
+        wnd = m(torch.tensor(win.copy(), dtype=torch.float32)).double().numpy()
+    for mode, ref in (("streaming", seq), ("windowed", wnd)):
+        pol = GRUPolicy(m, mode=mode)
+        pol.reset()
+        outs = []
+        for k in range(len(rows)):
+            y = pol.step({"psm1_tip_m": p1[k], "psm2_tip_m": p2[k], "ecm_tip_m": ecm[k - 1] if k else ecm[0]})
+            assert y is not None and y.shape == (3,)  # an output from the very first tick
+            outs.append(y)
+        assert np.abs(np.array(outs) - ref).max() < 1e-6  # metres
+    # a 50-row window from zero state equals the streaming output while the episode is <= 1 window
+    assert np.abs(seq[:1] - wnd[:1]).max() < 1e-6
+
+
+@pytest.fixture(scope="module")
+def trained(camfile, tmp_path_factory):
+    root = tmp_path_factory.mktemp("runs")
+    out = {}
+    for name, extra in (("dense", ["--batch-size", "64", "--lr", "3e-3", "--normalize", "--epochs", "8"]),
+                        ("gru", ["--batch-size", "4", "--lr", "2e-3", "--normalize", "--epochs", "3",
+                                 "--input-frame", "camera"])):
+        code, so, se = run_cli("train", name, "--data", camfile, "--out", root / name, "--seed", "0", *extra)
+        assert code == 0, se
+        out[name] = root / name
+    return out
+
+
+def test_tiny_train_eval_beats_trivial_baselines(trained, camfile, tmp_path):
+    # dense: better than always answering the training mean ECM position
+    code, _, se = run_cli("eval", "--metric", "euclid", "--checkpoint", trained["dense"], "--data", camfile,
+                          "--split", "test", "--json-out", tmp_path / "d.json")
+    assert code == 0, se
+    d = json.loads((tmp_path / "d.json").read_text())
+    from surgkit.train.camera import load_episodes
+
+    tr = load_episodes(camfile, [f"ep{e:02d}" for e in range(5)])
+    te = load_episodes(camfile, ["ep07"])[0]
+    mean_err = 1000 * np.linalg.norm(te.ecm - np.concatenate([e.ecm for e in tr]).mean(0), axis=1).mean()
+    assert d["mean_mm"] < 0.5 * mean_err
+    assert {"zoom", "pan_tilt", "active", "by_operator", "baselines"} <= set(d)
+    assert (tmp_path / "d.png").exists()
+    # GRU: better than persistence (which the untrained, zero-initialised residual head equals)
+    code, _, se = run_cli("eval", "--metric", "euclid", "--checkpoint", trained["gru"], "--data", camfile,
+                          "--json-out", tmp_path / "g.json")
+    assert code == 0, se
+    g = json.loads((tmp_path / "g.json").read_text())
+    assert g["n"] == 8 * 400  # no --split: every episode
+    assert g["train_overlap_episodes"] == 5
+    assert g["mean_mm"] < g["baselines"]["persistence"]["mean_mm"]
+    assert g["active"]["persistence_ratio"] > 1
+    for k in ("mean_mm", "p95_mm", "seconds"):
+        assert k in g["rollout"]
+    assert g["rollout"]["seconds"] == pytest.approx(4.0)
+    assert g["windowed"]["n"] > 0 and "teacher_replay" in g["baselines"]
+    # --fail-under is enforced by the eval CLI
+    code, _, _ = run_cli("eval", "--metric", "euclid", "--checkpoint", trained["gru"], "--data", camfile,
+                         "--split", "test", "--json-out", tmp_path / "g2.json", "--fail-under", "within_1mm=1.01")
+    assert code == 1
+
+
+def test_resume_continues_exactly(camfile, tmp_path):
+    from surgkit.train.camera import TrainConfig, train
+
+    kw = dict(seed=3, cfg=None)
+    for name, mc in (("gru", {"input_frame": "camera"}), ("dense", {})):
+        cfg = dict(lr=1e-3, batch_size=4 if name == "gru" else 64, windows_per_epoch=400 if name == "gru" else 0,
+                   valid_windows=400)
+        train(name, camfile, tmp_path / f"{name}_full", seed=3, cfg=TrainConfig(epochs=3, **cfg), model_config=mc)
+        train(name, camfile, tmp_path / f"{name}_part", seed=3, cfg=TrainConfig(epochs=2, **cfg), model_config=mc)
+        train(name, camfile, tmp_path / f"{name}_part", seed=3, cfg=TrainConfig(epochs=3, **cfg), resume=True)
+        a = torch.load(tmp_path / f"{name}_full" / "model.pt", weights_only=False)
+        b = torch.load(tmp_path / f"{name}_part" / "model.pt", weights_only=False)
+        assert a["train_state"]["epoch"] == b["train_state"]["epoch"] == 3
+        for k, v in a["train_state"]["model"].items():
+            assert torch.equal(v, b["train_state"]["model"][k]), k
+        assert [h["valid_mse_m2"] for h in a["train_state"]["history"]] == \
+               [h["valid_mse_m2"] for h in b["train_state"]["history"]]
+        assert (tmp_path / f"{name}_full" / "loss.csv").read_text().count("\n") == 4
+    del kw
+
+
+def test_bad_inputs_are_one_line_errors(camfile, tmp_path, trained):
+    # corrupt checkpoint
+    bad = tmp_path / "bad"
+    bad.mkdir()
+    (bad / "model.pt").write_bytes(b"not a checkpoint")
+    code, _, err = run_cli("eval", "--metric", "euclid", "--checkpoint", bad, "--data", camfile)
+    assert code == 2 and "corrupt" in err and len(err.strip().splitlines()) == 1
+    # wrong-shaped stream
+    ep = stand_in_episodes(2, 100)
+    ep[0].streams["psm1_tip_m"] = ep[0].streams["psm1_tip_m"][:, :2]
+    wrong = write_file(tmp_path / "wrong.h5", ep, "test")
+    code, _, err = run_cli("train", "dense", "--data", wrong, "--out", tmp_path / "r")
+    assert code == 2 and "psm1_tip_m" in err and "(N, 3)" in err and len(err.strip().splitlines()) == 1
+    assert not (tmp_path / "r" / "model.pt").exists()
+    # NaN in a stream
+    ep = stand_in_episodes(2, 100)
+    ep[1].streams["ecm_tip_m"][5, 1] = np.nan
+    nan = write_file(tmp_path / "nan.h5", ep, "test")
+    code, _, err = run_cli("eval", "--metric", "euclid", "--checkpoint", trained["dense"], "--data", nan)
+    assert code == 2 and "ecm_tip_m" in err and "row 5" in err
+    # an existing run is not overwritten without --force
+    code, _, err = run_cli("train", "dense", "--data", camfile, "--out", trained["dense"])
+    assert code == 2 and "--force" in err
+
+
+def test_policies_from_the_registry_and_latency_bench(trained, tmp_path):
+    from surgkit.policy import make_controller
+
+    pol = make_controller("gru", checkpoint=trained["gru"], mode="windowed", camera=None)
+    pol.reset()
+    y = pol.step({"psm1_tip_m": np.zeros(3), "psm2_tip_m": np.zeros(3) + 0.01, "ecm_tip_m": np.array([0, 0, 0.1])})
+    assert y.shape == (3,) and np.isfinite(y).all()
+    d = make_controller("dense", checkpoint=trained["dense"])
+    assert d.step({"psm1_tip_m": np.zeros(3), "psm2_tip_m": np.zeros(3)}).shape == (3,)
+    code, _, err = run_cli("bench", "latency", "--checkpoint-gru", trained["gru"], "--ticks", "30",
+                           "--json-out", tmp_path / "lat.json")
+    assert code == 0, err
+    r = json.loads((tmp_path / "lat.json").read_text())
+    for k in ("dense_ms", "gru_windowed_ms", "gru_streaming_ms", "streaming_speedup"):
+        assert r[k] > 0
+    assert r["detail"]["gru_streaming"]["n"] == 30
