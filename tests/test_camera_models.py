@@ -69,8 +69,12 @@ def test_unknown_model_is_a_clear_error():
 
     with pytest.raises(SurgkitError, match="unknown model"):
         registry.get("nope")
-    code, _, err = run_cli("train", "nope", "--data", "x.h5", "--out", "y")
-    assert code == 2
+    from surgkit.train.camera import train
+
+    with pytest.raises(SurgkitError, match="unknown camera model"):
+        train("nope", "x.h5", "y")
+    with pytest.raises(SurgkitError, match="input_frame"):
+        train("gru", "x.h5", "y", model_config={"input_frame": "sideways"})
 
 
 @pytest.mark.parametrize("frame", ["absolute", "camera"])

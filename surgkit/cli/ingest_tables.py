@@ -13,7 +13,7 @@ _FORCE = typer.Option(False, "--force", help="Overwrite an existing output file.
 _NAN = typer.Option(False, "--allow-nan", help="Keep NaN/empty numeric cells (and empty label cells as unlabelled) "
                                                  "instead of refusing the file.")
 _LEVEL = typer.Option(None, "--compression-level", min=0, max=9,
-                      help="gzip level of the HDF5 datasets, 0-9 (default: the reader's fast default, see docs/INGEST.md).")
+                      help="gzip level of the HDF5 datasets, 0-9 (default 0: uncompressed, fastest; see docs/INGEST.md).")
 _JSON = typer.Option(False, "--json", help="Print the summary as JSON on stdout instead of text.")
 
 

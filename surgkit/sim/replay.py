@@ -15,7 +15,9 @@ documented steps turn it into 100 Hz scene-frame tool tips:
      +x is the operator's right; the cart's +z is up (the tips' smallest spread, ~0.71 m
      table height), so only a half turn about z is needed.
    - any other frame: identity rotation, then the same shift (only the tools' motion
-     relative to each other and over time matters to the check).
+     relative to each other and over time matters to the check).  This includes the dVRK
+     PSM2 bag, whose poses carry ``frame_id`` ``ECM``: the bag has no ECM pose, so the
+     orientation of that frame relative to a board is unknown and its axes are kept.
 
 2. **One-arm recordings** (e.g. the dVRK PSM2 bag) get the missing tool from the present
    one, with ``SceneConfig.one_arm``:

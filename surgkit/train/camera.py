@@ -304,16 +304,16 @@ def train(model_name: str, data: str | Path, out: str | Path, *, seed: int = 0, 
     torch.set_num_threads(max(1, cfg.threads))
     log = log or (lambda msg: None)
 
-    train_ids, valid_ids, split_name = resolve_splits(data, model_name, split, seed)
-    if resume:
-        train_ids, valid_ids = payload["extra"]["train_episodes"], payload["extra"]["valid_episodes"]
-    tr_eps, va_eps = load_episodes(data, train_ids), load_episodes(data, valid_ids)
-
     torch.manual_seed(seed)
     try:
         mcfg, model = registry.build(model_name, model_config or {})
     except (TypeError, ValueError) as e:
         raise SurgkitError(f"bad model option ({e})", field="model") from None
+    train_ids, valid_ids, split_name = resolve_splits(data, model_name, split, seed)
+    if resume:
+        train_ids, valid_ids = payload["extra"]["train_episodes"], payload["extra"]["valid_episodes"]
+    tr_eps, va_eps = load_episodes(data, train_ids), load_episodes(data, valid_ids)
+
     rng = np.random.default_rng(seed)
     norm: dict[str, list[float]] = {}
 

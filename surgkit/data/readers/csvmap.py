@@ -347,11 +347,12 @@ def _discover(lab: LabelSpec, cols: Sequence) -> list[str]:
 
 
 def ingest_csv(paths: Sequence[str | Path], map_path: str | Path, out: str | Path, *, force: bool = False,
-               allow_nan: bool = False, compression_level: int = 1) -> dict:
+               allow_nan: bool = False, compression_level: int = 0) -> dict:
     """Ingest CSV files with a TOML map into one surgkit file (one episode per file).
 
     Label names not fixed in the map are discovered across all files first (sorted),
-    so every episode shares one code table.
+    so every episode shares one code table.  ``compression_level`` 0 (default) stores
+    the streams uncompressed; 1-9 gzip them.
     """
     from ...progress import track
 

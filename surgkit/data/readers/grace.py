@@ -134,11 +134,13 @@ def expand_inputs(paths: Sequence[str | Path], pattern: str = "*.csv") -> list[P
 
 
 def ingest_grace(paths: Sequence[str | Path], out: str | Path, *, force: bool = False,
-                 allow_nan: bool = False, compression_level: int = 1) -> dict:
+                 allow_nan: bool = False, compression_level: int = 0) -> dict:
     """Ingest GRACE CSVs (files or folders of them) into one surgkit file.
 
     Every input is parsed and checked before the output is created, so a bad file
-    never leaves a partial ``out``.
+    never leaves a partial ``out``.  ``compression_level`` 0 (default) stores the
+    streams uncompressed: gzip saves only ~16 % on these float64 columns (8.3 -> 7.0 MB
+    for the six real files) and more than doubles the ingest time.
 
     :returns: a summary ``{"out", "episodes": [{"id", "frames", "label_counts"}]}``.
     """
