@@ -32,7 +32,7 @@ def _obs(t, p1, p2, left, right, ecm=(0.0, -0.02, 0.1)):
 
 
 def test_laws_per_gesture_with_oracle_labels():
-    c = GraceCamera(gestures="labels", keyhole_m=K, weight=0.5, max_speed_mps=10.0)
+    c = GraceCamera(gestures="labels", keyhole_m=K, weight=0.5, max_speed_mps=10.0, follow_hz=0.0)
     c.reset()
     p1, p2 = np.array([0.02, 0.0, 0.02]), np.array([-0.02, 0.0, 0.02])
     start = np.array([0.0, -0.02, 0.1])

@@ -99,3 +99,15 @@ def test_missing_data_file_and_learned_controller_without_checkpoint(tmp_path, d
         code, _, err = run_cli("sim", "camera", "-c", "gru", "--checkpoint", bad, "--data", data, "--json-out", out)
         assert code == 2 and "checkpoint" in _err_line(err)
     assert not out.exists()
+
+
+def test_three_frame_episode_gives_strict_json(tmp_path, data):
+    out = tmp_path / "o.json"
+    code, stdout, err = run_cli("sim", "camera", "-c", "static", "--data", data, "--episode", "ep0",
+                                "--seconds", "0.02", "--json-out", out)
+    assert code == 0, err
+    def no_nan(c):
+        raise AssertionError(f"non-standard JSON constant {c}")
+    r = json.loads(out.read_text(), parse_constant=no_nan)
+    assert r["frames"] == 3 and r["ecm_jerk"] is None and r["ecm_jerk_n"] == 0
+    assert "n/a" in stdout

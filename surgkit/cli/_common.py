@@ -14,7 +14,10 @@ from ..errors import MetricBelowBar, SurgkitError
 def run_cli(app: typer.Typer, argv: Sequence[str]) -> None:
     """Run the typer app; user errors become one line on stderr and exit code 2."""
     try:
-        app(args=list(argv), prog_name="surgkit", standalone_mode=False)
+        rv = app(args=list(argv), prog_name="surgkit", standalone_mode=False)
+        # standalone_mode=False turns typer.Exit(code) into a return value
+        if isinstance(rv, int) and rv != 0:
+            sys.exit(rv)
     except SurgkitError as e:
         print(f"error: {e}", file=sys.stderr)
         sys.exit(2)

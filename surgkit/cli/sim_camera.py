@@ -73,10 +73,15 @@ def camera(
                               video=video, video_size=size, still=still, force=force, seed=seed)
     write_json(result, json_out, force=True)
     if str(json_out) != "-":
+        r = result
         typer.echo(
-            f"{controller}: {result['n_episodes']} episodes, {result['frames']} frames, "
-            f"any tool in view {100 * result['frac_any_tool_in_view']:.1f}%, "
-            f"both {100 * result['frac_both_tools_in_view']:.1f}%, blind {result['blind_frames']}, "
-            f"path {result['ecm_path_m']:.3f} m, jerk {result['ecm_jerk']:.3g} m^2/s^6, "
-            f"offset {result['mean_tool_offset_px']:.1f} px, zoom {result['zoom_m']['mean'] * 1000:.0f} mm, "
-            f"{result['ticks_per_s']:.0f} ticks/s ({result['realtime_factor']:.1f}x real time) -> {json_out}")
+            f"{controller}: {r['n_episodes']} episodes, {r['frames']} frames, "
+            f"any tool in view {_f(r['frac_any_tool_in_view'], '.1f', 100)}%, "
+            f"both {_f(r['frac_both_tools_in_view'], '.1f', 100)}%, blind {r['blind_frames']}, "
+            f"path {_f(r['ecm_path_m'], '.3f')} m, jerk {_f(r['ecm_jerk'], '.3g')} m^2/s^6, "
+            f"offset {_f(r['mean_tool_offset_px'], '.1f')} px, zoom {_f(r['zoom_m']['mean'], '.0f', 1000)} mm, "
+            f"{_f(r['ticks_per_s'], '.0f')} ticks/s ({_f(r['realtime_factor'], '.1f')}x real time) -> {json_out}")
+
+
+def _f(v, spec: str, scale: float = 1.0) -> str:
+    return "n/a" if v is None else format(v * scale, spec)

@@ -17,6 +17,10 @@ Written from the published description, not from its code:
 * **Clamps.** Insertion stays in the ECM's range [0, 0.255] m and the
   camera-to-aim-point distance in [0.05, 0.20] m (the distance clamp may change the
   insertion on any tick, e.g. when a re-aim moves the aim point closer to the keyhole).
+  Within the ECM's range we keep at least :data:`MIN_VIEW_INSERTION_M` (2 cm): the
+  scope has to clear its cannula to see anything, and near zero insertion the camera
+  direction ``tip - keyhole``, which the evaluation and the closed loop read from the
+  tip position, is undefined.
 
 The stationarity timers make the command depend on history, not only on the current
 tool positions: a frame-wise (dense) model cannot know whether the camera is zooming.
@@ -34,6 +38,10 @@ import numpy as np
 
 from ..camera import (CAMERA_DISTANCE_RANGE_M, DEFAULT_CAMERA, ECM_INSERTION_RANGE_M, KEYHOLE_M,
                       CameraModel)
+
+# Smallest insertion the camera controllers command (m), inside the ECM's [0, 0.255] m.
+MIN_VIEW_INSERTION_M = 0.02
+VIEW_INSERTION_RANGE_M = (max(ECM_INSERTION_RANGE_M[0], MIN_VIEW_INSERTION_M), ECM_INSERTION_RANGE_M[1])
 
 
 def radial_fraction_fast(px: float, py: float, pz: float, ex: float, ey: float, ez: float,
@@ -66,7 +74,7 @@ class AutoCamera:
     def __init__(self, camera: CameraModel = DEFAULT_CAMERA, keyhole_m: np.ndarray = KEYHOLE_M, *,
                  rate_hz: float = 100.0, dead_zone_m: float = 0.001, stationary_m: float = 0.001,
                  stationary_s: float = 0.3, zoom_step_m: float = 0.001, inner: float = 0.10,
-                 outer: float = 0.30, insertion_range_m: tuple[float, float] = ECM_INSERTION_RANGE_M,
+                 outer: float = 0.30, insertion_range_m: tuple[float, float] = VIEW_INSERTION_RANGE_M,
                  distance_range_m: tuple[float, float] = CAMERA_DISTANCE_RANGE_M,
                  init_distance_m: float = 0.12, **_: Any):
         self.camera = camera

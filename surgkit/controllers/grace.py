@@ -24,8 +24,9 @@ at the tick rate (tracking uses the current tool tips). The recogniser reads the
 tool tips in their *source* frame (``psm1_tip_m_source``, as recorded) because the
 models were trained on them; the camera laws use the scene-frame tips.
 
-A speed limit on the commanded tip (``max_speed_mps``) turns a gesture switch into
-a short glide rather than a jump of the ECM.
+The commanded tip follows the law's goal through a critically damped second-order
+filter (``follow_hz``, 1 Hz) with a speed limit (``max_speed_mps``, 5 cm/s), so a
+gesture switch becomes a smooth glide (continuous velocity) rather than a jump.
 """
 from __future__ import annotations
 
@@ -103,7 +104,7 @@ class GraceCamera:
     def __init__(self, checkpoint: str | Path | None = None, *, gestures: str = "model", fold: str | None = None,
                  keyhole_m: Sequence[float] = KEYHOLE_M, line: Sequence[Sequence[float]] | None = None,
                  weight: float = 0.5, zoom_base_m: float = ZOOM_BASE_M, zoom_gain: float = ZOOM_GAIN,
-                 max_speed_mps: float = 0.05, fusion: str | None = None, smooth_s: float | None = None,
+                 max_speed_mps: float = 0.05, follow_hz: float = 1.0, fusion: str | None = None, smooth_s: float | None = None,
                  gesture_rate_hz: float = GESTURE_RATE_HZ, **_: Any):
         if gestures not in ("model", "labels"):
             raise SurgkitError(f"gestures must be 'model' or 'labels', got {gestures!r}", field="gestures")
@@ -113,12 +114,18 @@ class GraceCamera:
         self.w = float(weight)
         self.zoom_base_m, self.zoom_gain = float(zoom_base_m), float(zoom_gain)
         self.max_speed = float(max_speed_mps)
+        self.omega = 2.0 * np.pi * float(follow_hz)  # 0 = jump to the goal each tick (speed limit only)
         self.period = 1.0 / float(gesture_rate_hz)
         self.recognizer = None
         if gestures == "model":
             if checkpoint is None:
                 raise SurgkitError("the grace controller needs --checkpoint RUN (a gesture run)", field="--checkpoint")
+            import torch
+
             from ..models.gesture_lstm.online import GestureRecognizer, find_model_sets
+
+            # batch-1 inference at 30 Hz: one thread is fastest and leaves the cores to the physics
+            torch.set_num_threads(1)
 
             paths = _resolve_models(checkpoint, fold)
             meta = next(iter(find_model_sets(checkpoint).values())) if Path(checkpoint).is_dir() else {}
@@ -134,6 +141,7 @@ class GraceCamera:
         self.gesture = "NH"
         self._next_t: float | None = None
         self._cmd: np.ndarray | None = None
+        self._vel = np.zeros(3)
         self._frozen: np.ndarray | None = None
         self._last_t: float | None = None
         self.log: list[tuple[float, str]] = []  # (t_s, gesture) at each 30 Hz update
@@ -205,12 +213,16 @@ class GraceCamera:
         L = float(np.linalg.norm(r))
         if L > 1e-9:
             goal = self.k + unit(r) * float(np.clip(L, *ECM_INSERTION_RANGE_M))
-        step = goal - self._cmd
-        lim = self.max_speed * dt
-        n = float(np.linalg.norm(step))
-        if lim > 0 and n > lim:
-            step *= lim / n
-        self._cmd = self._cmd + step
+        if self.omega > 0:
+            # critically damped follower: the commanded velocity stays continuous across gesture switches
+            acc = self.omega ** 2 * (goal - self._cmd) - 2.0 * self.omega * self._vel
+            self._vel = self._vel + acc * dt
+        else:
+            self._vel = (goal - self._cmd) / dt if dt > 0 else np.zeros(3)
+        sp = float(np.linalg.norm(self._vel))
+        if self.max_speed > 0 and sp > self.max_speed:
+            self._vel *= self.max_speed / sp
+        self._cmd = self._cmd + self._vel * dt
         return self._cmd.copy()
 
 

@@ -32,9 +32,8 @@ from typing import Any
 
 import numpy as np
 
-from ..camera import (CAMERA_DISTANCE_RANGE_M, DEFAULT_CAMERA, ECM_INSERTION_RANGE_M, KEYHOLE_M,
-                      CameraModel)
-from .autocamera import radial_fraction_fast
+from ..camera import CAMERA_DISTANCE_RANGE_M, DEFAULT_CAMERA, KEYHOLE_M, CameraModel
+from .autocamera import VIEW_INSERTION_RANGE_M, radial_fraction_fast
 
 _IDLE, _WAIT, _BURST, _SETTLE, _LAPSE = range(5)
 
@@ -50,13 +49,13 @@ class JoystickOperator:
     name = "joystick"
 
     def __init__(self, camera: CameraModel = DEFAULT_CAMERA, keyhole_m: np.ndarray = KEYHOLE_M, *,
-                 seed: int = 0, rate_hz: float = 100.0, comfort: float = 0.20, edge: float = 0.36,
+                 seed: int = 0, rate_hz: float = 100.0, comfort: float = 0.12, edge: float = 0.36,
                  reaction_s: tuple[float, float] = (0.2, 0.4), lapse_prob: float = 0.12,
                  lapse_s: tuple[float, float] = (0.5, 3.0), refractory_s: tuple[float, float] = (0.3, 0.8),
                  burst_speed_mps: float = 0.05, burst_s: tuple[float, float] = (0.4, 1.5),
                  aim_error_m: float = 0.002, frame_target: float = 0.22, zoom_in_below: float = 0.10,
                  small_dwell_s: float = 1.0, init_distance_m: float = 0.12,
-                 insertion_range_m: tuple[float, float] = ECM_INSERTION_RANGE_M,
+                 insertion_range_m: tuple[float, float] = VIEW_INSERTION_RANGE_M,
                  distance_range_m: tuple[float, float] = CAMERA_DISTANCE_RANGE_M, **_: Any):
         self.camera = camera
         self.k = np.asarray(keyhole_m, float)

@@ -3,7 +3,8 @@
 The simplest tracking controller, used as a reference in the closed loop: no dead
 zone and no zoom logic, so it follows sensor noise and never changes the framing.
 The camera-to-midpoint distance is the one measured on the first step (or
-``distance_m`` when given), clamped like the autocamera's.
+``distance_m`` when given), clamped like the autocamera's, and the insertion is
+kept in the autocamera's range.
 """
 from __future__ import annotations
 
@@ -11,7 +12,8 @@ from typing import Any
 
 import numpy as np
 
-from ..camera import CAMERA_DISTANCE_RANGE_M, ECM_INSERTION_RANGE_M, KEYHOLE_M
+from ..camera import CAMERA_DISTANCE_RANGE_M, KEYHOLE_M
+from .autocamera import VIEW_INSERTION_RANGE_M
 
 
 class Scan:
@@ -37,7 +39,7 @@ class Scan:
             self._d = float(np.clip(self._d, *CAMERA_DISTANCE_RANGE_M))
         g = m - self.k
         L = float(np.linalg.norm(g))
-        ins = float(np.clip(L - self._d, *ECM_INSERTION_RANGE_M))
+        ins = float(np.clip(L - self._d, *VIEW_INSERTION_RANGE_M))
         return self.k + ins * g / max(L, 1e-12)
 
 

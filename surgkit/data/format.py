@@ -238,8 +238,8 @@ class FileWriter:
     """Write a surgkit HDF5 file episode by episode.
 
     Use as a context manager; the file appears at ``path`` only when the block exits
-    without error (atomic rename).  For long videos use :meth:`image_appender` to
-    stream frames without holding them in memory.
+    without error (atomic rename).  For long videos use
+    :func:`surgkit.data.readers.video.write_video_stream` to stream frames without holding them in memory.
 
     :param compression_level: gzip level (1-9) of streams, labels and images; ``0`` stores
         streams and labels uncompressed and contiguous (fastest to write and to slice).

@@ -130,6 +130,10 @@ def episode_info(f: SurgFile, eid: str) -> dict[str, Any]:
                 "sizes": [{"h": int(u[0]), "w": int(u[1]), "count": int(c)} for u, c in zip(uniq, cnt)],
                 "chunks": list(rgb.chunks) if rgb.chunks else None, "compression": rgb.compression,
             }
+            if "align_rule" in ig.attrs or "fps" in ig.attrs:
+                from .readers.video import image_alignment  # attrs only; no cv2 import
+
+                ep["images"][cam]["alignment"] = image_alignment(ig)
     if "annotations" in g:
         ag = g["annotations"]
         if "boxes_xyxy_px" in ag:

@@ -145,7 +145,18 @@ def run_camera_check(controller: str, data: str | Path, *, checkpoint: str | Pat
         "video": video_info,
         "episodes": per_ep,
     }
-    return out
+    return _json_safe(out)
+
+
+def _json_safe(o: Any) -> Any:
+    """NaN/inf (e.g. the jerk of a 3-frame episode) become None so the JSON is strict."""
+    if isinstance(o, dict):
+        return {k: _json_safe(v) for k, v in o.items()}
+    if isinstance(o, (list, tuple)):
+        return [_json_safe(v) for v in o]
+    if isinstance(o, (float, np.floating)) and not np.isfinite(o):
+        return None
+    return o
 
 
 def _source_summary(info: dict[str, Any]) -> dict[str, Any]:

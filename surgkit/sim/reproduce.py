@@ -113,10 +113,13 @@ def _run_grace(spec: dict[str, Any], run: Path, sim, seconds: float | None, seed
 
 
 def _row(name: str, src: str, r: dict[str, Any]) -> str:
-    return (f"{src:9s} {name:10s} {r['frames']:7d} {100 * r['frac_any_tool_in_view']:7.2f} "
-            f"{100 * r['frac_both_tools_in_view']:7.2f} {r['blind_frames']:6d} {r['ecm_path_m']:8.3f} "
-            f"{r['ecm_jerk']:10.3g} {r['mean_tool_offset_px']:8.1f} {1000 * r['zoom_m']['mean']:7.1f} "
-            f"{r['ticks_per_s']:8.0f}")
+    def f(v, spec, scale=1.0):
+        return format(float("nan") if v is None else v * scale, spec)
+
+    return (f"{src:9s} {name:10s} {r['frames']:7d} {f(r['frac_any_tool_in_view'], '7.2f', 100)} "
+            f"{f(r['frac_both_tools_in_view'], '7.2f', 100)} {r['blind_frames']:6d} {f(r['ecm_path_m'], '8.3f')} "
+            f"{f(r['ecm_jerk'], '10.3g')} {f(r['mean_tool_offset_px'], '8.1f')} {f(r['zoom_m']['mean'], '7.1f', 1000)} "
+            f"{f(r['ticks_per_s'], '8.0f')}")
 
 
 def main(argv: list[str] | None = None) -> int:

@@ -26,7 +26,7 @@ from typing import Any
 import numpy as np
 
 from ..camera import DEFAULT_CAMERA, KEYHOLE_M, CameraModel
-from ..controllers.autocamera import AutoCamera
+from ..controllers.autocamera import VIEW_INSERTION_RANGE_M, AutoCamera
 from ..controllers.joystick import JoystickOperator
 from ..data.format import Episode, FileWriter
 from ..data.streams import stream_attrs
@@ -213,7 +213,8 @@ def initial_ecm(p1: np.ndarray, p2: np.ndarray, distance_m: float, keyhole_m: np
     m = 0.5 * (np.asarray(p1) + np.asarray(p2))
     g = m - keyhole_m
     L = float(np.linalg.norm(g))
-    return keyhole_m + (L - distance_m) * g / L
+    ins = min(max(L - distance_m, VIEW_INSERTION_RANGE_M[0]), VIEW_INSERTION_RANGE_M[1])
+    return keyhole_m + ins * g / L
 
 
 def run_autocamera(teacher: AutoCamera, p1: np.ndarray, p2: np.ndarray, ecm0: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
