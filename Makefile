@@ -61,3 +61,30 @@ reproduce-gestures: venv
 reproduce-closed-loop: venv
 	nice -n 10 $(PY) -m surgkit.sim.reproduce --realdata $(REALDATA) --checkpoints checkpoints/reproduce-camera \
 	    --work data/closed_loop --out data/reproduce_closed_loop.json
+
+## reproduce-camera: seed 000 end to end: >=1M-frame camera set, dense + GRU, euclid scores on the
+## test episodes and on a second seed's file, latency; writes data/reproduce_camera.json (< 45 min)
+.PHONY: reproduce-camera
+CAM_BENCH := data/camera_bench.h5
+CAM_SEED1 := data/camera_bench_seed1.h5
+CAM_RUNS := checkpoints/reproduce-camera
+reproduce-camera: venv
+	mkdir -p data $(CAM_RUNS)
+	date +%s > data/.reproduce_camera_t0
+	$(SURGKIT) synth camera -o $(CAM_BENCH) --minutes 170 --seed 0 --force > data/reproduce_camera_synth.json
+	$(SURGKIT) synth camera -o $(CAM_SEED1) --minutes 30 --seed 1 --force > data/reproduce_camera_synth_seed1.json
+	$(SURGKIT) train dense --data $(CAM_BENCH) --out $(CAM_RUNS)/dense --seed 0 --lr 1e-3 --batch-size 256 \
+		--normalize --epochs 8 --windows-per-epoch 250000 --valid-windows 50000 --force
+	$(SURGKIT) train gru --data $(CAM_BENCH) --out $(CAM_RUNS)/gru --seed 0 --lr 2e-3 --batch-size 16 \
+		--normalize --input-frame camera --epochs 14 --windows-per-epoch 120000 --valid-windows 30000 --force
+	$(SURGKIT) eval --metric euclid --checkpoint $(CAM_RUNS)/dense --data $(CAM_BENCH) --split test \
+		--json-out data/reproduce_camera_dense_test.json
+	$(SURGKIT) eval --metric euclid --checkpoint $(CAM_RUNS)/dense --data $(CAM_SEED1) \
+		--json-out data/reproduce_camera_dense_seed1.json
+	$(SURGKIT) eval --metric euclid --checkpoint $(CAM_RUNS)/gru --data $(CAM_BENCH) --split gru/test \
+		--json-out data/reproduce_camera_gru_test.json
+	$(SURGKIT) eval --metric euclid --checkpoint $(CAM_RUNS)/gru --data $(CAM_SEED1) \
+		--json-out data/reproduce_camera_gru_seed1.json
+	$(SURGKIT) bench latency --checkpoint-dense $(CAM_RUNS)/dense --checkpoint-gru $(CAM_RUNS)/gru \
+		--data $(CAM_BENCH) --json-out data/reproduce_camera_latency.json
+	$(PY) -m surgkit.eval.camera summary data data/.reproduce_camera_t0 data/reproduce_camera.json

@@ -112,6 +112,25 @@ def test_missing_transcription_is_unlabelled_or_skipped(tmp_path):
     assert code == 0 and open_file(tmp_path / "b.h5").episode_ids() == ["Suturing_B001"]
 
 
+def test_irregular_whitespace_parses_the_same(tmp_path):
+    """Tabs, runs of blanks and blank lines take the careful parser; values must not change."""
+    from surgkit.data.readers.jigsaws import _parse_fast, read_kinematics
+
+    k = np.round(kinematics(20, seed=9), 6)
+    regular, messy = tmp_path / "regular" / "a.txt", tmp_path / "messy.txt"
+    write_kin(regular, k)
+    lines = []
+    for i, row in enumerate(k):
+        sep = "\t" if i % 3 == 0 else "   "
+        lines.append(("\t" if i % 2 else "") + sep.join(f"{v:.6f}" for v in row) + (" " if i % 4 == 0 else ""))
+        if i == 10:
+            lines.append("")
+    messy.write_text("\n".join(lines) + "\n")
+    assert _parse_fast(regular) is not None and _parse_fast(messy) is None
+    np.testing.assert_array_equal(read_kinematics(messy), read_kinematics(regular))
+    np.testing.assert_array_equal(read_kinematics(regular), k)
+
+
 def test_orthonormalise_matches_svd_and_quaternions_match_scipy():
     rng = np.random.default_rng(1)
     m = Rotation.random(200, random_state=2).as_matrix().reshape(-1, 9) + rng.normal(scale=2e-3, size=(200, 9))

@@ -7,7 +7,7 @@ from conftest import run_cli
 
 from surgkit.camera import (CAMERA_DISTANCE_RANGE_M, DEFAULT_CAMERA, ECM_INSERTION_RANGE_M, KEYHOLE_M,
                             look_rotation)
-from surgkit.controllers.autocamera import AutoCamera, radial_fraction_fast
+from surgkit.controllers.autocamera import MIN_VIEW_INSERTION_M, AutoCamera, radial_fraction_fast
 from surgkit.controllers.joystick import JoystickOperator
 from surgkit.data.format import SurgFile
 from surgkit.errors import SurgkitError
@@ -175,6 +175,13 @@ def test_teacher_clamps_distance_and_insertion():
     cmd = _drive(teacher, p1, p2, KEYHOLE_M + [0, 0, -0.2])
     ins = np.linalg.norm(cmd - KEYHOLE_M, axis=1)
     assert ins.max() <= ECM_INSERTION_RANGE_M[1] + 1e-12 and np.isclose(ins[-1], ECM_INSERTION_RANGE_M[1])
+    # widely spread tools close under the keyhole: zooming out stops at the smallest viewing insertion
+    near = KEYHOLE_M + [0.0, 0.0, -0.12]
+    p1, p2 = _hold(near + [0.1, 0, 0], n), _hold(near - [0.1, 0, 0], n)
+    cmd = _drive(AutoCamera(), p1, p2, sc.initial_ecm(near, near, 0.06))
+    ins = np.linalg.norm(cmd - KEYHOLE_M, axis=1)
+    assert ins.min() >= MIN_VIEW_INSERTION_M - 1e-12 and np.isclose(ins[-1], MIN_VIEW_INSERTION_M)
+    assert MIN_VIEW_INSERTION_M >= ECM_INSERTION_RANGE_M[0]
 
 
 def test_teacher_output_depends_on_history():
@@ -275,7 +282,9 @@ def test_generate_writes_streams_attrs_and_splits(tmp_path):
         assert np.all(act[step > 3e-4] == 1)
         # the recorded ECM follows the command closely (servo lag + encoder noise)
         assert np.linalg.norm(f.stream(e, "ecm_tip_m") - cmd, axis=1).max() < 0.01
-        assert np.allclose(f.stream(e, "ecm_insertion_m"), np.linalg.norm(f.stream(e, "ecm_tip_m") - KEYHOLE_M, axis=1))
+        ins = f.stream(e, "ecm_insertion_m")
+        assert np.allclose(ins, np.linalg.norm(f.stream(e, "ecm_tip_m") - KEYHOLE_M, axis=1))
+        assert ins.min() > MIN_VIEW_INSERTION_M - 1e-3  # the camera direction tip - keyhole is well defined
     f.close()
 
 

@@ -12,7 +12,7 @@ from .train import app
 def _train(model: str, data: Path, split: Optional[str], out: Path, seed: int, lr: float, epochs: int,
            batch_size: int, patience: int, normalize: bool, resume: bool, windows_per_epoch: int,
            valid_windows: int, ecm_noise_p: float, ecm_noise_mm: float, threads: int, force: bool,
-           input_frame: str | None) -> None:
+           input_frame: str | None, rollout_p: float) -> None:
     import json
 
     from ..train.camera import TrainConfig, train
@@ -21,7 +21,8 @@ def _train(model: str, data: Path, split: Optional[str], out: Path, seed: int, l
     con = console()
     cfg = TrainConfig(lr=lr, epochs=epochs, batch_size=batch_size, patience=patience, normalize=normalize,
                       windows_per_epoch=windows_per_epoch, valid_windows=valid_windows,
-                      ecm_noise_p=ecm_noise_p, ecm_noise_mm=ecm_noise_mm, threads=threads)
+                      ecm_noise_p=ecm_noise_p, ecm_noise_mm=ecm_noise_mm, threads=threads,
+                      rollout_p=rollout_p)
     mc = {"input_frame": input_frame} if (model == "gru" and input_frame is not None) else {}
     summary = train(model, data, out, seed=seed, split=split, cfg=cfg, resume=resume, force=force, model_config=mc,
                     log=lambda m: con.print(m, highlight=False))
@@ -44,12 +45,13 @@ def _command(model: str, doc: str):
         valid_windows: int = typer.Option(100_000, "--valid-windows", help="Validation targets scored per epoch (a fixed seeded subset; 0: all)."),
         ecm_noise_p: float = typer.Option(0.5, "--ecm-noise-p", help="GRU: fraction of segments trained on a perturbed ECM history (closed-loop stability)."),
         ecm_noise_mm: float = typer.Option(0.5, "--ecm-noise-mm", help="GRU: std (mm) of the slow ECM-history perturbation."),
+        rollout_p: float = typer.Option(0.5, "--rollout-p", help="GRU: fraction of batches (from epoch 2) trained on the model's own free-running ECM history, labelled by the teacher (DAgger-style)."),
         threads: int = typer.Option(1, "--threads", help="torch CPU threads."),
         input_frame: Optional[str] = typer.Option(None, "--input-frame", help="GRU: 'absolute' (the rows as recorded, the paper's) or 'camera' (tools relative to the ECM + the ECM's last step)."),
         force: bool = typer.Option(False, "--force", help="Overwrite an existing run in --out."),
     ) -> None:
         _train(model, data, split, out, seed, lr, epochs, batch_size, patience, normalize, resume,
-               windows_per_epoch, valid_windows, ecm_noise_p, ecm_noise_mm, threads, force, input_frame)
+               windows_per_epoch, valid_windows, ecm_noise_p, ecm_noise_mm, threads, force, input_frame, rollout_p)
 
     cmd.__doc__ = doc
     return cmd

@@ -227,3 +227,95 @@ def evaluate(checkpoint, data, split=None, episodes=None, json_out=None, plot=No
     log(f"{name}: Euclidean error, {len(err):,} frames\n" + euclid.terminal_histogram(err))
     result["seconds"] = round(time.perf_counter() - t0, 2)
     return result
+
+
+# ---------------------------------------------------------------- demo and reproduce glue
+
+def demo_step(out: Path, ckpt: Path, seed: int) -> dict:
+    """``make demo``: 4 min of simulated data -> short dense and GRU training -> euclid scores."""
+    from ..synth.camera import generate
+    from ..train.camera import TrainConfig, train
+
+    out, ckpt = Path(out), Path(ckpt)
+    data = out / "camera_demo.h5"
+    generate(data, 4.0, seed, force=True)
+    d = train("dense", data, ckpt / "camera_dense", seed=seed, force=True,
+              cfg=TrainConfig(lr=1e-3, epochs=3, batch_size=256, normalize=True))
+    g = train("gru", data, ckpt / "camera_gru", seed=seed, force=True, model_config={"input_frame": "camera"},
+              cfg=TrainConfig(lr=2e-3, epochs=3, batch_size=16, normalize=True, windows_per_epoch=12_000,
+                              valid_windows=6_000))
+    quiet = lambda m: None  # noqa: E731
+    rd = evaluate(ckpt / "camera_dense", data, split="test", log=quiet)
+    rg = evaluate(ckpt / "camera_gru", data, split="gru/test", log=quiet, rollout_episodes=1)
+    return {"test_frames": rd["n"], "dense_within_10mm": round(rd["within_10mm"], 3),
+            "dense_pan_tilt_within_10mm": round(rd["pan_tilt"]["within_10mm"], 3),
+            "gru_within_1mm": round(rg["within_1mm"], 4),
+            "gru_active_persistence_ratio": round(rg["active"]["persistence_ratio"] or 0, 2),
+            "gru_rollout_mean_mm": round(rg.get("rollout", {}).get("mean_mm", float("nan")), 2),
+            "train_windows_per_s": {"dense": round(d["windows_per_s"]), "gru": round(g["windows_per_s"])}}
+
+
+def reproduce_summary(data_dir: str | Path = "data", t0_file: str | Path | None = None,
+                      out: str | Path = "data/reproduce_camera.json") -> dict:
+    """Collect the JSONs ``make reproduce-camera`` wrote into one report with the issue's bars."""
+    import json
+
+    from ..fileio import write_text_atomic
+    from ..train import checkpoint as ckpt
+
+    d = Path(data_dir)
+    load = lambda n: json.loads((d / n).read_text())  # noqa: E731
+    gt, gs = load("reproduce_camera_gru_test.json"), load("reproduce_camera_gru_seed1.json")
+    dt, ds = load("reproduce_camera_dense_test.json"), load("reproduce_camera_dense_seed1.json")
+    lat = load("reproduce_camera_latency.json")
+    runs = {}
+    for name in ("dense", "gru"):
+        p = ckpt.load(Path("checkpoints/reproduce-camera") / name, expect_model=name)
+        ts = p["train_state"]
+        runs[name] = {"epochs": ts["epoch"], "best_epoch": ts["best_epoch"],
+                      "best_valid_mse_m2": ts["best"], "config": p["config"],
+                      "train_config": ts["train_config"],
+                      "windows_per_s_median": float(np.median([h["windows_per_s"] for h in ts["history"]])),
+                      "train_seconds": float(sum(h["seconds"] for h in ts["history"]))}
+    bars = {
+        "gru_within_1mm_test>=0.99": gt["within_1mm"] >= 0.99,
+        "gru_within_1mm_seed1>=0.99": gs["within_1mm"] >= 0.99,
+        "gru_active_persistence_ratio_test>=3": (gt["active"]["persistence_ratio"] or 0) >= 3,
+        "gru_active_persistence_ratio_seed1>=3": (gs["active"]["persistence_ratio"] or 0) >= 3,
+        "gru_rollout_mean_mm_test<=5": gt["rollout"]["mean_mm"] <= 5,
+        "gru_rollout_mean_mm_seed1<=5": gs["rollout"]["mean_mm"] <= 5,
+        "dense_pan_tilt_within_10mm_test>=0.968": dt["pan_tilt"]["within_10mm"] >= 0.968,
+        "dense_pan_tilt_within_10mm_seed1>=0.968": ds["pan_tilt"]["within_10mm"] >= 0.968,
+        "gru_streaming_ms<0.2": lat["gru_streaming_ms"] < 0.2,
+        "dense_ms<0.05": lat["dense_ms"] < 0.05,
+    }
+    pick = lambda r: {k: r.get(k) for k in ("n", "within_1mm", "within_10mm", "median_mm", "p95_mm", "max_mm")}  # noqa: E731
+    rep = {
+        "bars_met": bars,
+        "gru": {s: {**pick(r), "active": r["active"], "rollout": r.get("rollout"),
+                    "zoom": pick(r["zoom"]), "pan_tilt": pick(r["pan_tilt"]),
+                    "windowed": r.get("windowed")} for s, r in (("test", gt), ("seed1", gs))},
+        "dense": {s: {**pick(r), "zoom": pick(r["zoom"]), "pan_tilt": pick(r["pan_tilt"])}
+                  for s, r in (("test", dt), ("seed1", ds))},
+        "baselines_test": {k: {**pick(v), "active_mean_mm": v.get("active", {}).get("mean_mm")}
+                           for k, v in gt["baselines"].items()},
+        "latency": {k: lat[k] for k in ("dense_ms", "dense_p99_ms", "gru_windowed_ms", "gru_windowed_p99_ms",
+                                        "gru_streaming_ms", "gru_streaming_p99_ms", "streaming_speedup",
+                                        "dense_torch_ms", "gru_streaming_torch_ms", "streaming_vs_windowed_mm",
+                                        "load_average", "cpu")},
+        "training": runs,
+        "files": {k: str(d / f"reproduce_camera_{k}.json") for k in ("gru_test", "gru_seed1", "dense_test",
+                                                                      "dense_seed1", "latency")},
+    }
+    if t0_file is not None and Path(t0_file).exists():
+        rep["wall_s"] = round(time.time() - float(Path(t0_file).read_text().strip()), 1)
+    write_text_atomic(out, json.dumps(rep, indent=2, default=float) + "\n")
+    return rep
+
+
+if __name__ == "__main__":  # python -m surgkit.eval.camera summary DATA_DIR T0_FILE OUT
+    args = sys.argv[1:]
+    if args[:1] == ["summary"]:
+        r = reproduce_summary(*args[1:])
+        print("\n".join(f"{k}: {v}" for k, v in r["bars_met"].items()))
+        print(f"wall_s: {r.get('wall_s')}")

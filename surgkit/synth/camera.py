@@ -180,10 +180,7 @@ def simulate_tools(rng: np.random.Generator, n: int, style: ToolStyle = ToolStyl
     for tool in range(2):
         arr = np.empty((t + 1, 3))
         last_end, last_pos = 0, None
-        start_pos = None
         for (i0, i1, p0, p1, bump) in segs[tool]:
-            if start_pos is None:
-                start_pos = p0
             arr[last_end:i0] = p0  # hold where the previous move ended
             tau = np.arange(1, i1 - i0 + 1) / (i1 - i0)
             sv = minjerk(tau)[:, None]

@@ -20,7 +20,13 @@ it was trained. Each row costs one GRU step instead of the 50 a windowed sample
 costs. ``--windows-per-epoch`` counts scored targets, drawn as random segments.
 
 Closed-loop stability. In a live loop the GRU's own outputs become its ECM
-history, so small errors come back as inputs. A fraction ``ecm_noise_p`` of
+history, so small errors come back as inputs. From the second epoch on, a
+fraction ``rollout_p`` of batches is DAgger-style: the current model runs free
+over the segment (after the 50-row warm-up) and its own outputs become the ECM
+history, while the label stays the teacher's recorded ECM. The autocamera never
+reads the camera back, so what it does on the same tool motion is exactly the
+recorded run, and the net learns to steer back to it from wherever its own
+errors took it. Of the other batches, a fraction ``ecm_noise_p`` of
 segments therefore carry an ECM history perturbed by a slowly varying
 (Ornstein-Uhlenbeck, ~1 s) offset plus white jitter. The target keeps the slow
 offset but not the jitter: the net learns that a drifted history is a valid
@@ -69,6 +75,8 @@ class TrainConfig:
     :param ecm_noise_p: fraction of GRU segments whose ECM history is perturbed.
     :param ecm_noise_mm: stationary std of the slow (OU, ~1 s) ECM-history offset (mm).
     :param ecm_noise_jitter_mm: std of the white jitter added on top (mm).
+    :param rollout_p: fraction of GRU batches (after the first epoch) whose ECM history is the
+        model's own free-running output, labelled with the teacher's recorded ECM (DAgger-style).
     :param threads: torch CPU threads.
     """
 
@@ -84,6 +92,7 @@ class TrainConfig:
     ecm_noise_p: float = 0.5
     ecm_noise_mm: float = 0.5
     ecm_noise_jitter_mm: float = 0.02
+    rollout_p: float = 0.5
     threads: int = 1
 
 
@@ -246,6 +255,38 @@ def _perturb_ecm(x: np.ndarray, rng: np.random.Generator, cfg: TrainConfig,
     x = x.copy()
     x[pick, :, 6:9] += 1e-3 * cfg.ecm_noise_mm * w + jitter[pick]
     return x, jitter
+
+
+def self_rollout(model, x: np.ndarray, start: int, target: np.ndarray | None = None,
+                 leash_m: float = 0.005) -> np.ndarray:
+    """Rows (B, S, 9) whose ECM column from row ``start`` on is the model's own previous output.
+
+    Rows before ``start`` keep the recorded history (they warm the state up); from
+    there the model runs free, as in a live loop, and its outputs become its ECM history.
+    With ``target`` (the recorded ECM, (B, S, 3)) the free run is kept within
+    ``leash_m`` of it, so an early, poor model visits states near the teacher's
+    rather than diverging into ones no label can repair.
+    """
+    import torch
+
+    x = x.copy()
+    was = model.training
+    model.eval()
+    with torch.no_grad():
+        xt = torch.from_numpy(x.astype(np.float32))
+        raw, st = model.forward_seq_raw(xt[:, :start])
+        prev = x[:, start - 1, 6:9] + raw[:, -1].double().numpy() * model.cfg.out_scale_m
+        for k in range(start, x.shape[1]):
+            x[:, k, 6:9] = prev
+            xt[:, k, 6:9] = torch.from_numpy(prev.astype(np.float32))
+            raw, st = model.forward_seq_raw(xt[:, k:k + 1], st)
+            prev = prev + raw[:, 0].double().numpy() * model.cfg.out_scale_m
+            if target is not None:
+                dev = prev - target[:, k]
+                n = np.linalg.norm(dev, axis=1, keepdims=True)
+                prev = target[:, k] + dev * np.minimum(1.0, leash_m / np.maximum(n, 1e-12))
+    model.train(was)
+    return x
 
 
 def _curves(out: Path, history: list[dict], model_name: str) -> None:
@@ -438,11 +479,16 @@ def train(model_name: str, data: str | Path, out: str | Path, *, seed: int = 0, 
             scored_t = torch.from_numpy(scored)
             for sl in _batches(n_seg, cfg.batch_size):
                 xb_np, yb_np = gtr.segments(starts[sl], seg)
-                # residual target from the clean history (minus the jitter): see _perturb_ecm
-                yb = torch.from_numpy(((yb_np - xb_np[..., 6:9]) / mcfg.out_scale_m).astype(np.float32))
-                xb_np, jitter = _perturb_ecm(xb_np, rng, cfg)
-                if cfg.ecm_noise_p > 0:
-                    yb -= torch.from_numpy((jitter / mcfg.out_scale_m).astype(np.float32))
+                if epoch > 1 and cfg.rollout_p > 0 and rng.random() < cfg.rollout_p:
+                    # DAgger-style: the model's own history, the teacher's recorded ECM as the label
+                    xb_np = self_rollout(model, xb_np, mcfg.window, yb_np)
+                    yb = torch.from_numpy(((yb_np - xb_np[..., 6:9]) / mcfg.out_scale_m).astype(np.float32))
+                else:
+                    # residual target from the clean history (minus the jitter): see _perturb_ecm
+                    yb = torch.from_numpy(((yb_np - xb_np[..., 6:9]) / mcfg.out_scale_m).astype(np.float32))
+                    xb_np, jitter = _perturb_ecm(xb_np, rng, cfg)
+                    if cfg.ecm_noise_p > 0:
+                        yb -= torch.from_numpy((jitter / mcfg.out_scale_m).astype(np.float32))
                 xb = torch.from_numpy(xb_np.astype(np.float32))
                 st = None
                 for c0 in range(0, seg, cfg.tbptt):  # truncated BPTT, state carried over

@@ -115,7 +115,8 @@ def read_table(path: str | Path, *, sep: str = ",", header: bool = True, n_colum
 
     p = check_input_file(path)
     # index_col=False: never let a row with one extra field turn column 1 into an index.
-    kw: dict = dict(engine="c", comment=comment, skip_blank_lines=True, index_col=False)
+    # low_memory=False: tokenise in one pass instead of chunks that are concatenated after.
+    kw: dict = dict(engine="c", comment=comment, skip_blank_lines=True, index_col=False, low_memory=False)
     if sep == WHITESPACE:
         kw["sep"] = r"\s+"
     else:

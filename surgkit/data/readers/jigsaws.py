@@ -253,7 +253,8 @@ def _parse_fast(path: Path) -> np.ndarray | None:
     import pandas as pd
 
     try:
-        df = pd.read_csv(path, sep=" ", header=None, skipinitialspace=True, engine="c", index_col=False)
+        df = pd.read_csv(path, sep=" ", header=None, skipinitialspace=True, engine="c", index_col=False,
+                         low_memory=False)  # one pass, no chunk concatenation
     except Exception:  # any parse problem: the careful path reports it properly
         return None
     if df.shape[1] == N_COLUMNS + 1 and df[df.columns[-1]].isna().all():
