@@ -8,7 +8,7 @@ from conftest import run_cli
 from surgkit.data.format import open_file
 from surgkit.synth import suturing
 
-FAST = ["--epochs", "6", "--batch-size", "128", "--stride", "1", "--es-patience", "50"]
+FAST = ["--epochs", "4", "--batch-size", "64", "--stride", "2", "--es-patience", "50"]
 
 
 @pytest.fixture(scope="module")

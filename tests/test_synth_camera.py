@@ -348,3 +348,12 @@ def test_lowpass_matches_the_recursion():
         prev = a * prev + (1 - a) * x[i]
         ref[i] = prev
     assert np.allclose(sc.lowpass1(x, a, y0), ref, atol=1e-10)
+
+
+def test_fast_teacher_loop_equals_the_policy_interface(motions):
+    # the simulator's plain-float loop and Policy.step (what eval and the sim call) agree exactly
+    tm = motions[1]
+    p1, p2 = tm.meas1[:1500], tm.meas2[:1500]
+    ecm0 = sc.initial_ecm(p1[0], p2[0], 0.1)
+    fast, _, _ = sc.run_autocamera(AutoCamera(), p1, p2, ecm0)
+    assert np.array_equal(fast, _drive(make_controller("autocamera"), p1, p2, ecm0))

@@ -43,7 +43,7 @@ def _command(model: str, doc: str):
         resume: bool = typer.Option(False, "--resume", help="Continue the run in --out exactly where it stopped."),
         windows_per_epoch: int = typer.Option(0, "--windows-per-epoch", help="Training targets drawn at random per epoch (0: as many as training frames)."),
         valid_windows: int = typer.Option(100_000, "--valid-windows", help="Validation targets scored per epoch (a fixed seeded subset; 0: all)."),
-        ecm_noise_p: float = typer.Option(0.5, "--ecm-noise-p", help="GRU: fraction of segments trained on a perturbed ECM history (closed-loop stability)."),
+        ecm_noise_p: float = typer.Option(0.0, "--ecm-noise-p", help="GRU: fraction of segments trained on a perturbed ECM history (closed-loop stability)."),
         ecm_noise_mm: float = typer.Option(0.5, "--ecm-noise-mm", help="GRU: std (mm) of the slow ECM-history perturbation."),
         rollout_p: float = typer.Option(0.5, "--rollout-p", help="GRU: fraction of batches (from epoch 2) trained on the model's own free-running ECM history, labelled by the teacher (DAgger-style)."),
         threads: int = typer.Option(1, "--threads", help="torch CPU threads."),

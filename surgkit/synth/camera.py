@@ -36,6 +36,9 @@ RATE_HZ = 100.0
 N_SUBJECTS = 20
 SUBJECT_STYLE_SEED = 20_000  # subjects keep their style across files made with different --seed
 ACTIVE_STEP_M = 0.3e-3  # seed-000 issue: a frame is active when the command moved > 0.3 mm
+# Half the task board's extent in x, y (m), less a 1 cm margin: the closed-loop sim's board is
+# 0.20 x 0.16 m centred on the scene origin (surgkit.sim.config), and the tools work over it.
+BOARD_HALF_M = (0.09, 0.07)
 
 
 @dataclass(frozen=True)
@@ -108,9 +111,10 @@ def simulate_tools(rng: np.random.Generator, n: int, style: ToolStyle = ToolStyl
     """Generate ``n`` ticks of two-tool motion (see the module docstring)."""
     dt = 1.0 / rate_hz
     # the episode's work area on the board (scene frame: board top at z = 0)
-    centre = np.array([rng.uniform(-0.03, 0.03), rng.uniform(0.0, 0.05), rng.uniform(0.012, 0.03)])
+    centre = np.array([rng.uniform(-0.025, 0.025), rng.uniform(-0.02, 0.03), rng.uniform(0.012, 0.03)])
     half = np.array([style.workspace_m / 2, style.workspace_m / 2, 0.01])
-    z_lim = (0.003, 0.047)
+    lo_lim = np.array([-BOARD_HALF_M[0], -BOARD_HALF_M[1], 0.003])  # tool targets stay over the board
+    hi_lim = np.array([BOARD_HALF_M[0], BOARD_HALF_M[1], 0.047])
 
     def sample_sep() -> np.ndarray:
         # PSM1 is the right tool: the separation points to +x within +-55 deg, nearly level
@@ -120,9 +124,7 @@ def simulate_tools(rng: np.random.Generator, n: int, style: ToolStyle = ToolStyl
         return d * v / np.linalg.norm(v)
 
     def clip_point(p: np.ndarray) -> np.ndarray:
-        p = p.copy()
-        p[2] = min(max(p[2], z_lim[0]), z_lim[1])
-        return p
+        return np.clip(p, lo_lim, hi_lim)
 
     m = centre + rng.uniform(-1, 1, 3) * half * 0.5
     s = sample_sep()

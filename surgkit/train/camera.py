@@ -23,10 +23,13 @@ Closed-loop stability. In a live loop the GRU's own outputs become its ECM
 history, so small errors come back as inputs. From the second epoch on, a
 fraction ``rollout_p`` of batches is DAgger-style: the current model runs free
 over the segment (after the 50-row warm-up) and its own outputs become the ECM
-history, while the label stays the teacher's recorded ECM. The autocamera never
-reads the camera back, so what it does on the same tool motion is exactly the
-recorded run, and the net learns to steer back to it from wherever its own
-errors took it. Of the other batches, a fraction ``ecm_noise_p`` of
+history. The autocamera never reads the camera back, so what it does on the
+same tool motion is exactly the recorded run; the label is the teacher's own
+step plus ``rollout_gain`` (10%) of the gap back to that run, so the net learns
+to steer back smoothly from wherever its own errors took it (a camera left off
+the tools is a state teacher-forced data never shows). The free run is kept on
+a 10 mm leash so that an early, poor model still visits states worth labelling.
+Optionally (``ecm_noise_p``, off by default) a fraction of the other
 segments therefore carry an ECM history perturbed by a slowly varying
 (Ornstein-Uhlenbeck, ~1 s) offset plus white jitter. The target keeps the slow
 offset but not the jitter: the net learns that a drifted history is a valid
@@ -77,6 +80,8 @@ class TrainConfig:
     :param ecm_noise_jitter_mm: std of the white jitter added on top (mm).
     :param rollout_p: fraction of GRU batches (after the first epoch) whose ECM history is the
         model's own free-running output, labelled with the teacher's recorded ECM (DAgger-style).
+    :param rollout_gain: fraction of the gap to the teacher's run the label closes per tick.
+    :param rollout_leash_mm: the free run is kept within this distance of the teacher's (mm).
     :param threads: torch CPU threads.
     """
 
@@ -89,10 +94,12 @@ class TrainConfig:
     valid_windows: int = 100_000
     segment_len: int = 600
     tbptt: int = 50
-    ecm_noise_p: float = 0.5
+    ecm_noise_p: float = 0.0
     ecm_noise_mm: float = 0.5
     ecm_noise_jitter_mm: float = 0.02
     rollout_p: float = 0.5
+    rollout_gain: float = 0.1
+    rollout_leash_mm: float = 10.0
     threads: int = 1
 
 
@@ -419,6 +426,8 @@ def train(model_name: str, data: str | Path, out: str | Path, *, seed: int = 0, 
         (yv[:, torch.from_numpy(scored)].double() ** 2).mean()) * mcfg.out_scale_m ** 2
 
     def valid_loss() -> float:
+        """Validation MSE (m^2); for a GRU trained with rollouts, the same mix of teacher-forced and
+        free-running (DAgger-labelled) segments that training optimises, so selection agrees with it."""
         model.eval()
         tot, cnt = 0.0, 0
         with torch.inference_mode():
@@ -430,8 +439,17 @@ def train(model_name: str, data: str | Path, out: str | Path, *, seed: int = 0, 
                     err = (raw - yv[sl])[:, scored] * mcfg.out_scale_m
                 tot += float((err.double() ** 2).sum())
                 cnt += err.numel()
+        loss = tot / cnt
+        if model_name == "gru" and cfg.rollout_p > 0:
+            xr = self_rollout(model, xv_np, mcfg.window, yv_np, cfg.rollout_leash_mm * 1e-3)
+            clean = xv_np[..., 6:9]
+            step = yv_np - clean + cfg.rollout_gain * (clean - xr[..., 6:9])
+            with torch.inference_mode():
+                raw, _ = model.forward_seq_raw(torch.from_numpy(xr.astype(np.float32)))
+            err = (raw.double().numpy() - step / mcfg.out_scale_m)[:, scored] * mcfg.out_scale_m
+            loss = (1 - cfg.rollout_p) * loss + cfg.rollout_p * float(np.mean(err ** 2))
         model.train()
-        return tot / cnt
+        return loss
 
     n_target = cfg.windows_per_epoch or n_train_total
     summary_extra = {"train_episodes": list(train_ids), "valid_episodes": list(valid_ids),
@@ -481,8 +499,11 @@ def train(model_name: str, data: str | Path, out: str | Path, *, seed: int = 0, 
                 xb_np, yb_np = gtr.segments(starts[sl], seg)
                 if epoch > 1 and cfg.rollout_p > 0 and rng.random() < cfg.rollout_p:
                     # DAgger-style: the model's own history, the teacher's recorded ECM as the label
-                    xb_np = self_rollout(model, xb_np, mcfg.window, yb_np)
-                    yb = torch.from_numpy(((yb_np - xb_np[..., 6:9]) / mcfg.out_scale_m).astype(np.float32))
+                    clean = xb_np[..., 6:9]
+                    xb_np = self_rollout(model, xb_np, mcfg.window, yb_np, cfg.rollout_leash_mm * 1e-3)
+                    # label: the teacher's own step plus closing a fraction of the gap to its run
+                    step = yb_np - clean + cfg.rollout_gain * (clean - xb_np[..., 6:9])
+                    yb = torch.from_numpy((step / mcfg.out_scale_m).astype(np.float32))
                 else:
                     # residual target from the clean history (minus the jitter): see _perturb_ecm
                     yb = torch.from_numpy(((yb_np - xb_np[..., 6:9]) / mcfg.out_scale_m).astype(np.float32))

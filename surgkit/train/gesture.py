@@ -15,7 +15,7 @@ Schedule: the paper trains with Adam (lr 1e-3), halves the learning rate after
 40 epochs without improvement (down to 1e-5) and stops after 200. Those counts
 assume a GPU and hundreds of epochs; on two shared CPU cores we train at most
 ``epochs`` (default 30) with the same 1:5 ratio between the two patiences
-(``lr_patience`` 3, ``es_patience`` 8 epochs, on a held-out validation tail),
+(``lr_patience`` 3, ``es_patience`` 8 epochs, on held-out 10 s blocks),
 restore the best-validation weights, and use large batches (512).
 """
 from __future__ import annotations
@@ -49,7 +49,7 @@ class TrainConfig:
     :param lr_patience: epochs without validation improvement before halving lr (paper: 40).
     :param lr_min: floor of the learning rate (paper: 1e-5).
     :param es_patience: epochs without improvement before stopping (paper: 200).
-    :param val_fraction: tail of each training episode held out for early stopping.
+    :param val_fraction: share of 10 s blocks of each training episode held out for early stopping.
     :param stride: step between training window ends (1 = every frame).
     :param threads: torch CPU threads.
     """
@@ -112,19 +112,35 @@ def load_arrays(f: SurgFile, eids: Sequence[str], spec: G.FeatureSpec, label: st
     return out
 
 
-def make_windows(arrays, spec: G.FeatureSpec, stride: int, val_fraction: float):
-    """Train/validation windows; validation = the last ``val_fraction`` of each episode."""
+VAL_BLOCK = 300  # frames (10 s at 30 Hz) per validation block
+
+
+def make_windows(arrays, spec: G.FeatureSpec, stride: int, val_fraction: float, seed: int = 0):
+    """Train/validation windows.
+
+    Each episode is cut into 10 s blocks and about ``val_fraction`` of them (drawn
+    with ``seed``) go to validation, so validation covers every phase of the task
+    (a tail would hold only the last gestures). Windows that start in the previous
+    block are dropped so no frame is in both sets.
+    """
+    import zlib
+
     tr_x, tr_y, va_x, va_y = [], [], [], []
-    for _, x, y in arrays:
+    for eid, x, y in arrays:
         n = len(x)
-        cut = int(round(n * (1 - val_fraction))) if val_fraction > 0 else n
+        nb = n // VAL_BLOCK + 1
+        rng = np.random.default_rng([seed, zlib.crc32(str(eid).encode())])
+        val_block = rng.random(nb) < val_fraction
+        if val_fraction > 0 and nb >= 2 and not val_block.any():
+            val_block[rng.integers(nb)] = True
         ends = np.arange(0, n, stride)
         ends = ends[y[ends] >= 0]
+        b = ends // VAL_BLOCK
+        inside = (ends % VAL_BLOCK >= spec.window - 1) | (b == 0)
+        ends, b = ends[inside], b[inside]
         w = G.windows(x, spec, ends)
-        tr = ends < cut
-        # leave a window's length between the two so no frame is in both
-        va = ends >= cut + spec.window
-        tr_x.append(w[tr]), tr_y.append(y[ends[tr]])
+        va = val_block[b]
+        tr_x.append(w[~va]), tr_y.append(y[ends[~va]])
         va_x.append(w[va]), va_y.append(y[ends[va]])
     cat = lambda a, d: np.concatenate(a) if a else np.zeros((0,) + d)  # noqa: E731
     return (cat(tr_x, (spec.window, spec.n_features)), cat(tr_y, ()).astype(np.int64),
@@ -191,7 +207,7 @@ def train_model(data: Path, eids: Sequence[str], out_dir: Path, *, arms: tuple[s
     spec = G.FeatureSpec(arms=arms, groups=G.detect_groups(f.stream_names(eids[0]), arms), window=window,
                          relative=relative, standardise=standardise, rate_hz=rate)
     arrays = load_arrays(f, eids, spec, label)
-    xtr, ytr, xva, yva = make_windows(arrays, spec, tc.stride, tc.val_fraction)
+    xtr, ytr, xva, yva = make_windows(arrays, spec, tc.stride, tc.val_fraction, seed)
     if len(xtr) == 0:
         raise SurgkitError("no labelled training windows", path=data, field=label)
     if len(xva) == 0:  # tiny files: validate on the training windows
