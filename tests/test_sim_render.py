@@ -7,6 +7,18 @@ from surgkit.sim.loop import CameraSim
 from surgkit.sim.metrics import tools_in_view
 
 
+@pytest.fixture(autouse=True, scope="module")
+def _needs_headless_gl():
+    """Skip (with the reason) on machines without an EGL/OSMesa OpenGL; the metrics never need it."""
+    from surgkit.errors import SurgkitError
+    from surgkit.sim.video import make_renderer
+
+    try:
+        make_renderer(CameraSim(SceneConfig()), 32, 24).close()
+    except SurgkitError as e:
+        pytest.skip(str(e))
+
+
 def _tip_pixels(seg, geom_id):
     import mujoco
 

@@ -24,9 +24,10 @@ def train_gesture(
     lr_patience: int = typer.Option(3, "--lr-patience", min=1, help="Epochs without validation gain before halving lr (paper: 40)."),
     es_patience: int = typer.Option(8, "--es-patience", min=1, help="Epochs without validation gain before stopping (paper: 200)."),
     stride: int = typer.Option(2, "--stride", min=1, help="Step between training windows in frames."),
-    fusion: str = typer.Option("max_conf", "--fusion", help="Fusion rule stored for eval and the controller: max_conf (paper) or joint."),
+    fusion: str = typer.Option("joint", "--fusion", help="Fusion rule eval reports at the top level: joint (default) or max_conf (the paper's; both are always under variants)."),
     smooth_s: float = typer.Option(0.0, "--smooth-s", min=0.0, help="Causal EMA time constant on model probabilities, s (0 = none)."),
     threads: int = typer.Option(1, "--threads", min=1, help="torch CPU threads."),
+    monitor: str = typer.Option("loss", "--monitor", help="Early stopping follows validation 'loss' (paper) or macro 'f1'."),
     seed: int = typer.Option(0, "--seed", help="Random seed (weights, shuffling, dropout)."),
     resume: bool = typer.Option(False, "--resume", help="Continue an interrupted run in --out from its last finished epoch."),
     force: bool = typer.Option(False, "--force", help="Overwrite an existing run in --out."),
@@ -35,11 +36,12 @@ def train_gesture(
     from ..train.gesture import TrainConfig, train
 
     tc = TrainConfig(epochs=epochs, batch_size=batch_size, lr_patience=lr_patience, es_patience=es_patience,
-                     stride=stride, threads=threads)
+                     stride=stride, threads=threads, monitor=monitor)
     man = train(data, out, fold=fold, all_folds=all_folds, arm=arm, window=window, standardise=standardise,
                 relative=relative, tc=tc, seed=seed, resume=resume, force=force, fusion=fusion, smooth_s=smooth_s)
     for name, e in man["folds"].items():
         for key, s in e["summary"].items():
             typer.echo(f"{name}/{key}: {s['epochs']} epochs (best {s['best_epoch']}), val loss {s['best_val_loss']:.3f}, "
+                       f"val macro F1 {s['best_val_macro_f1']:.3f}, "
                        f"{s['train_windows_per_s']:.0f} windows/s, {s['train_seconds']:.1f} s")
     typer.echo(f"wrote {out / 'gesture_run.json'}")

@@ -97,6 +97,8 @@ class GraceCamera:
         ``label/gesture_left|right``; an oracle to test the camera laws alone).
     :param line: preferential line as two scene-frame points, or None (P = M).
     :param weight: w in ``SC = w P + (1 - w) tip``.
+    :param fusion: ``joint`` (default) or the paper's ``max_conf``, which measurably fails on the
+        4-class fused gesture (docs/GESTURES.md); None takes the rule stored in the gesture run.
     """
 
     name = "grace"
@@ -104,7 +106,8 @@ class GraceCamera:
     def __init__(self, checkpoint: str | Path | None = None, *, gestures: str = "model", fold: str | None = None,
                  keyhole_m: Sequence[float] = KEYHOLE_M, line: Sequence[Sequence[float]] | None = None,
                  weight: float = 0.5, zoom_base_m: float = ZOOM_BASE_M, zoom_gain: float = ZOOM_GAIN,
-                 max_speed_mps: float = 0.05, follow_hz: float = 1.0, fusion: str | None = None, smooth_s: float | None = None,
+                 max_speed_mps: float = 0.05, follow_hz: float = 1.0, fusion: str | None = "joint",
+                 smooth_s: float | None = None,
                  gesture_rate_hz: float = GESTURE_RATE_HZ, **_: Any):
         if gestures not in ("model", "labels"):
             raise SurgkitError(f"gestures must be 'model' or 'labels', got {gestures!r}", field="gestures")

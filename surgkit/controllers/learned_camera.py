@@ -26,6 +26,7 @@ from typing import Any
 import numpy as np
 
 from ..errors import SurgkitError
+from ..camera import KEYHOLE_M
 from ..models.gru import REL_SCALE_M, STEP_SCALE_M
 
 
@@ -125,11 +126,19 @@ class GRUPolicy:
 
     def _advance(self, x: np.ndarray) -> None:
         w, H = self.w, self.H
-        if self.cfg.input_frame == "camera":
+        if self.cfg.input_frame != "absolute":
             prev = x if self._zp is None else self._zp
             self._zp = x.copy()
             e = x[6:9]
-            f = np.concatenate([(x[:3] - e) / REL_SCALE_M, (x[3:6] - e) / REL_SCALE_M, (e - prev[6:9]) / STEP_SCALE_M])
+            r1, r2, de = x[:3] - e, x[3:6] - e, e - prev[6:9]
+            if self.cfg.input_frame == "camera_axes":
+                z = e - KEYHOLE_M
+                z = z / max(np.linalg.norm(z), 1e-9)
+                xa = np.array([1.0, 0.0, 0.0]) - z[0] * z
+                xa = xa / max(np.linalg.norm(xa), 1e-9)
+                R = np.stack([xa, np.cross(z, xa), z])  # rows: the camera axes in world coordinates
+                r1, r2, de = R @ r1, R @ r2, R @ de
+            f = np.concatenate([r1 / REL_SCALE_M, r2 / REL_SCALE_M, de / STEP_SCALE_M])
             x = ((f - w["in_mean"]) / w["in_std"]).astype(np.float32)
         self._h0 = self._gru_cell(x, self._h0, w["gru.weight_ih_l0"], w["gru.weight_hh_l0"],
                                   w["gru.bias_ih_l0"], w["gru.bias_hh_l0"], H)

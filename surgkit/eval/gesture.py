@@ -154,7 +154,7 @@ def evaluate(checkpoint: str | Path, data: str | Path, split: str | None = None,
     else:
         candidates = f.episode_ids()
     first = next(iter(sets.values()))
-    fusion = fusion or first.get("fusion") or "max_conf"
+    fusion = fusion or first.get("fusion") or "joint"
     smooth_s = float(smooth_s if smooth_s is not None else (first.get("smooth_s") or 0.0))
     variants = list(variants) if variants is not None else list(DEFAULT_VARIANTS)
     if (fusion, smooth_s) not in variants:
@@ -260,9 +260,9 @@ def demo_step(out: Path, ckpt: Path, seed: int) -> dict:
     from ..train.gesture import TrainConfig, train
 
     data = Path(out) / "synth_suturing.h5"
-    write(data, users=3, trials=1, seed=seed, stitches=3, force=True)
+    write(data, users=3, trials=1, seed=seed, stitches=4, force=True)
     run = Path(ckpt) / "gesture"
-    man = train(data, run, fold="louo:1", tc=TrainConfig(epochs=4, stride=2, batch_size=256), seed=seed, force=True)
+    man = train(data, run, fold="louo:1", tc=TrainConfig(epochs=12, stride=2, batch_size=128), seed=seed, force=True)
     res = evaluate(run, data, json_out=Path(out) / "gesture_f1.json")
     from ..cli._common import write_json
 

@@ -7,7 +7,8 @@ still reports what it measured):
    per-arm LSTMs leave-one-user-out with 5-step windows, score online; fusion variants
    (the paper's max-confidence, our joint rule) and causal smoothing are scored on the
    same pass.
-2. **GRACE, other configurations**: a 15-step window, and no standardisation.
+2. **GRACE, other configurations**: a 10-step window (``--full`` adds a 15-step window and
+   no standardisation; each costs about as much CPU as the recipe).
 3. **Baselines**: majority class and a per-frame logistic regression, per fold.
 4. **JIGSAWS Suturing** (surgeons B-F): one G1-G15 model from both arms, LOUO, online.
 5. **Closed loop**: ``grace`` (each trial driven by the fold model that never saw its
@@ -20,7 +21,6 @@ three GRACE folds (chosen on those three users only, as the issue asks).
 from __future__ import annotations
 
 import argparse
-import json
 import sys
 import time
 from pathlib import Path
@@ -204,8 +204,9 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--realdata", type=Path, default=Path("../shared/realdata"))
     ap.add_argument("--epochs", type=int, default=20)
     ap.add_argument("--seed", type=int, default=0)
-    ap.add_argument("--loop-seconds", type=float, default=60.0)
+    ap.add_argument("--loop-seconds", type=float, default=45.0)
     ap.add_argument("--quick", action="store_true", help="paper recipe, baselines and synthetic only")
+    ap.add_argument("--full", action="store_true", help="also no standardisation and a 15-step window (slow on CPU)")
     a = ap.parse_args(argv)
     import torch
 
@@ -244,17 +245,23 @@ def main(argv: list[str] | None = None) -> int:
                                                        json_out=a.work / "grace_w5_eval.json"))
         timed("grace_baselines", lambda: baselines(gfile, a.seed))
         if not a.quick:
-            timed("grace_w15", lambda: _train_eval(gfile, a.work / "grace_w15", window=15, standardise=True,
-                                                   epochs=a.epochs, stride=3, seed=a.seed,
-                                                   variants=[("max_conf", 0.0), ("joint", 0.0), ("joint", 0.33)],
-                                                   json_out=a.work / "grace_w15_eval.json"))
+            # a longer window (1/3 s instead of 1/6 s), every 4th frame to keep the CPU cost near the recipe's
+            timed("grace_w10", lambda: _train_eval(gfile, a.work / "grace_w10", window=10, standardise=True,
+                                                   epochs=a.epochs, stride=4, seed=a.seed,
+                                                   variants=[("max_conf", 0.0), ("joint", 0.0), ("joint", 0.2)],
+                                                   json_out=a.work / "grace_w10_eval.json"))
+        if a.full:
             timed("grace_w5_nostd", lambda: _train_eval(gfile, a.work / "grace_w5_nostd", window=5, standardise=False,
-                                                        epochs=a.epochs, stride=2, seed=a.seed,
-                                                        variants=[("max_conf", 0.0), ("joint", 0.0), ("joint", 0.33)],
+                                                        epochs=a.epochs, stride=3, seed=a.seed,
+                                                        variants=[("max_conf", 0.0), ("joint", 0.0), ("joint", 0.2)],
                                                         json_out=a.work / "grace_w5_nostd_eval.json"))
+            timed("grace_w15", lambda: _train_eval(gfile, a.work / "grace_w15", window=15, standardise=True,
+                                                   epochs=a.epochs, stride=4, seed=a.seed,
+                                                   variants=[("max_conf", 0.0), ("joint", 0.0), ("joint", 0.2)],
+                                                   json_out=a.work / "grace_w15_eval.json"))
         # choose the best configuration on the three users (mean fused macro F1 over folds)
         best = None
-        for cfg_name in ("grace_recipe_w5", "grace_w15", "grace_w5_nostd"):
+        for cfg_name in ("grace_recipe_w5", "grace_w10", "grace_w5_nostd", "grace_w15"):
             r = res.get(cfg_name)
             if not r or "variants" not in r:
                 continue
@@ -268,7 +275,7 @@ def main(argv: list[str] | None = None) -> int:
                                                       **(rec or {})}, "best": best}
         save()
         if not a.quick and best is not None:
-            run_dir = {"grace_recipe_w5": "grace_w5", "grace_w15": "grace_w15",
+            run_dir = {"grace_recipe_w5": "grace_w5", "grace_w10": "grace_w10", "grace_w15": "grace_w15",
                        "grace_w5_nostd": "grace_w5_nostd"}[best["config"]]
             fusion, sm = best["variant"].split("+ema")
             trials = [e for e in ("user1_2", "user3_1", "user6_2") if e in open_file(gfile).episode_ids()]
@@ -283,8 +290,8 @@ def main(argv: list[str] | None = None) -> int:
 
             jfile = a.work / "jigsaws_suturing.h5"
             ingest_jigsaws(jroot, jfile, force=True, labelled_only=True)
-            return _train_eval(jfile, a.work / "jigsaws_w5", window=5, standardise=True, epochs=a.epochs, stride=3,
-                               seed=a.seed, variants=[("max_conf", 0.0), ("max_conf", 0.33)],
+            return _train_eval(jfile, a.work / "jigsaws_w5", window=5, standardise=True, epochs=a.epochs, stride=4,
+                               seed=a.seed, variants=[("max_conf", 0.0), ("max_conf", 0.33), ("max_conf", 1.0)],
                                json_out=a.work / "jigsaws_eval.json", arm="joint")
 
         timed("jigsaws_suturing", jig)
@@ -294,7 +301,7 @@ def main(argv: list[str] | None = None) -> int:
 
         sfile = a.work / "synth_suturing.h5"
         write(sfile, users=4, trials=2, seed=a.seed, stitches=5, force=True)
-        return _train_eval(sfile, a.work / "synth_w5", window=5, standardise=True, epochs=a.epochs, stride=2,
+        return _train_eval(sfile, a.work / "synth_w5", window=5, standardise=True, epochs=a.epochs, stride=3,
                            seed=a.seed, variants=[("max_conf", 0.0), ("joint", 0.0), ("joint", 0.33)],
                            json_out=a.work / "synth_eval.json")
 

@@ -57,8 +57,11 @@ def _camera_checkpoints(ckpt_dir: Path, work: Path, seed: int) -> tuple[dict[str
     if not data.exists():
         _surgkit("synth", "camera", "-o", str(data), "--minutes", "6", "--episode-seconds", "30", "--seed", str(seed))
     small = work / "standin_checkpoints"
-    for m, extra in (("dense", ["--epochs", "4", "--windows-per-epoch", "50000"]),
-                     ("gru", ["--epochs", "4", "--windows-per-epoch", "3000"])):
+    # the recipes of `make reproduce-camera`, shortened
+    for m, extra in (("dense", ["--lr", "1e-3", "--batch-size", "256", "--normalize", "--epochs", "6",
+                                "--windows-per-epoch", "100000"]),
+                     ("gru", ["--lr", "2e-3", "--batch-size", "16", "--normalize", "--input-frame", "camera",
+                              "--epochs", "8", "--windows-per-epoch", "50000"])):
         if not (small / m / "model.pt").exists():
             _surgkit("train", m, "--data", str(data), "--out", str(small / m), "--seed", str(seed),
                      "--valid-windows", "2000", *extra, "--force")
@@ -92,17 +95,24 @@ def _run_grace(spec: dict[str, Any], run: Path, sim, seconds: float | None, seed
     from .camera_check import run_camera_check
     from .metrics import combine
 
+    from ..errors import SurgkitError
+
     sf = open_file(spec["data"])
+    users = {eid: str(sf.episode_attrs(eid).get("user")) for eid in spec["episodes"]}
+    sf.close()
+    policies: dict[str, Any] = {}
+    mode = f"gesture models from {run} (LOUO fold of each trial's user)"
+    try:
+        for eid, user in users.items():
+            policies[eid] = GraceCamera(run, fold=user)
+    except SurgkitError as e:  # no (complete) gesture run: every trial uses the oracle, never a mix
+        mode = f"recorded gesture labels (oracle; gesture run unusable: {e})"
+        policies = {eid: GraceCamera(gestures="labels") for eid in users}
     per, eps = [], []
-    mode = f"gesture models from {run} (LOUO fold of each trial's user)" if run.exists() else \
-        f"recorded gesture labels (oracle; no gesture run at {run})"
-    for eid in spec["episodes"]:
-        user = str(sf.episode_attrs(eid).get("user"))
-        pol = GraceCamera(run, fold=user) if run.exists() else GraceCamera(gestures="labels")
+    for eid, pol in policies.items():
         r = run_camera_check("grace", spec["data"], episodes=[eid], seconds=seconds, policy=pol, sim=sim, seed=seed)
         per.append(r)
         eps.extend(r["episodes"])
-    sf.close()
     tot = combine(eps)
     wall = sum(e["wall_s"] for e in eps)
     sim_s = sum(e["sim_s"] for e in eps)
@@ -228,8 +238,13 @@ def main(argv: list[str] | None = None) -> int:
 
     checks = {}
     for name in ("gru", "autocamera"):
+        # the static camera's figure is the context: motion that never leaves the first view proves little
         per = {src: {"frac_any_tool_in_view": results[src][name]["frac_any_tool_in_view"],
-                     "blind_frames": results[src][name]["blind_frames"]} for src in sources}
+                     "blind_frames": results[src][name]["blind_frames"],
+                     "frac_both_tools_in_view": results[src][name]["frac_both_tools_in_view"],
+                     "static_frac_any_tool_in_view": results[src]["static"]["frac_any_tool_in_view"],
+                     "static_frac_both_tools_in_view": results[src]["static"]["frac_both_tools_in_view"]}
+               for src in sources}
         checks[f"{name}_any_tool_ge_99.5pct_and_no_blind"] = {
             "pass": all(v["frac_any_tool_in_view"] >= 0.995 and v["blind_frames"] == 0 for v in per.values()),
             "per_source": per}

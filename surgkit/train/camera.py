@@ -82,6 +82,7 @@ class TrainConfig:
         model's own free-running output, labelled with the teacher's recorded ECM (DAgger-style).
     :param rollout_gain: fraction of the gap to the teacher's run the label closes per tick.
     :param rollout_leash_mm: the free run is kept within this distance of the teacher's (mm).
+    :param max_minutes: stop after the epoch that would overrun this wall-clock budget (0: none).
     :param threads: torch CPU threads.
     """
 
@@ -100,6 +101,7 @@ class TrainConfig:
     rollout_p: float = 0.5
     rollout_gain: float = 0.1
     rollout_leash_mm: float = 10.0
+    max_minutes: float = 0.0
     threads: int = 1
 
 
@@ -471,8 +473,16 @@ def train(model_name: str, data: str | Path, out: str | Path, *, seed: int = 0, 
     out.mkdir(parents=True, exist_ok=True)
     model.train()
     stopped = bad >= cfg.patience
+    t_start = time.perf_counter()
+    out_of_time = False
     for epoch in range(epoch0 + 1, cfg.epochs + 1):
         if stopped:
+            break
+        spent = time.perf_counter() - t_start
+        per_epoch = spent / max(1, epoch - epoch0 - 1)
+        if cfg.max_minutes and epoch > epoch0 + 1 and spent + per_epoch > 60 * cfg.max_minutes:
+            out_of_time = True
+            log(f"stopping before epoch {epoch}: it would overrun --max-minutes {cfg.max_minutes:g}")
             break
         t0 = time.perf_counter()
         tot, cnt = 0.0, 0
@@ -546,6 +556,6 @@ def train(model_name: str, data: str | Path, out: str | Path, *, seed: int = 0, 
         raise SurgkitError("no epochs ran (the run had already finished; raise --epochs to continue)", path=out,
                            field="--epochs")
     return {"run": str(out), "model": model_name, "epochs": history[-1]["epoch"], "best_epoch": best_epoch,
-            "best_valid_mse_m2": best, "early_stopped": bool(stopped),
+            "best_valid_mse_m2": best, "early_stopped": bool(stopped), "out_of_time": out_of_time,
             "windows_per_s": float(np.median([h["windows_per_s"] for h in history])),
             "train_seconds": float(sum(h["seconds"] for h in history)), "split": split_name}

@@ -33,6 +33,7 @@ from ..data.format import SurgFile, open_file
 from ..errors import SurgkitError
 from ..features import gesture as G
 from ..fileio import write_text_atomic
+from ..metrics.classification import macro_f1
 from . import checkpoint as ckpt
 
 MANIFEST = "gesture_run.json"
@@ -52,6 +53,8 @@ class TrainConfig:
     :param val_fraction: share of 10 s blocks of each training episode held out for early stopping.
     :param stride: step between training window ends (1 = every frame).
     :param threads: torch CPU threads.
+    :param monitor: what early stopping and the kept weights follow: validation ``loss``
+        (the paper) or validation macro ``f1``; the lr schedule always follows the loss.
     """
 
     epochs: int = 30
@@ -63,6 +66,7 @@ class TrainConfig:
     val_fraction: float = 0.15
     stride: int = 2
     threads: int = 1
+    monitor: str = "loss"
 
 
 def model_keys(f: SurgFile, eids: Sequence[str], arm: str) -> dict[str, tuple[tuple[str, ...], str]]:
@@ -265,16 +269,18 @@ def train_model(data: Path, eids: Sequence[str], out_dir: Path, *, arms: tuple[s
         dt = time.perf_counter() - t0
         model.eval()
         with torch.no_grad():
-            vsum = sum(float(lossf(model(xv[i:i + 4096]), yv[i:i + 4096])) * len(yv[i:i + 4096])
-                       for i in range(0, len(xv), 4096))
-        vl = vsum / len(xv)
+            vlog = torch.cat([model(xv[i:i + 4096]) for i in range(0, len(xv), 4096)])
+        vl = float(lossf(vlog, yv))
+        vf1 = macro_f1(yva, vlog.argmax(1).numpy())
         sched.step(vl)
         state["train_s"] += dt
         state["windows_seen"] += len(xt)
-        state["rows"].append({"epoch": ep + 1, "train_loss": tot / len(xt), "val_loss": vl,
+        state["rows"].append({"epoch": ep + 1, "train_loss": tot / len(xt), "val_loss": vl, "val_macro_f1": vf1,
                               "lr": opt.param_groups[0]["lr"], "seconds": dt})
-        if vl < state["best"] - 1e-5:
-            state["best"], state["best_epoch"], state["bad"] = vl, ep + 1, 0
+        # early stopping and the kept weights follow the monitored quantity (lower is better)
+        score = vl if tc.monitor == "loss" else -vf1
+        if score < state["best"] - 1e-5:
+            state["best"], state["best_epoch"], state["bad"] = score, ep + 1, 0
             state["best_state"] = {k: v.detach().clone() for k, v in model.state_dict().items()}
         else:
             state["bad"] += 1
@@ -283,7 +289,9 @@ def train_model(data: Path, eids: Sequence[str], out_dir: Path, *, arms: tuple[s
     if state["best_state"] is not None:
         model.load_state_dict(state["best_state"])
     wps = state["windows_seen"] / state["train_s"] if state["train_s"] else 0.0
-    summary = {"epochs": state["epoch"], "best_epoch": state["best_epoch"], "best_val_loss": state["best"],
+    best_row = state["rows"][state["best_epoch"] - 1] if state["best_epoch"] else {}
+    summary = {"epochs": state["epoch"], "best_epoch": state["best_epoch"], "monitor": tc.monitor,
+               "best_val_loss": best_row.get("val_loss"), "best_val_macro_f1": best_row.get("val_macro_f1"),
                "train_seconds": round(state["train_s"], 2), "train_windows_per_s": round(wps, 1),
                "n_train_windows": int(len(xt)), "n_val_windows": int(len(xv)), "label_names": names}
     ckpt.save(out_dir / "model.pt", model_name=MODEL_NAME, config=cfg, state_dict=model.state_dict(),
@@ -301,7 +309,7 @@ def train_model(data: Path, eids: Sequence[str], out_dir: Path, *, arms: tuple[s
 def train(data: str | Path, out: str | Path, *, fold: str | None = None, all_folds: bool = False,
           arm: str = "both", window: int = 5, standardise: bool = True, relative: bool = True,
           tc: TrainConfig | None = None, seed: int = 0, resume: bool = False, force: bool = False,
-          fusion: str = "max_conf", smooth_s: float = 0.0) -> dict:
+          fusion: str = "joint", smooth_s: float = 0.0) -> dict:
     """Train the gesture models of one fold, of every LOUO fold, or on the whole file."""
     data, out = Path(data), Path(out)
     tc = tc or TrainConfig()
@@ -311,6 +319,8 @@ def train(data: str | Path, out: str | Path, *, fold: str | None = None, all_fol
 
     if fusion not in FUSIONS:
         raise SurgkitError(f"--fusion must be one of {', '.join(FUSIONS)}, got {fusion!r}", field="--fusion")
+    if tc.monitor not in ("loss", "f1"):
+        raise SurgkitError(f"--monitor must be loss or f1, got {tc.monitor!r}", field="--monitor")
     if fold is not None and all_folds:
         raise SurgkitError("give either --fold or --all-folds, not both", field="--fold")
     mpath = out / MANIFEST

@@ -68,7 +68,7 @@ STEP_SCALE_M = 0.5e-3  # camera frame: the ECM's displacement per tick in units 
 class Model(nn.Module):
     def __init__(self, cfg: Config):
         super().__init__()
-        if cfg.input_frame not in ("absolute", "camera"):
+        if cfg.input_frame not in ("absolute", "camera", "camera_axes"):
             raise ValueError(f"input_frame must be 'absolute' or 'camera', got {cfg.input_frame!r}")
         self.cfg = cfg
         h = cfg.hidden
@@ -87,6 +87,9 @@ class Model(nn.Module):
         # identity unless trained with --normalize (buffers: not counted as parameters)
         self.register_buffer("in_mean", torch.zeros(cfg.n_features))
         self.register_buffer("in_std", torch.ones(cfg.n_features))
+        from ...camera import KEYHOLE_M
+
+        self._keyhole = torch.tensor(KEYHOLE_M, dtype=torch.float32)  # fixed scene geometry, not a weight
 
     def head(self, s: torch.Tensor) -> torch.Tensor:
         """gru_1 output (..., 128) -> raw head output (..., 3) (Table 1 dense_1..dense_4)."""
@@ -101,8 +104,19 @@ class Model(nn.Module):
             return x
         prev = torch.cat([x[:, :1] if x_prev is None else x_prev, x[:, :-1]], 1)
         e = x[..., 6:9]
-        return torch.cat([(x[..., 0:3] - e) / REL_SCALE_M, (x[..., 3:6] - e) / REL_SCALE_M,
-                          (e - prev[..., 6:9]) / STEP_SCALE_M], -1)
+        r1, r2, de = x[..., 0:3] - e, x[..., 3:6] - e, e - prev[..., 6:9]
+        if self.cfg.input_frame == "camera_axes":
+            # the endoscope's own axes: z from the keyhole through the tip, x towards world +x
+            z = e - self._keyhole
+            z = z / torch.linalg.norm(z, dim=-1, keepdim=True).clamp_min(1e-9)
+            hint = torch.zeros_like(z)
+            hint[..., 0] = 1.0
+            xa = hint - (hint * z).sum(-1, keepdim=True) * z
+            xa = xa / torch.linalg.norm(xa, dim=-1, keepdim=True).clamp_min(1e-9)
+            ya = torch.cross(z, xa, dim=-1)
+            rot = lambda v: torch.stack([(v * xa).sum(-1), (v * ya).sum(-1), (v * z).sum(-1)], -1)  # noqa: E731
+            r1, r2, de = rot(r1), rot(r2), rot(de)
+        return torch.cat([r1 / REL_SCALE_M, r2 / REL_SCALE_M, de / STEP_SCALE_M], -1)
 
     def inputs(self, x: torch.Tensor, x_prev: torch.Tensor | None = None):
         """Normalised features, and the last raw row (the state the ``camera`` frame carries)."""
