@@ -115,9 +115,9 @@ def test_gru_policies_match_torch_and_are_never_blind(frame):
 def trained(camfile, tmp_path_factory):
     root = tmp_path_factory.mktemp("runs")
     out = {}
-    for name, extra in (("dense", ["--batch-size", "64", "--lr", "3e-3", "--normalize", "--epochs", "8"]),
+    for name, extra in (("dense", ["--batch-size", "64", "--lr", "3e-3", "--normalize", "--epochs", "5"]),
                         ("gru", ["--batch-size", "4", "--lr", "2e-3", "--normalize", "--epochs", "3",
-                                 "--input-frame", "camera"])):
+                                 "--input-frame", "camera_axes", "--rollout-p", "0.3"])):
         code, so, se = run_cli("train", name, "--data", camfile, "--out", root / name, "--seed", "0", *extra)
         assert code == 0, se
         out[name] = root / name
@@ -160,22 +160,21 @@ def test_tiny_train_eval_beats_trivial_baselines(trained, camfile, tmp_path):
 def test_resume_continues_exactly(camfile, tmp_path):
     from surgkit.train.camera import TrainConfig, train
 
-    kw = dict(seed=3, cfg=None)
-    for name, mc in (("gru", {"input_frame": "camera"}), ("dense", {})):
+    for name, mc in (("gru", {"input_frame": "camera_axes"}), ("dense", {})):
         cfg = dict(lr=1e-3, batch_size=4 if name == "gru" else 64, windows_per_epoch=400 if name == "gru" else 0,
-                   valid_windows=400)
-        train(name, camfile, tmp_path / f"{name}_full", seed=3, cfg=TrainConfig(epochs=3, **cfg), model_config=mc)
-        train(name, camfile, tmp_path / f"{name}_part", seed=3, cfg=TrainConfig(epochs=2, **cfg), model_config=mc)
-        train(name, camfile, tmp_path / f"{name}_part", seed=3, cfg=TrainConfig(epochs=3, **cfg), resume=True)
+                   valid_windows=400, rollout_p=0.5)
+        # epoch 2 of the GRU is the first with DAgger rollouts, so resume must restore those too
+        train(name, camfile, tmp_path / f"{name}_full", seed=3, cfg=TrainConfig(epochs=2, **cfg), model_config=mc)
+        train(name, camfile, tmp_path / f"{name}_part", seed=3, cfg=TrainConfig(epochs=1, **cfg), model_config=mc)
+        train(name, camfile, tmp_path / f"{name}_part", seed=3, cfg=TrainConfig(epochs=2, **cfg), resume=True)
         a = torch.load(tmp_path / f"{name}_full" / "model.pt", weights_only=False)
         b = torch.load(tmp_path / f"{name}_part" / "model.pt", weights_only=False)
-        assert a["train_state"]["epoch"] == b["train_state"]["epoch"] == 3
+        assert a["train_state"]["epoch"] == b["train_state"]["epoch"] == 2
         for k, v in a["train_state"]["model"].items():
             assert torch.equal(v, b["train_state"]["model"][k]), k
         assert [h["valid_mse_m2"] for h in a["train_state"]["history"]] == \
                [h["valid_mse_m2"] for h in b["train_state"]["history"]]
-        assert (tmp_path / f"{name}_full" / "loss.csv").read_text().count("\n") == 4
-    del kw
+        assert (tmp_path / f"{name}_full" / "loss.csv").read_text().count("\n") == 3
 
 
 def test_bad_inputs_are_one_line_errors(camfile, tmp_path, trained):

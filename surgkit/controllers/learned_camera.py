@@ -20,6 +20,7 @@ the first row (the same padding training used), so there is an output from tick
 """
 from __future__ import annotations
 
+import math
 from pathlib import Path
 from typing import Any
 
@@ -40,43 +41,75 @@ def _obs_xyz(obs: dict, key: str) -> np.ndarray:
     return v
 
 
-def _sigmoid(x: np.ndarray) -> np.ndarray:
-    return 0.5 * (np.tanh(0.5 * x) + 1.0)  # = 1 / (1 + exp(-x)), without overflow warnings
+def _sigmoid_(x: np.ndarray) -> np.ndarray:
+    """In-place logistic, 1 / (1 + exp(-x)) = (tanh(x / 2) + 1) / 2, without overflow warnings."""
+    x *= 0.5
+    np.tanh(x, out=x)
+    x += 1.0
+    x *= 0.5
+    return x
 
 
 class DensePolicy:
-    """seed 000 §3.3: the two tool tips at t -> the ECM tip at t, numpy float32 forward pass."""
+    """seed 000 §3.3: the two tool tips at t -> the ECM tip at t, numpy float32 forward pass.
+
+    The normalisation is folded into the first and last layers and every buffer is
+    preallocated, so a tick is four matrix-vector products.
+    """
 
     name = "dense"
 
     def __init__(self, model, payload: dict | None = None):
         self.payload = payload or {}
-        sd = {k: v.detach().cpu().numpy().astype(np.float32) for k, v in model.state_dict().items()}
-        self.in_mean, self.in_std = sd["in_mean"], sd["in_std"]
-        self.out_mean, self.out_std = sd["out_mean"], sd["out_std"]
-        self.layers = [(sd[f"net.{i}.weight"], sd[f"net.{i}.bias"]) for i in range(0, 2 * model.cfg.n_hidden_layers + 1, 2)]
+        sd = {k: v.detach().cpu().numpy().astype(np.float64) for k, v in model.state_dict().items()}
+        n = 2 * model.cfg.n_hidden_layers + 1
+        layers = [[sd[f"net.{i}.weight"], sd[f"net.{i}.bias"]] for i in range(0, n, 2)]
+        w0 = layers[0][0] / sd["in_std"][None, :]  # W((x - m) / s) + b = (W / s) x + (b - (W / s) m)
+        layers[0] = [w0, layers[0][1] - w0 @ sd["in_mean"]]
+        layers[-1] = [layers[-1][0] * sd["out_std"][:, None], layers[-1][1] * sd["out_std"] + sd["out_mean"]]
+        self.layers = [(w.astype(np.float32), b.astype(np.float32)) for w, b in layers]
         self._x = np.zeros(6, dtype=np.float32)
+        self._h = [np.zeros(len(b), dtype=np.float32) for _, b in self.layers]
 
     def reset(self) -> None:
         pass
 
     def predict(self, x: np.ndarray) -> np.ndarray:
         """(..., 6) tool tips -> (..., 3) ECM tips (m)."""
-        h = (np.asarray(x, np.float32) - self.in_mean) / self.in_std
+        h = np.asarray(x, np.float32)
         for i, (w, b) in enumerate(self.layers):
             h = h @ w.T + b
             if i < len(self.layers) - 1:
                 np.maximum(h, 0.0, out=h)
-        return h * self.out_std + self.out_mean
+        return h
 
     def step(self, obs: dict[str, Any]) -> np.ndarray:
-        self._x[:3] = _obs_xyz(obs, "psm1_tip_m")
-        self._x[3:] = _obs_xyz(obs, "psm2_tip_m")
-        return self.predict(self._x).astype(np.float64)
+        x = self._x
+        try:
+            x[:3] = obs["psm1_tip_m"]
+            x[3:] = obs["psm2_tip_m"]
+        except (KeyError, ValueError, TypeError):
+            _obs_xyz(obs, "psm1_tip_m"), _obs_xyz(obs, "psm2_tip_m")  # raises the clear error
+            raise
+        h = x
+        last = len(self.layers) - 1
+        for i, (w, b) in enumerate(self.layers):
+            out = self._h[i]
+            np.dot(w, h, out=out)
+            out += b
+            if i < last:
+                np.maximum(out, 0.0, out=out)
+            h = out
+        return h.astype(np.float64)
 
 
 class GRUPolicy:
-    """seed 000 §3.4 / Table 1 GRU as a per-tick policy, ``streaming`` or ``windowed``."""
+    """seed 000 §3.4 / Table 1 GRU as a per-tick policy, ``streaming`` or ``windowed``.
+
+    Streaming runs a hand-rolled float32 GRU on preallocated buffers, with the input
+    normalisation folded into the first layers and the input-frame features computed
+    on plain floats (numpy's per-call overhead dominates on 3-vectors).
+    """
 
     name = "gru"
 
@@ -89,15 +122,28 @@ class GRUPolicy:
         self.payload = payload or {}
         self.model = model.eval()
         self.cfg = model.cfg
-        w = numpy_weights(model)
-        self.w = w
-        H = self.cfg.hidden
-        self.H = H
-        self._row = np.zeros(9, dtype=np.float32)
-        self._buf = np.zeros((self.cfg.window, 9), dtype=np.float32)
-        self._h0 = np.zeros(H, dtype=np.float32)
-        self._h1 = np.zeros(H, dtype=np.float32)
-        self._zp = None
+        self.frame = self.cfg.input_frame
+        self.w = w = numpy_weights(model, fold=True)
+        H = self.H = self.cfg.hidden
+        self._wih0, self._whh0 = w["gru.weight_ih_l0"], w["gru.weight_hh_l0"]
+        self._bih0, self._bhh0 = w["gru.bias_ih_l0"], w["gru.bias_hh_l0"]
+        self._wih1, self._whh1 = w["gru_1.weight_ih_l0"], w["gru_1.weight_hh_l0"]
+        self._bih1, self._bhh1 = w["gru_1.bias_ih_l0"], w["gru_1.bias_hh_l0"]
+        f32 = np.float32
+        self._row = np.zeros(9, dtype=f32)
+        self._feat = np.zeros(9, dtype=f32)
+        self._buf = np.zeros((self.cfg.window, 9), dtype=f32)
+        self._h0, self._h1 = np.zeros(H, f32), np.zeros(H, f32)
+        self._gi, self._gh = np.zeros(3 * H, f32), np.zeros(3 * H, f32)
+        self._a = np.zeros(H, f32)
+        self._tmp = np.zeros(H, f32)
+        self._s2 = np.zeros(3 * H, f32)  # [dense_1 (2H), gru_1] then [dense_2 (H), gru_1]
+        self._d1 = np.zeros(2 * H, f32)
+        self._d2 = np.zeros(H, f32)
+        self._d3 = np.zeros(H, f32)
+        self._y = np.zeros(3, f32)
+        self._kx, self._ky, self._kz = (float(v) for v in KEYHOLE_M)
+        self._prev_e: tuple[float, float, float] | None = None
         self._started = False
         self.last: np.ndarray | None = None
         if mode == "windowed":
@@ -110,64 +156,104 @@ class GRUPolicy:
     def reset(self) -> None:
         self._h0[:] = 0.0
         self._h1[:] = 0.0
-        self._zp = None
+        self._prev_e = None
         self._started = False
         self.last = None
 
-    # -- one step of the hand-rolled network (torch's gate order: reset, update, new)
-    @staticmethod
-    def _gru_cell(x, h, wih, whh, bih, bhh, H):
-        gi = wih @ x + bih
-        gh = whh @ h + bhh
-        r = _sigmoid(gi[:H] + gh[:H])
-        z = _sigmoid(gi[H:2 * H] + gh[H:2 * H])
-        n = np.tanh(gi[2 * H:] + r * gh[2 * H:])
-        return n + z * (h - n)  # (1 - z) * n + z * h
+    def _features(self, x1, y1, z1, x2, y2, z2, ex, ey, ez) -> np.ndarray:
+        """The 9 inputs of one row in the model's input frame (see surgkit.models.gru.Model.features)."""
+        f = self._feat
+        if self.frame == "absolute":
+            f[:] = (x1, y1, z1, x2, y2, z2, ex, ey, ez)
+            return f
+        px, py, pz = self._prev_e if self._prev_e is not None else (ex, ey, ez)
+        self._prev_e = (ex, ey, ez)
+        a = (x1 - ex, y1 - ey, z1 - ez)
+        b = (x2 - ex, y2 - ey, z2 - ez)
+        d = (ex - px, ey - py, ez - pz)
+        if self.frame == "camera_axes":
+            zx, zy, zz = ex - self._kx, ey - self._ky, ez - self._kz
+            nz = math.sqrt(zx * zx + zy * zy + zz * zz) or 1e-9
+            zx, zy, zz = zx / nz, zy / nz, zz / nz
+            ax, ay, az = 1.0 - zx * zx, -zx * zy, -zx * zz  # world +x minus its part along z
+            na = math.sqrt(ax * ax + ay * ay + az * az) or 1e-9
+            ax, ay, az = ax / na, ay / na, az / na
+            bx, by, bz = zy * az - zz * ay, zz * ax - zx * az, zx * ay - zy * ax  # z x x
+            rot = lambda v: (v[0] * ax + v[1] * ay + v[2] * az, v[0] * bx + v[1] * by + v[2] * bz,  # noqa: E731
+                             v[0] * zx + v[1] * zy + v[2] * zz)
+            a, b, d = rot(a), rot(b), rot(d)
+        r, s = 1.0 / REL_SCALE_M, 1.0 / STEP_SCALE_M
+        f[:] = (a[0] * r, a[1] * r, a[2] * r, b[0] * r, b[1] * r, b[2] * r, d[0] * s, d[1] * s, d[2] * s)
+        return f
 
-    def _advance(self, x: np.ndarray) -> None:
-        w, H = self.w, self.H
-        if self.cfg.input_frame != "absolute":
-            prev = x if self._zp is None else self._zp
-            self._zp = x.copy()
-            e = x[6:9]
-            r1, r2, de = x[:3] - e, x[3:6] - e, e - prev[6:9]
-            if self.cfg.input_frame == "camera_axes":
-                z = e - KEYHOLE_M
-                z = z / max(np.linalg.norm(z), 1e-9)
-                xa = np.array([1.0, 0.0, 0.0]) - z[0] * z
-                xa = xa / max(np.linalg.norm(xa), 1e-9)
-                R = np.stack([xa, np.cross(z, xa), z])  # rows: the camera axes in world coordinates
-                r1, r2, de = R @ r1, R @ r2, R @ de
-            f = np.concatenate([r1 / REL_SCALE_M, r2 / REL_SCALE_M, de / STEP_SCALE_M])
-            x = ((f - w["in_mean"]) / w["in_std"]).astype(np.float32)
-        self._h0 = self._gru_cell(x, self._h0, w["gru.weight_ih_l0"], w["gru.weight_hh_l0"],
-                                  w["gru.bias_ih_l0"], w["gru.bias_hh_l0"], H)
-        a = np.maximum(w["dense.weight"] @ x + w["dense.bias"], 0.0) + self._h0  # Table 1 "add"
-        self._h1 = self._gru_cell(a, self._h1, w["gru_1.weight_ih_l0"], w["gru_1.weight_hh_l0"],
-                                  w["gru_1.bias_ih_l0"], w["gru_1.bias_hh_l0"], H)
+    def _cell(self, x, h, wih, whh, bih, bhh) -> None:
+        """One GRU step in place on ``h`` (torch's gate order: reset, update, new)."""
+        H, gi, gh, tmp = self.H, self._gi, self._gh, self._tmp
+        np.dot(wih, x, out=gi)
+        gi += bih
+        np.dot(whh, h, out=gh)
+        gh += bhh
+        gi[:2 * H] += gh[:2 * H]
+        _sigmoid_(gi[:2 * H])  # r, z
+        n = gi[2 * H:]
+        np.multiply(gi[:H], gh[2 * H:], out=tmp)
+        n += tmp
+        np.tanh(n, out=n)
+        # h = (1 - z) * n + z * h = n + z * (h - n)
+        np.subtract(h, n, out=tmp)
+        tmp *= gi[H:2 * H]
+        np.add(n, tmp, out=h)
+
+    def _advance(self, f: np.ndarray) -> None:
+        w = self.w
+        self._cell(f, self._h0, self._wih0, self._whh0, self._bih0, self._bhh0)
+        a = self._a
+        np.dot(w["dense.weight"], f, out=a)
+        a += w["dense.bias"]
+        np.maximum(a, 0.0, out=a)
+        a += self._h0  # Table 1 "add"
+        self._cell(a, self._h1, self._wih1, self._whh1, self._bih1, self._bhh1)
 
     def _head(self, s: np.ndarray) -> np.ndarray:
-        w = self.w
-        d1 = np.maximum(w["dense_1.weight"] @ s + w["dense_1.bias"], 0.0)
-        d2 = np.maximum(w["dense_2.weight"] @ np.concatenate([d1, s]) + w["dense_2.bias"], 0.0)
-        d3 = np.maximum(w["dense_3.weight"] @ np.concatenate([d2, s]) + w["dense_3.bias"], 0.0)
-        return w["dense_4.weight"] @ d3 + w["dense_4.bias"]
+        w, H, s2 = self.w, self.H, self._s2
+        np.dot(w["dense_1.weight"], s, out=self._d1)
+        self._d1 += w["dense_1.bias"]
+        np.maximum(self._d1, 0.0, out=s2[:2 * H])
+        s2[2 * H:] = s
+        np.dot(w["dense_2.weight"], s2, out=self._d2)
+        self._d2 += w["dense_2.bias"]
+        np.maximum(self._d2, 0.0, out=s2[H:2 * H])  # [dense_2, gru_1] = s2[H:]
+        np.dot(w["dense_3.weight"], s2[H:], out=self._d3)
+        self._d3 += w["dense_3.bias"]
+        np.maximum(self._d3, 0.0, out=self._d3)
+        np.dot(w["dense_4.weight"], self._d3, out=self._y)
+        self._y += w["dense_4.bias"]
+        return self._y
 
     def step(self, obs: dict[str, Any]) -> np.ndarray:
-        p1, p2 = _obs_xyz(obs, "psm1_tip_m"), _obs_xyz(obs, "psm2_tip_m")
-        if "ecm_tip_m" in obs and obs["ecm_tip_m"] is not None:
+        try:
+            p1, p2 = obs["psm1_tip_m"], obs["psm2_tip_m"]
+            x1, y1, z1 = float(p1[0]), float(p1[1]), float(p1[2])
+            x2, y2, z2 = float(p2[0]), float(p2[1]), float(p2[2])
+        except (KeyError, IndexError, TypeError, ValueError):
+            _obs_xyz(obs, "psm1_tip_m"), _obs_xyz(obs, "psm2_tip_m")  # raises the clear error
+            raise
+        e = obs.get("ecm_tip_m")
+        if e is not None:
             ecm_prev = _obs_xyz(obs, "ecm_tip_m")
         elif self.last is not None:
             ecm_prev = self.last
         else:
             raise SurgkitError("the GRU policy needs 'ecm_tip_m' on its first tick", field="ecm_tip_m")
-        row = self._row
-        row[:3], row[3:6], row[6:] = p1, p2, ecm_prev
+        ex, ey, ez = float(ecm_prev[0]), float(ecm_prev[1]), float(ecm_prev[2])
         if self.mode == "streaming":
+            f = self._features(x1, y1, z1, x2, y2, z2, ex, ey, ez)
             for _ in range(self.cfg.window if not self._started else 1):  # prime with the first row
-                self._advance(row)
+                self._advance(f)
             raw = self._head(self._h1)
         else:
+            row = self._row
+            row[:] = (x1, y1, z1, x2, y2, z2, ex, ey, ez)
             if not self._started:
                 self._buf[:] = row
             else:

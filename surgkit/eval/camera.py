@@ -241,8 +241,8 @@ def demo_step(out: Path, ckpt: Path, seed: int) -> dict:
     generate(data, 4.0, seed, force=True)
     d = train("dense", data, ckpt / "camera_dense", seed=seed, force=True,
               cfg=TrainConfig(lr=1e-3, epochs=3, batch_size=256, normalize=True))
-    g = train("gru", data, ckpt / "camera_gru", seed=seed, force=True, model_config={"input_frame": "camera"},
-              cfg=TrainConfig(lr=2e-3, epochs=3, batch_size=16, normalize=True, windows_per_epoch=12_000,
+    g = train("gru", data, ckpt / "camera_gru", seed=seed, force=True, model_config={"input_frame": "camera_axes"},
+              cfg=TrainConfig(lr=1e-3, epochs=3, batch_size=16, normalize=True, windows_per_epoch=12_000, rollout_p=0.3,
                               valid_windows=6_000))
     quiet = lambda m: None  # noqa: E731
     rd = evaluate(ckpt / "camera_dense", data, split="test", log=quiet)

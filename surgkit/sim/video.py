@@ -107,6 +107,9 @@ class VideoRecorder:
         self.writer.release()
         self.renderer.close()
         if ok and self.frames:
+            umask = os.umask(0)
+            os.umask(umask)
+            os.chmod(self._tmp, 0o666 & ~umask)  # mkstemp made it private; give it the usual mode
             os.replace(self._tmp, self.path)
         else:
             self._cleanup()

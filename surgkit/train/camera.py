@@ -28,9 +28,9 @@ same tool motion is exactly the recorded run; the label is the teacher's own
 step plus ``rollout_gain`` (10%) of the gap back to that run, so the net learns
 to steer back smoothly from wherever its own errors took it (a camera left off
 the tools is a state teacher-forced data never shows). The free run is kept on
-a 10 mm leash so that an early, poor model still visits states worth labelling.
+a 3 mm leash so that an early, poor model still visits states worth labelling.
 Optionally (``ecm_noise_p``, off by default) a fraction of the other
-segments therefore carry an ECM history perturbed by a slowly varying
+segments carry an ECM history perturbed by a slowly varying
 (Ornstein-Uhlenbeck, ~1 s) offset plus white jitter. The target keeps the slow
 offset but not the jitter: the net learns that a drifted history is a valid
 state to carry on from (the teacher's zoom has no memory but the insertion
@@ -68,7 +68,7 @@ class TrainConfig:
 
     :param lr: Adam learning rate (paper: 1e-5).
     :param epochs: most epochs to run (early stopping usually ends sooner).
-    :param batch_size: samples per step: frames (dense) or chunks (GRU) (paper: 50).
+    :param batch_size: samples per step: frames (dense) or 6 s segments (GRU) (paper: 50).
     :param patience: epochs without a better validation loss before stopping (paper: 10).
     :param normalize: standardise inputs (and dense targets) with training-split statistics.
     :param windows_per_epoch: training targets drawn per epoch (0: every training frame once).
@@ -100,7 +100,7 @@ class TrainConfig:
     ecm_noise_jitter_mm: float = 0.02
     rollout_p: float = 0.5
     rollout_gain: float = 0.1
-    rollout_leash_mm: float = 10.0
+    rollout_leash_mm: float = 3.0
     max_minutes: float = 0.0
     threads: int = 1
 
@@ -345,8 +345,8 @@ def train(model_name: str, data: str | Path, out: str | Path, *, seed: int = 0, 
         state = payload.get("train_state")
         if not state:
             raise SurgkitError("checkpoint has no training state to resume", path=model_path, field="train_state")
-        cfg = TrainConfig(**{**asdict(TrainConfig(**state["train_config"])),
-                             "epochs": cfg.epochs})  # only the epoch budget may change on resume
+        cfg = TrainConfig(**{**asdict(TrainConfig(**state["train_config"])),  # only the budgets may change
+                             "epochs": cfg.epochs, "max_minutes": cfg.max_minutes})
         seed, split = payload["seed"], payload["split"]
         model_config = payload["config"]
     elif model_path.exists() and not force:

@@ -150,16 +150,20 @@ class Model(nn.Module):
         return self.to_position(raw, x[:, -1])
 
 
-def numpy_weights(model: Model) -> dict[str, np.ndarray]:
-    """float32 numpy copies of every weight, with the input normalisation folded into ``dense``/``gru``
-    for the ``absolute`` frame (the ``camera`` frame is not affine in one row, so keeps ``in_mean``/``in_std``)."""
-    sd = {k: v.detach().cpu().numpy().astype(np.float32) for k, v in model.state_dict().items()}
-    if model.cfg.input_frame != "absolute":
-        return sd
-    mean, std = sd.pop("in_mean"), sd.pop("in_std")
-    # W @ ((x - m) / s) + b == (W / s) @ x + (b - (W / s) @ m)
-    for w, b in (("dense.weight", "dense.bias"), ("gru.weight_ih_l0", "gru.bias_ih_l0")):
-        ws = sd[w] / std[None, :]
-        sd[b] = (sd[b] - ws @ mean).astype(np.float32)
-        sd[w] = ws.astype(np.float32)
-    return sd
+def numpy_weights(model: Model, fold: bool | None = None) -> dict[str, np.ndarray]:
+    """float32 numpy copies of every weight.
+
+    With ``fold`` (default for the ``absolute`` frame) the input normalisation is folded into
+    ``dense``/``gru`` (they then take the un-normalised features of :meth:`Model.features`).
+    """
+    sd = {k: v.detach().cpu().numpy().astype(np.float64) for k, v in model.state_dict().items()}
+    if fold is None:
+        fold = model.cfg.input_frame == "absolute"
+    if fold:
+        mean, std = sd.pop("in_mean"), sd.pop("in_std")
+        # W @ ((x - m) / s) + b == (W / s) @ x + (b - (W / s) @ m)
+        for w, b in (("dense.weight", "dense.bias"), ("gru.weight_ih_l0", "gru.bias_ih_l0")):
+            ws = sd[w] / std[None, :]
+            sd[b] = sd[b] - ws @ mean
+            sd[w] = ws
+    return {k: v.astype(np.float32) for k, v in sd.items()}
