@@ -32,14 +32,11 @@ def run_cli(app: typer.Typer, argv: Sequence[str]) -> None:
     except typer.Abort:
         print("aborted", file=sys.stderr)
         sys.exit(1)
-    except Exception as e:  # click usage errors
-        import click
-
-        if isinstance(e, click.exceptions.ClickException):
+    except Exception as e:
+        # Usage errors from click (typer vendors it, so match by shape, not by import).
+        if hasattr(e, "show") and hasattr(e, "exit_code"):
             e.show()
-            sys.exit(2)
-        if isinstance(e, click.exceptions.Exit):
-            sys.exit(e.exit_code)
+            sys.exit(int(e.exit_code) or 2)
         raise
 
 

@@ -30,8 +30,12 @@ def sample_episodes(n_episodes: int = 3, n: int = 300, rate_hz: float = 30.0, se
 
 
 def demo_step(out: Path, ckpt: Path, seed: int) -> dict:
-    from .format import open_file
+    """Write the built-in sample, then run ``data info`` and ``data validate`` on it."""
+    from .info import info
+    from .validate import validate_file
 
     p = write_file(out / "sample.h5", sample_episodes(seed=seed), "sample", force=True)
-    f = open_file(p)
-    return {"file": str(p), "episodes": len(f.episode_ids())}
+    d = info(p)
+    rep = validate_file(p)
+    return {"file": str(p), "episodes": len(d["episodes"]),
+            "frames": sum(e["frames"] for e in d["episodes"]), "validate_ok": bool(rep.ok)}
