@@ -171,7 +171,7 @@ class GRUPolicy:
         a = (x1 - ex, y1 - ey, z1 - ez)
         b = (x2 - ex, y2 - ey, z2 - ez)
         d = (ex - px, ey - py, ez - pz)
-        if self.frame == "camera_axes":
+        if self.frame in ("camera_axes", "camera_ins"):
             zx, zy, zz = ex - self._kx, ey - self._ky, ez - self._kz
             nz = math.sqrt(zx * zx + zy * zy + zz * zz) or 1e-9
             zx, zy, zz = zx / nz, zy / nz, zz / nz
@@ -181,6 +181,13 @@ class GRUPolicy:
             bx, by, bz = zy * az - zz * ay, zz * ax - zx * az, zx * ay - zy * ax  # z x x
             rot = lambda v: (v[0] * ax + v[1] * ay + v[2] * az, v[0] * bx + v[1] * by + v[2] * bz,  # noqa: E731
                              v[0] * zx + v[1] * zy + v[2] * zz)
+            if self.frame == "camera_ins":
+                m = rot((0.5 * (a[0] + b[0]), 0.5 * (a[1] + b[1]), 0.5 * (a[2] + b[2])))
+                h = rot((0.5 * (a[0] - b[0]), 0.5 * (a[1] - b[1]), 0.5 * (a[2] - b[2])))
+                d = rot(d)
+                r, s = 1.0 / REL_SCALE_M, 1.0 / STEP_SCALE_M
+                f[:] = (m[0] * r, m[1] * r, m[2] * r, h[0] * r, h[1] * r, nz * r, d[0] * s, d[1] * s, d[2] * s)
+                return f
             a, b, d = rot(a), rot(b), rot(d)
         r, s = 1.0 / REL_SCALE_M, 1.0 / STEP_SCALE_M
         f[:] = (a[0] * r, a[1] * r, a[2] * r, b[0] * r, b[1] * r, b[2] * r, d[0] * s, d[1] * s, d[2] * s)

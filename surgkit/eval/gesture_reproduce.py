@@ -7,12 +7,14 @@ still reports what it measured):
    per-arm LSTMs leave-one-user-out with 5-step windows, score online; fusion variants
    (the paper's max-confidence, our joint rule) and causal smoothing are scored on the
    same pass.
-2. **GRACE, other configurations**: a 10-step window (``--full`` adds a 15-step window and
-   no standardisation; each costs about as much CPU as the recipe).
+2. **GRACE, other configurations**: absolute tip positions (no window-relative subtraction) and
+   a 10-step window (``--full`` adds a 15-step window and no standardisation; each costs about
+   as much CPU as the recipe).
 3. **Baselines**: majority class and a per-frame logistic regression, per fold.
 4. **JIGSAWS Suturing** (surgeons B-F): one G1-G15 model from both arms, LOUO, online.
-5. **Closed loop**: ``grace`` (each trial driven by the fold model that never saw its
-   user) against ``scan`` on three replayed GRACE trials in the MuJoCo sim.
+5. **Closed loop**: ``grace`` with the best configuration (each trial driven by the fold
+   model that never saw its user; SC weight w = 0.5 and 0.8) against ``scan`` on three
+   replayed GRACE trials in the MuJoCo sim.
 6. **Synthetic suturing**: LOUO on ``surgkit synth suturing`` data.
 
 The "best configuration" is the one with the highest mean fused macro F1 over the
@@ -63,14 +65,14 @@ C_KEYS = ("macro_f1", "accuracy", "edit", "f1@10", "f1@25", "f1@50")
 
 
 def _train_eval(data: Path, run: Path, *, window: int, standardise: bool, epochs: int, stride: int, seed: int,
-                variants, json_out: Path, arm: str = "both") -> dict:
+                variants, json_out: Path, arm: str = "both", relative: bool = True) -> dict:
     from ..train.gesture import TrainConfig, train
     from .gesture import evaluate
 
     t0 = time.time()
     tc = TrainConfig(epochs=epochs, stride=stride)
-    man = train(data, run, all_folds=True, arm=arm, window=window, standardise=standardise, tc=tc, seed=seed,
-                force=True)
+    man = train(data, run, all_folds=True, arm=arm, window=window, standardise=standardise, relative=relative,
+                tc=tc, seed=seed, force=True)
     t_train = time.time() - t0
     t1 = time.time()
     ev = evaluate(run, data, json_out=json_out, variants=variants)
@@ -83,7 +85,8 @@ def _train_eval(data: Path, run: Path, *, window: int, standardise: bool, epochs
                     for fo, e in man["folds"].items()}
     res["train_wall_s"] = round(t_train, 1)
     res["eval_wall_s"] = round(time.time() - t1, 1)
-    res["config"] = {"window": window, "standardise": standardise, "epochs_max": epochs, "stride": stride,
+    res["config"] = {"window": window, "standardise": standardise, "relative_positions": relative,
+                     "epochs_max": epochs, "stride": stride,
                      "seed": seed, "batch_size": tc.batch_size, "lr_patience": tc.lr_patience,
                      "es_patience": tc.es_patience}
     res["eval_json"] = str(json_out)
@@ -167,22 +170,23 @@ def closed_loop(grace_data: Path, run: Path, trials: list[str], seconds: float, 
 
     f = open_file(grace_data)
     sim = CameraSim(SceneConfig())
-    keep = ("ecm_path_m", "ecm_jerk", "frames_both_tools_in_view", "frac_both_tools_in_view",
+    keep = ("ecm_path_m", "ecm_jerk", "frames_both_tools_in_view", "frac_both_tools_in_view", "mean_tool_offset_px",
             "frac_any_tool_in_view", "blind_frames", "frames", "realtime_factor")
     out: dict[str, Any] = {"seconds_per_trial": seconds, "run": str(run), "fusion": fusion, "smooth_s": smooth_s,
                            "trials": {}}
-    tot: dict[str, dict[str, float]] = {"grace": {}, "scan": {}}
+    tot: dict[str, dict[str, float]] = {"grace": {}, "grace_w0.8": {}, "scan": {}}
     for eid in trials:
         user = str(f.episode_attrs(eid)["user"])
         row = {}
-        for name in ("grace", "scan"):
-            if name == "grace":
-                pol = GraceCamera(run, fold=user, fusion=fusion, smooth_s=smooth_s)
+        for name in ("grace", "grace_w0.8", "scan"):
+            if name.startswith("grace"):
+                w = 0.8 if name == "grace_w0.8" else 0.5
+                pol = GraceCamera(run, fold=user, fusion=fusion, smooth_s=smooth_s, weight=w)
             else:
                 pol = Scan()
             r = run_camera_check(name, grace_data, episodes=[eid], seconds=seconds, policy=pol, sim=sim)
             row[name] = {k: r.get(k) for k in keep}
-            if name == "grace":
+            if name.startswith("grace"):
                 g = [x for _, x in pol.log]
                 row[name]["gesture_share"] = {n: g.count(n) / max(1, len(g)) for n in ("NH", "NP", "TB", "ST")}
                 row[name]["gesture_infer_ms_mean"] = float(np.mean(pol.infer_s) * 1e3) if pol.infer_s else None
@@ -194,6 +198,7 @@ def closed_loop(grace_data: Path, run: Path, trials: list[str], seconds: float, 
     out["totals"] = tot
     if tot["scan"].get("ecm_path_m"):
         out["path_ratio_grace_over_scan"] = tot["grace"]["ecm_path_m"] / tot["scan"]["ecm_path_m"]
+        out["path_ratio_grace_w0.8_over_scan"] = tot["grace_w0.8"]["ecm_path_m"] / tot["scan"]["ecm_path_m"]
     return out
 
 
@@ -245,6 +250,11 @@ def main(argv: list[str] | None = None) -> int:
                                                        json_out=a.work / "grace_w5_eval.json"))
         timed("grace_baselines", lambda: baselines(gfile, a.seed))
         if not a.quick:
+            # absolute tip positions (no window-relative subtraction): the per-frame logistic
+            # regression baseline, which sees them, beats the recipe on the right arm
+            timed("grace_w5_abs", lambda: _train_eval(gfile, a.work / "grace_w5_abs", window=5, standardise=True,
+                                                      epochs=a.epochs, stride=2, seed=a.seed, variants=VARIANTS,
+                                                      json_out=a.work / "grace_w5_abs_eval.json", relative=False))
             # a longer window (1/3 s instead of 1/6 s), every 4th frame to keep the CPU cost near the recipe's
             timed("grace_w10", lambda: _train_eval(gfile, a.work / "grace_w10", window=10, standardise=True,
                                                    epochs=a.epochs, stride=4, seed=a.seed,
@@ -261,7 +271,7 @@ def main(argv: list[str] | None = None) -> int:
                                                    json_out=a.work / "grace_w15_eval.json"))
         # choose the best configuration on the three users (mean fused macro F1 over folds)
         best = None
-        for cfg_name in ("grace_recipe_w5", "grace_w10", "grace_w5_nostd", "grace_w15"):
+        for cfg_name in ("grace_recipe_w5", "grace_w5_abs", "grace_w10", "grace_w5_nostd", "grace_w15"):
             r = res.get(cfg_name)
             if not r or "variants" not in r:
                 continue
@@ -275,7 +285,8 @@ def main(argv: list[str] | None = None) -> int:
                                                       **(rec or {})}, "best": best}
         save()
         if not a.quick and best is not None:
-            run_dir = {"grace_recipe_w5": "grace_w5", "grace_w10": "grace_w10", "grace_w15": "grace_w15",
+            run_dir = {"grace_recipe_w5": "grace_w5", "grace_w5_abs": "grace_w5_abs", "grace_w10": "grace_w10",
+                       "grace_w15": "grace_w15",
                        "grace_w5_nostd": "grace_w5_nostd"}[best["config"]]
             fusion, sm = best["variant"].split("+ema")
             trials = [e for e in ("user1_2", "user3_1", "user6_2") if e in open_file(gfile).episode_ids()]
@@ -290,9 +301,14 @@ def main(argv: list[str] | None = None) -> int:
 
             jfile = a.work / "jigsaws_suturing.h5"
             ingest_jigsaws(jroot, jfile, force=True, labelled_only=True)
-            return _train_eval(jfile, a.work / "jigsaws_w5", window=5, standardise=True, epochs=a.epochs, stride=4,
-                               seed=a.seed, variants=[("max_conf", 0.0), ("max_conf", 0.33), ("max_conf", 1.0)],
-                               json_out=a.work / "jigsaws_eval.json", arm="joint")
+            best_rel = (res.get("grace_side_by_side", {}).get("best") or {}).get("config") != "grace_w5_abs"
+            out = {"features": "window 5, " + ("relative" if best_rel else "absolute") +
+                   " tip positions (the best GRACE configuration's)"}
+            out.update(_train_eval(jfile, a.work / "jigsaws_w5", window=5, standardise=True, epochs=a.epochs,
+                                   stride=4, seed=a.seed, variants=[("max_conf", 0.0), ("max_conf", 0.33),
+                                                                    ("max_conf", 1.0)],
+                                   json_out=a.work / "jigsaws_eval.json", arm="joint", relative=best_rel))
+            return out
 
         timed("jigsaws_suturing", jig)
 

@@ -68,7 +68,7 @@ STEP_SCALE_M = 0.5e-3  # camera frame: the ECM's displacement per tick in units 
 class Model(nn.Module):
     def __init__(self, cfg: Config):
         super().__init__()
-        if cfg.input_frame not in ("absolute", "camera", "camera_axes"):
+        if cfg.input_frame not in ("absolute", "camera", "camera_axes", "camera_ins"):
             raise ValueError(f"input_frame must be 'absolute' or 'camera', got {cfg.input_frame!r}")
         self.cfg = cfg
         h = cfg.hidden
@@ -116,6 +116,20 @@ class Model(nn.Module):
             ya = torch.cross(z, xa, dim=-1)
             rot = lambda v: torch.stack([(v * xa).sum(-1), (v * ya).sum(-1), (v * z).sum(-1)], -1)  # noqa: E731
             r1, r2, de = rot(r1), rot(r2), rot(de)
+        elif self.cfg.input_frame == "camera_ins":
+            # the same axes; midpoint (3), lateral half-separation (2), insertion (1), last step (3)
+            kz = e - self._keyhole
+            ins = torch.linalg.norm(kz, dim=-1, keepdim=True)
+            z = kz / ins.clamp_min(1e-9)
+            hint = torch.zeros_like(z)
+            hint[..., 0] = 1.0
+            xa = hint - (hint * z).sum(-1, keepdim=True) * z
+            xa = xa / torch.linalg.norm(xa, dim=-1, keepdim=True).clamp_min(1e-9)
+            ya = torch.cross(z, xa, dim=-1)
+            rot = lambda v: torch.stack([(v * xa).sum(-1), (v * ya).sum(-1), (v * z).sum(-1)], -1)  # noqa: E731
+            mid, half = rot(0.5 * (r1 + r2)), rot(0.5 * (r1 - r2))
+            return torch.cat([mid / REL_SCALE_M, half[..., :2] / REL_SCALE_M, ins / REL_SCALE_M,
+                              rot(de) / STEP_SCALE_M], -1)
         return torch.cat([r1 / REL_SCALE_M, r2 / REL_SCALE_M, de / STEP_SCALE_M], -1)
 
     def inputs(self, x: torch.Tensor, x_prev: torch.Tensor | None = None):
