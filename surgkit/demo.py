@@ -16,7 +16,7 @@ from pathlib import Path
 # (title, "module:function")
 STEPS: list[tuple[str, str]] = [
     ("foundation: synthetic sample -> HDF5 -> data info/validate", "surgkit.data.sample:demo_step"),
-    ("camera (seed 000): synth 4 min -> train dense + GRU briefly -> euclid scores", "surgkit.eval.camera:demo_step"),
+    ("camera (seed 000): synth 10 min -> train dense + GRU briefly -> euclid scores", "surgkit.eval.camera:demo_step"),
     ("gestures (GRACE): synth suturing -> per-arm LSTMs, one LOUO fold -> online macro F1", "surgkit.eval.gesture:demo_step"),
     ("closed loop (MuJoCo): static/autocamera/scan (+dense/gru demo checkpoints) on 8 s of synthetic motion", "surgkit.sim.demo:demo_step"),
 ]

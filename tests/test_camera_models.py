@@ -162,7 +162,7 @@ def test_resume_continues_exactly(camfile, tmp_path):
 
     for name, mc in (("gru", {"input_frame": "camera_axes"}), ("dense", {})):
         cfg = dict(lr=1e-3, batch_size=4 if name == "gru" else 64, windows_per_epoch=400 if name == "gru" else 0,
-                   valid_windows=400, rollout_p=0.5)
+                   valid_windows=400, rollout_p=0.5, active_weight=5.0 if name == "gru" else 1.0)
         # epoch 2 of the GRU is the first with DAgger rollouts, so resume must restore those too
         train(name, camfile, tmp_path / f"{name}_full", seed=3, cfg=TrainConfig(epochs=2, **cfg), model_config=mc)
         train(name, camfile, tmp_path / f"{name}_part", seed=3, cfg=TrainConfig(epochs=1, **cfg), model_config=mc)

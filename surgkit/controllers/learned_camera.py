@@ -14,7 +14,8 @@ GRU modes:
 * ``windowed``: keep the last 50 rows and re-run the whole window through torch
   each tick, as the paper did.
 
-Neither is ever blind: on the first tick the history is primed with copies of
+The output is held inside the ECM's insertion range (0.255 m from the keyhole),
+as the robot's joint limit would hold it. Neither is ever blind: on the first tick the history is primed with copies of
 the first row (the same padding training used), so there is an output from tick
 0, where the paper's GRU lost 72 frames filling its buffer.
 """
@@ -27,7 +28,7 @@ from typing import Any
 import numpy as np
 
 from ..errors import SurgkitError
-from ..camera import KEYHOLE_M
+from ..camera import ECM_INSERTION_RANGE_M, KEYHOLE_M
 from ..models.gru import REL_SCALE_M, STEP_SCALE_M
 
 
@@ -143,6 +144,8 @@ class GRUPolicy:
         self._d3 = np.zeros(H, f32)
         self._y = np.zeros(3, f32)
         self._kx, self._ky, self._kz = (float(v) for v in KEYHOLE_M)
+        self._keyhole = np.asarray(KEYHOLE_M, dtype=np.float64)
+        self._ins_hi = float(ECM_INSERTION_RANGE_M[1])
         self._prev_e: tuple[float, float, float] | None = None
         self._started = False
         self.last: np.ndarray | None = None
@@ -275,6 +278,12 @@ class GRUPolicy:
         self._started = True
         d = raw.astype(np.float64) * self.cfg.out_scale_m
         out = ecm_prev + d if self.cfg.residual else d
+        # the ECM cannot leave its insertion range (ECM.json [0, 0.255] m): clamp as its joint limit would
+        k = self._keyhole
+        v = out - k
+        ins = float(np.sqrt(v @ v))
+        if ins > self._ins_hi:
+            out = k + v * (self._ins_hi / ins)
         self.last = out
         return out
 

@@ -232,13 +232,16 @@ def evaluate(checkpoint, data, split=None, episodes=None, json_out=None, plot=No
 # ---------------------------------------------------------------- demo and reproduce glue
 
 def demo_step(out: Path, ckpt: Path, seed: int) -> dict:
-    """``make demo``: 4 min of simulated data -> short dense and GRU training -> euclid scores."""
+    """``make demo``: 10 min of simulated data -> short dense and GRU training -> euclid scores.
+
+    10 minutes (10 episodes) is the smallest file whose stratified test split holds an
+    autocamera episode, which the GRU's rollout score needs."""
     from ..synth.camera import generate
     from ..train.camera import TrainConfig, train
 
     out, ckpt = Path(out), Path(ckpt)
     data = out / "camera_demo.h5"
-    generate(data, 4.0, seed, force=True)
+    generate(data, 10.0, seed, force=True)
     d = train("dense", data, ckpt / "camera_dense", seed=seed, force=True,
               cfg=TrainConfig(lr=1e-3, epochs=3, batch_size=256, normalize=True))
     g = train("gru", data, ckpt / "camera_gru", seed=seed, force=True, model_config={"input_frame": "camera_axes"},
@@ -251,7 +254,7 @@ def demo_step(out: Path, ckpt: Path, seed: int) -> dict:
             "dense_pan_tilt_within_10mm": round(rd["pan_tilt"]["within_10mm"], 3),
             "gru_within_1mm": round(rg["within_1mm"], 4),
             "gru_active_persistence_ratio": round(rg["active"]["persistence_ratio"] or 0, 2),
-            "gru_rollout_mean_mm": round(rg.get("rollout", {}).get("mean_mm", float("nan")), 2),
+            "gru_rollout_mean_mm": round(rg["rollout"]["mean_mm"], 2) if "rollout" in rg else None,
             "train_windows_per_s": {"dense": round(d["windows_per_s"]), "gru": round(g["windows_per_s"])}}
 
 

@@ -158,6 +158,10 @@ def raw_features(streams: Mapping[str, np.ndarray], spec: FeatureSpec, *, where:
             a = np.asarray(a, dtype=np.float64).reshape(len(a), -1)
             if a.shape[1] != width:
                 raise SurgkitError(f"stream has {a.shape[1]} columns, expected {width}", path=where, field=name)
+            if suffix == "quat_xyzw" and spec.groups == "jigsaws":
+                # q and -q are one rotation; JIGSAWS trials of one surgeon come with either sign
+                # (e.g. F001 vs F004), so use one sign per rotation (w >= 0), frame by frame
+                a = np.where(a[:, 3:4] < 0, -a, a)
             n = len(a) if n is None else n
             cols.append(a)
     d = streams.get(S.TOOL_DISTANCE)

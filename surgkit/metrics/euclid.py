@@ -83,7 +83,9 @@ def histogram_png(err_mm: np.ndarray, path: str | Path, title: str, max_mm: floa
 
     e = np.asarray(err_mm, float)
     top = float(max_mm if max_mm is not None else max(12.0, np.percentile(e, 99.5) if e.size else 12.0))
-    edges = np.linspace(0.0, top, bins + 1)
+    # a bin width that divides 1 mm, so the 1 mm and 1 cm marks fall on bin edges
+    width = next((w for w in (0.01, 0.02, 0.05, 0.1, 0.2, 0.25, 0.5) if w >= top / bins), 1.0)
+    edges = np.arange(0.0, top + width, width)
     counts, _ = np.histogram(np.clip(e, 0, top), edges)
     centers, width = 0.5 * (edges[1:] + edges[:-1]), edges[1] - edges[0]
     colors = np.where(edges[1:] <= 1.0 + 1e-9, "tab:red", np.where(edges[1:] <= 10.0 + 1e-9, "tab:green", "tab:gray"))

@@ -82,6 +82,8 @@ class TrainConfig:
         model's own free-running output, labelled with the teacher's recorded ECM (DAgger-style).
     :param rollout_gain: fraction of the gap to the teacher's run the label closes per tick.
     :param rollout_leash_mm: the free run is kept within this distance of the teacher's (mm).
+    :param active_weight: GRU loss weight of frames where the teacher acts (``teacher_active``:
+        re-aim or zoom); 1 is plain MSE. These few frames are where copying the history fails.
     :param max_minutes: stop after the epoch that would overrun this wall-clock budget (0: none).
     :param threads: torch CPU threads.
     """
@@ -101,6 +103,7 @@ class TrainConfig:
     rollout_p: float = 0.5
     rollout_gain: float = 0.1
     rollout_leash_mm: float = 3.0
+    active_weight: float = 1.0
     max_minutes: float = 0.0
     threads: int = 1
 
@@ -201,13 +204,15 @@ def gru_rows(psm1: np.ndarray, psm2: np.ndarray, ecm: np.ndarray) -> np.ndarray:
 class GRUData:
     """All rows of a split, each episode padded at its start by ``pad`` copies of its first row."""
 
-    def __init__(self, episodes: Sequence[CameraEpisode], pad: int):
-        rows, tgt, ends, starts, lens = [], [], [], [], []
+    def __init__(self, episodes: Sequence[CameraEpisode], pad: int, active_weight: float = 1.0):
+        rows, tgt, ends, starts, lens, wts = [], [], [], [], [], []
         off = 0
         for ep in episodes:
             r = gru_rows(ep.psm1, ep.psm2, ep.ecm)
             r = np.concatenate([np.repeat(r[:1], pad, 0), r], 0)
             y = np.concatenate([np.repeat(ep.ecm[:1], pad, 0), ep.ecm], 0)
+            act = np.asarray(ep.streams.get("teacher_active", np.zeros(ep.n))).reshape(-1) > 0
+            wts.append(np.concatenate([np.ones(pad), np.where(act, active_weight, 1.0)]))
             rows.append(r)
             tgt.append(y)
             ends.append(off + pad + np.arange(ep.n))  # padded index of every real frame
@@ -216,6 +221,7 @@ class GRUData:
             off += len(r)
         self.rows = np.concatenate(rows).astype(np.float64)
         self.target = np.concatenate(tgt).astype(np.float64)
+        self.weight = np.concatenate(wts).astype(np.float32)
         self.ends = np.concatenate(ends)
         self.ep_start, self.ep_len = np.array(starts), np.array(lens)
 
@@ -362,7 +368,8 @@ def train(model_name: str, data: str | Path, out: str | Path, *, seed: int = 0, 
     train_ids, valid_ids, split_name = resolve_splits(data, model_name, split, seed)
     if resume:
         train_ids, valid_ids = payload["extra"]["train_episodes"], payload["extra"]["valid_episodes"]
-    tr_eps, va_eps = load_episodes(data, train_ids), load_episodes(data, valid_ids)
+    extras = ("teacher_active",) if cfg.active_weight != 1.0 else ()
+    tr_eps, va_eps = load_episodes(data, train_ids, extras=extras), load_episodes(data, valid_ids)
 
     rng = np.random.default_rng(seed)
     norm: dict[str, list[float]] = {}
@@ -380,7 +387,7 @@ def train(model_name: str, data: str | Path, out: str | Path, *, seed: int = 0, 
         n_train_total = len(xtr)
     else:
         pad = mcfg.window - 1
-        gtr, gva = GRUData(tr_eps, pad), GRUData(va_eps, pad)
+        gtr, gva = GRUData(tr_eps, pad, cfg.active_weight), GRUData(va_eps, pad)
         seg = min(cfg.segment_len, int(gtr.ep_len.min()), int(gva.ep_len.min()))
         if seg < mcfg.window:
             raise SurgkitError(f"episodes are too short for a {mcfg.window}-step window", path=data, field="episodes")
@@ -507,6 +514,7 @@ def train(model_name: str, data: str | Path, out: str | Path, *, seed: int = 0, 
             scored_t = torch.from_numpy(scored)
             for sl in _batches(n_seg, cfg.batch_size):
                 xb_np, yb_np = gtr.segments(starts[sl], seg)
+                wb = torch.from_numpy(gtr.weight[starts[sl][:, None] + np.arange(seg)[None, :]])
                 if epoch > 1 and cfg.rollout_p > 0 and rng.random() < cfg.rollout_p:
                     # DAgger-style: the model's own history, the teacher's recorded ECM as the label
                     clean = xb_np[..., 6:9]
@@ -530,7 +538,11 @@ def train(model_name: str, data: str | Path, out: str | Path, *, seed: int = 0, 
                     if not bool(m.any()):
                         continue
                     err = (raw - yb[:, c0:c1])[:, m]
-                    loss = torch.mean(err ** 2)  # MSE on the scored steps
+                    if cfg.active_weight != 1.0:
+                        w = wb[:, c0:c1][:, m].unsqueeze(-1)
+                        loss = torch.sum(w * err ** 2) / (3 * torch.sum(w))  # weighted MSE
+                    else:
+                        loss = torch.mean(err ** 2)  # MSE on the scored steps
                     opt.zero_grad(set_to_none=True)
                     loss.backward()
                     opt.step()
