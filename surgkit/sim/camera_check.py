@@ -54,7 +54,10 @@ def build_controller(name: str, checkpoint: str | Path | None = None) -> Policy:
     if checkpoint is not None:
         from ..train.checkpoint import resolve
 
-        resolve(checkpoint)  # a missing checkpoint is the user's mistake: one line, exit 2
+        cp = Path(checkpoint)
+        # a gesture run directory (per-arm models in fold sub-folders) is checked by its controller
+        if not (cp.is_dir() and (cp / "gesture_run.json").exists()):
+            resolve(checkpoint)  # a missing checkpoint is the user's mistake: one line, exit 2
         if not accepts:
             raise SurgkitError(f"controller {name!r} takes no --checkpoint", field="--checkpoint")
         kwargs["checkpoint"] = checkpoint

@@ -141,7 +141,7 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--synthetic-episodes", type=int, default=4, help="at most this many synthetic test episodes")
     ap.add_argument("--grace-trials", type=int, default=5, help="at most this many GRACE trials (>= 3)")
     ap.add_argument("--seconds", type=float, default=None, help="cap every episode at S seconds")
-    ap.add_argument("--grace-run", type=Path, default=Path("data/reproduce_gestures/grace_w5"),
+    ap.add_argument("--grace-run", type=Path, default=Path("data/reproduce_gestures/grace_w5_abs"),
                     help="gesture run (LOUO folds) for the grace controller; without it recorded labels drive it")
     ap.add_argument("--seed", type=int, default=0)
     args = ap.parse_args(argv)
