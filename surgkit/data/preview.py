@@ -31,12 +31,9 @@ PALETTE = [(75, 25, 230), (75, 180, 60), (25, 225, 255), (200, 130, 0), (48, 130
 GREY = (110, 110, 110)
 
 
-def _cv2():
-    os.environ.setdefault("OPENCV_LOG_LEVEL", "ERROR")
-    os.environ.setdefault("OPENCV_FFMPEG_LOGLEVEL", "-8")
-    import cv2
 
-    return cv2
+
+from .readers.video import _cv2  # noqa: E402  (quiet OpenCV import, shared)
 
 
 @dataclass
