@@ -248,8 +248,15 @@ def demo_step(out: Path, ckpt: Path, seed: int) -> dict:
               cfg=TrainConfig(lr=1e-3, epochs=3, batch_size=16, normalize=True, windows_per_epoch=12_000, rollout_p=0.3,
                               valid_windows=6_000))
     quiet = lambda m: None  # noqa: E731
-    rd = evaluate(ckpt / "camera_dense", data, split="test", log=quiet)
-    rg = evaluate(ckpt / "camera_gru", data, split="gru/test", log=quiet, rollout_episodes=1)
+    rd = evaluate(ckpt / "camera_dense", data, split="test", log=quiet, plot=out / "camera_dense_euclid.png")
+    rg = evaluate(ckpt / "camera_gru", data, split="gru/test", log=quiet, rollout_episodes=1,
+                  plot=out / "camera_gru_euclid.png")
+    import json
+
+    from ..fileio import write_text_atomic
+
+    for name, r in (("dense", rd), ("gru", rg)):
+        write_text_atomic(out / f"camera_{name}_euclid.json", json.dumps(r, indent=2, default=float) + "\n")
     return {"test_frames": rd["n"], "dense_within_10mm": round(rd["within_10mm"], 3),
             "dense_pan_tilt_within_10mm": round(rd["pan_tilt"]["within_10mm"], 3),
             "gru_within_1mm": round(rg["within_1mm"], 4),

@@ -36,15 +36,24 @@ def demo_step(out: Path, ckpt: Path, seed: int) -> dict[str, Any]:
     ckpts = _learned_checkpoints(ckpt)
     names = ["static", "autocamera", "scan"] + [n for n in ("dense", "gru") if n in ckpts]
     summary: dict[str, Any] = {"episode": eid, "seconds": 8.0}
+    results: dict[str, Any] = {}
     for name in names:
         video = out / "closed_loop_autocamera.mp4" if name == "autocamera" else None
         r = run_camera_check(name, data, episodes=[eid], seconds=8.0, checkpoint=ckpts.get(name),
                              policy=build_controller(name, ckpts.get(name)), sim=sim, seed=seed,
                              video=video, video_size=(160, 120), force=True)
+        results[name] = r
         summary[name] = (f"any {100 * r['frac_any_tool_in_view']:.1f}% both {100 * r['frac_both_tools_in_view']:.1f}% "
                          f"blind {r['blind_frames']} path {r['ecm_path_m']:.3f} m offset {r['mean_tool_offset_px']:.0f} px "
                          f"{r['realtime_factor']:.1f}x real time")
     summary["video"] = str(out / "closed_loop_autocamera.mp4")
+    import json
+
+    from ..fileio import write_text_atomic
+
+    js = out / "closed_loop.json"
+    write_text_atomic(js, json.dumps(results, indent=2, default=float) + "\n")
+    summary["json"] = str(js)
     missing = [n for n in ("dense", "gru") if n not in ckpts]
     if missing:
         summary["skipped"] = f"{', '.join(missing)}: no demo checkpoint under {ckpt}"
