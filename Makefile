@@ -76,8 +76,8 @@ reproduce-camera: venv
 	$(SURGKIT) train dense --data $(CAM_BENCH) --out $(CAM_RUNS)/dense --seed 0 --lr 1e-3 --batch-size 256 \
 		--normalize --epochs 10 --windows-per-epoch 250000 --valid-windows 50000 --max-minutes 5 --force
 	$(SURGKIT) train gru --data $(CAM_BENCH) --out $(CAM_RUNS)/gru --seed 0 --lr 1e-3 --batch-size 16 \
-		--normalize --input-frame camera_axes --rollout-p 0.3 --epochs 40 --windows-per-epoch 250000 \
-		--valid-windows 30000 --max-minutes 24 --force
+		--normalize --input-frame camera_axes --rollout-p 0.7 --rollout-leash-mm 30 --active-weight 20 --epochs 40 --windows-per-epoch 250000 \
+		--valid-windows 30000 --max-minutes 20 --force
 	$(SURGKIT) eval --metric euclid --checkpoint $(CAM_RUNS)/dense --data $(CAM_BENCH) --split test \
 		--json-out data/reproduce_camera_dense_test.json
 	$(SURGKIT) eval --metric euclid --checkpoint $(CAM_RUNS)/dense --data $(CAM_SEED1) \

@@ -12,7 +12,8 @@ from .train import app
 def _train(model: str, data: Path, split: Optional[str], out: Path, seed: int, lr: float, epochs: int,
            batch_size: int, patience: int, normalize: bool, resume: bool, windows_per_epoch: int,
            valid_windows: int, ecm_noise_p: float, ecm_noise_mm: float, threads: int, force: bool,
-           input_frame: str | None, rollout_p: float, max_minutes: float, active_weight: float) -> None:
+           input_frame: str | None, rollout_p: float, max_minutes: float, active_weight: float,
+           rollout_leash_mm: float = 3.0) -> None:
     import json
 
     from ..train.camera import TrainConfig, train
@@ -22,7 +23,8 @@ def _train(model: str, data: Path, split: Optional[str], out: Path, seed: int, l
     cfg = TrainConfig(lr=lr, epochs=epochs, batch_size=batch_size, patience=patience, normalize=normalize,
                       windows_per_epoch=windows_per_epoch, valid_windows=valid_windows,
                       ecm_noise_p=ecm_noise_p, ecm_noise_mm=ecm_noise_mm, threads=threads,
-                      rollout_p=rollout_p, max_minutes=max_minutes, active_weight=active_weight)
+                      rollout_p=rollout_p, max_minutes=max_minutes, active_weight=active_weight,
+                      rollout_leash_mm=rollout_leash_mm)
     mc = {"input_frame": input_frame} if (model == "gru" and input_frame is not None) else {}
     summary = train(model, data, out, seed=seed, split=split, cfg=cfg, resume=resume, force=force, model_config=mc,
                     log=lambda m: con.print(m, highlight=False))
@@ -46,6 +48,7 @@ def _command(model: str, doc: str):
         ecm_noise_p: float = typer.Option(0.0, "--ecm-noise-p", help="GRU: fraction of segments trained on a perturbed ECM history (closed-loop stability)."),
         ecm_noise_mm: float = typer.Option(0.5, "--ecm-noise-mm", help="GRU: std (mm) of the slow ECM-history perturbation."),
         rollout_p: float = typer.Option(0.5, "--rollout-p", help="GRU: fraction of batches (from epoch 2) trained on the model's own free-running ECM history, labelled by the teacher (DAgger-style)."),
+        rollout_leash_mm: float = typer.Option(3.0, "--rollout-leash-mm", help="GRU: the free-running ECM history is kept within this distance (mm) of the teacher's; a wider leash teaches recovery from larger errors."),
         active_weight: float = typer.Option(1.0, "--active-weight", help="GRU: loss weight of frames where the teacher re-aims or zooms (teacher_active); 1 = plain MSE."),
         max_minutes: float = typer.Option(0.0, "--max-minutes", help="Wall-clock budget: stop (checkpoint kept, resumable) before an epoch that would overrun it; 0 = none."),
         threads: int = typer.Option(1, "--threads", help="torch CPU threads."),
@@ -53,7 +56,8 @@ def _command(model: str, doc: str):
         force: bool = typer.Option(False, "--force", help="Overwrite an existing run in --out."),
     ) -> None:
         _train(model, data, split, out, seed, lr, epochs, batch_size, patience, normalize, resume,
-               windows_per_epoch, valid_windows, ecm_noise_p, ecm_noise_mm, threads, force, input_frame, rollout_p, max_minutes, active_weight)
+               windows_per_epoch, valid_windows, ecm_noise_p, ecm_noise_mm, threads, force, input_frame, rollout_p, max_minutes, active_weight,
+               rollout_leash_mm)
 
     cmd.__doc__ = doc
     return cmd
