@@ -40,6 +40,26 @@ import torch
 from torch import nn
 
 
+def _endoscope_axes(kz: "torch.Tensor"):
+    """Rotation into the endoscope's own axes (torch twin of ``camera.look_rotation``).
+
+    z runs from the keyhole through the tip (``kz`` = tip - keyhole), x is as close to world +x as
+    possible. Returns ``(rot, insertion)``: ``rot(v)`` expresses world vectors in those axes.
+    """
+    ins = torch.linalg.norm(kz, dim=-1, keepdim=True)
+    z = kz / ins.clamp_min(1e-9)
+    hint = torch.zeros_like(z)
+    hint[..., 0] = 1.0
+    xa = hint - (hint * z).sum(-1, keepdim=True) * z
+    xa = xa / torch.linalg.norm(xa, dim=-1, keepdim=True).clamp_min(1e-9)
+    ya = torch.cross(z, xa, dim=-1)
+
+    def rot(v: "torch.Tensor") -> "torch.Tensor":
+        return torch.stack([(v * xa).sum(-1), (v * ya).sum(-1), (v * z).sum(-1)], -1)
+
+    return rot, ins
+
+
 @dataclass
 class Config:
     """Architecture of the GRU camera network.
@@ -106,27 +126,11 @@ class Model(nn.Module):
         e = x[..., 6:9]
         r1, r2, de = x[..., 0:3] - e, x[..., 3:6] - e, e - prev[..., 6:9]
         if self.cfg.input_frame == "camera_axes":
-            # the endoscope's own axes: z from the keyhole through the tip, x towards world +x
-            z = e - self._keyhole
-            z = z / torch.linalg.norm(z, dim=-1, keepdim=True).clamp_min(1e-9)
-            hint = torch.zeros_like(z)
-            hint[..., 0] = 1.0
-            xa = hint - (hint * z).sum(-1, keepdim=True) * z
-            xa = xa / torch.linalg.norm(xa, dim=-1, keepdim=True).clamp_min(1e-9)
-            ya = torch.cross(z, xa, dim=-1)
-            rot = lambda v: torch.stack([(v * xa).sum(-1), (v * ya).sum(-1), (v * z).sum(-1)], -1)  # noqa: E731
+            rot, _ = _endoscope_axes(e - self._keyhole)
             r1, r2, de = rot(r1), rot(r2), rot(de)
         elif self.cfg.input_frame == "camera_ins":
             # the same axes; midpoint (3), lateral half-separation (2), insertion (1), last step (3)
-            kz = e - self._keyhole
-            ins = torch.linalg.norm(kz, dim=-1, keepdim=True)
-            z = kz / ins.clamp_min(1e-9)
-            hint = torch.zeros_like(z)
-            hint[..., 0] = 1.0
-            xa = hint - (hint * z).sum(-1, keepdim=True) * z
-            xa = xa / torch.linalg.norm(xa, dim=-1, keepdim=True).clamp_min(1e-9)
-            ya = torch.cross(z, xa, dim=-1)
-            rot = lambda v: torch.stack([(v * xa).sum(-1), (v * ya).sum(-1), (v * z).sum(-1)], -1)  # noqa: E731
+            rot, ins = _endoscope_axes(e - self._keyhole)
             mid, half = rot(0.5 * (r1 + r2)), rot(0.5 * (r1 - r2))
             return torch.cat([mid / REL_SCALE_M, half[..., :2] / REL_SCALE_M, ins / REL_SCALE_M,
                               rot(de) / STEP_SCALE_M], -1)
