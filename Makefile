@@ -87,5 +87,5 @@ reproduce-camera: venv
 	$(SURGKIT) eval --metric euclid --checkpoint $(CAM_RUNS)/gru --data $(CAM_SEED1) \
 		--json-out data/reproduce_camera_gru_seed1.json
 	$(SURGKIT) bench latency --checkpoint-dense $(CAM_RUNS)/dense --checkpoint-gru $(CAM_RUNS)/gru \
-		--data $(CAM_BENCH) --json-out data/reproduce_camera_latency.json
+		--data $(CAM_BENCH) --json-out data/reproduce_camera_latency.json --force
 	$(PY) -m surgkit.eval.camera summary data data/.reproduce_camera_t0 data/reproduce_camera.json

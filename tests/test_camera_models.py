@@ -215,6 +215,10 @@ def test_policies_from_the_registry_and_latency_bench(trained, tmp_path):
                            "--json-out", tmp_path / "lat.json")
     assert code == 0, err
     r = json.loads((tmp_path / "lat.json").read_text())
-    for k in ("dense_ms", "gru_windowed_ms", "gru_streaming_ms", "streaming_speedup"):
+    for k in ("dense_ms", "gru_windowed_ms", "gru_streaming_ms", "streaming_speedup", "dense_cold_ms"):
         assert r[k] > 0
-    assert r["detail"]["gru_streaming"]["n"] == 30
+    # 230 ticks in blocks of 50: tick 200 opens a block, so 29 warm ticks and 1 cold one are timed
+    assert r["detail"]["gru_streaming"]["n"] == 29 and r["block_ticks"] == 50
+    # an existing result is kept unless --force
+    code, _, err = run_cli("bench", "latency", "--ticks", "30", "--json-out", tmp_path / "lat.json")
+    assert code == 2 and "--force" in err

@@ -9,9 +9,15 @@ Policy objects the offline eval and the closed loop use:
 * for reference, the same dense and streaming steps through torch
   (``dense_torch_ms``, ``gru_streaming_torch_ms``), which is why the policies use numpy.
 
-All variants see the same observation on the same tick, interleaved, so load
-changes on a shared machine hit them alike and the speed-up is measured in one
-run. The streaming and windowed GRU outputs on that stream are compared
+All variants see the same observations, interleaved in blocks of ``block``
+(50) ticks: each variant runs the block's ticks in order, then the next variant
+runs the same ticks. Load changes on a shared machine hit them alike and the
+speed-up is measured in one run, while each variant runs with its weights in
+cache, as a dedicated control loop would. The first tick of each block runs
+right after the other variants evicted that cache; those ticks are reported
+apart as ``cold_ms`` (per variant), not mixed into the medians. (Interleaving
+every single tick instead measures a cold cache every time: dense 0.07 ms
+instead of 0.03 ms on this machine.) The streaming and windowed GRU outputs on that stream are compared
 (teacher-forced ECM history) to measure, not assume, their agreement.
 """
 from __future__ import annotations
@@ -64,7 +70,7 @@ def _obs_stream(data: str | Path | None, ticks: int, seed: int) -> tuple[np.ndar
 
 
 def run(checkpoint_dense: str | Path | None = None, checkpoint_gru: str | Path | None = None, *,
-        data: str | Path | None = None, ticks: int = 3000, warmup: int = 200, seed: int = 0) -> dict:
+        data: str | Path | None = None, ticks: int = 3000, warmup: int = 200, seed: int = 0, block: int = 50) -> dict:
     import torch
     from threadpoolctl import threadpool_limits
 
@@ -113,20 +119,25 @@ def run(checkpoint_dense: str | Path | None = None, checkpoint_gru: str | Path |
     times: dict[str, list[int]] = {k: [] for k in variants}
     outs_w, outs_s = np.empty((n, 3)), np.empty((n, 3))
     clock = time.perf_counter_ns
+    cold: dict[str, list[int]] = {k: [] for k in variants}
+    obs_all = [{"psm1_tip_m": p1[t], "psm2_tip_m": p2[t], "ecm_tip_m": ecm[t - 1] if t else ecm[0]} for t in range(n)]
     with threadpool_limits(limits=1):
-        for t in range(n):
-            obs = {"psm1_tip_m": p1[t], "psm2_tip_m": p2[t], "ecm_tip_m": ecm[t - 1] if t else ecm[0]}
+        for b0 in range(0, n, block):
             for k, fn in variants.items():
-                t0 = clock()
-                y = fn(obs)
-                dt = clock() - t0
-                if t >= warmup:
-                    times[k].append(dt)
-                if k == "gru_windowed":
-                    outs_w[t] = y
-                elif k == "gru_streaming":
-                    outs_s[t] = y
+                for t in range(b0, min(n, b0 + block)):
+                    t0 = clock()
+                    y = fn(obs_all[t])
+                    dt = clock() - t0
+                    if t >= warmup:
+                        (cold if t == b0 else times)[k].append(dt)
+                    if k == "gru_windowed":
+                        outs_w[t] = y
+                    elif k == "gru_streaming":
+                        outs_s[t] = y
     st = {k: _stats(v) for k, v in times.items()}
+    for k, v in cold.items():
+        if v:
+            st[k]["cold_ms"] = _stats(v)["median_ms"]
     diff = 1000 * np.linalg.norm(outs_w - outs_s, axis=1)
     res = {
         "dense_ms": st["dense"]["median_ms"], "gru_windowed_ms": st["gru_windowed"]["median_ms"],
@@ -140,7 +151,8 @@ def run(checkpoint_dense: str | Path | None = None, checkpoint_gru: str | Path |
                                      "max": float(np.max(diff)), "n": int(n)},
         "targets_ms": {"dense": 0.05, "gru_streaming": 0.2},
         "paper_ms": {"dense": 2.0, "gru": 33.0, "hardware": "GTX 1060 via Keras (seed 000 Table 2)"},
-        "ticks": n - warmup, "warmup_ticks": warmup, "threads": 1, "observations": src,
+        "dense_cold_ms": st["dense"].get("cold_ms"), "gru_streaming_cold_ms": st["gru_streaming"].get("cold_ms"),
+        "ticks": n - warmup, "warmup_ticks": warmup, "block_ticks": block, "threads": 1, "observations": src,
         "checkpoint_dense": dense_src, "checkpoint_gru": gru_src,
         "cpu": _cpu_name(), "load_average": list(os.getloadavg()),
     }

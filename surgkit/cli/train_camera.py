@@ -13,18 +13,20 @@ def _train(model: str, data: Path, split: Optional[str], out: Path, seed: int, l
            batch_size: int, patience: int, normalize: bool, resume: bool, windows_per_epoch: int,
            valid_windows: int, ecm_noise_p: float, ecm_noise_mm: float, threads: int, force: bool,
            input_frame: str | None, rollout_p: float, max_minutes: float, active_weight: float,
-           rollout_leash_mm: float = 3.0) -> None:
+           rollout_leash_mm: float = 3.0, rollout_label: str = "gap", lr_final: float = 0.0,
+           rollout_weight: float = 1.0) -> None:
     import json
 
     from ..train.camera import TrainConfig, train
     from ._common import console
 
     con = console()
-    cfg = TrainConfig(lr=lr, epochs=epochs, batch_size=batch_size, patience=patience, normalize=normalize,
+    cfg = TrainConfig(lr=lr, lr_final=lr_final, epochs=epochs, batch_size=batch_size, patience=patience, normalize=normalize,
                       windows_per_epoch=windows_per_epoch, valid_windows=valid_windows,
                       ecm_noise_p=ecm_noise_p, ecm_noise_mm=ecm_noise_mm, threads=threads,
                       rollout_p=rollout_p, max_minutes=max_minutes, active_weight=active_weight,
-                      rollout_leash_mm=rollout_leash_mm)
+                      rollout_leash_mm=rollout_leash_mm, rollout_label=rollout_label,
+                      rollout_weight=rollout_weight)
     mc = {"input_frame": input_frame} if (model == "gru" and input_frame is not None) else {}
     summary = train(model, data, out, seed=seed, split=split, cfg=cfg, resume=resume, force=force, model_config=mc,
                     log=lambda m: con.print(m, highlight=False))
@@ -38,6 +40,7 @@ def _command(model: str, doc: str):
         out: Path = typer.Option(..., "--out", "-o", help="Run directory (model.pt, loss.csv, loss.png)."),
         seed: int = typer.Option(0, "--seed", help="Seed for initialisation, sampling and noise."),
         lr: float = typer.Option(1e-5, "--lr", help="Adam learning rate (paper: 1e-5)."),
+        lr_final: float = typer.Option(0.0, "--lr-final", help="Decay the rate geometrically from --lr (epoch 1) to this (epoch --epochs); 0 keeps it constant."),
         epochs: int = typer.Option(1000, "--epochs", help="Most epochs (total, also on --resume); early stopping usually ends sooner."),
         batch_size: int = typer.Option(50, "--batch-size", help="Frames (dense) or 6 s segments (GRU) per step (paper: 50)."),
         patience: int = typer.Option(10, "--patience", help="Stop after this many epochs without a better validation loss."),
@@ -49,6 +52,8 @@ def _command(model: str, doc: str):
         ecm_noise_mm: float = typer.Option(0.5, "--ecm-noise-mm", help="GRU: std (mm) of the slow ECM-history perturbation."),
         rollout_p: float = typer.Option(0.5, "--rollout-p", help="GRU: fraction of batches (from epoch 2) trained on the model's own free-running ECM history, labelled by the teacher (DAgger-style)."),
         rollout_leash_mm: float = typer.Option(3.0, "--rollout-leash-mm", help="GRU: the free-running ECM history is kept within this distance (mm) of the teacher's; a wider leash teaches recovery from larger errors."),
+        rollout_label: str = typer.Option("gap", "--rollout-label", help="GRU: how free-running rows are labelled: 'gap' (the teacher's recorded step plus 10% of the gap back to its run) or 'expert' (what the autocamera would command from the model's own camera pose; autocamera episodes of a synth camera file only) or 'expert-run' (closed-loop: gradients through the model's own feedback, each 50-row chunk matched to the autocamera's run from the model's state)."),
+        rollout_weight: float = typer.Option(1.0, "--rollout-weight", help="GRU, expert-run: loss weight of the closed-loop batches."),
         active_weight: float = typer.Option(1.0, "--active-weight", help="GRU: loss weight of frames where the teacher re-aims or zooms (teacher_active); 1 = plain MSE."),
         max_minutes: float = typer.Option(0.0, "--max-minutes", help="Wall-clock budget: stop (checkpoint kept, resumable) before an epoch that would overrun it; 0 = none."),
         threads: int = typer.Option(1, "--threads", help="torch CPU threads."),
@@ -57,7 +62,7 @@ def _command(model: str, doc: str):
     ) -> None:
         _train(model, data, split, out, seed, lr, epochs, batch_size, patience, normalize, resume,
                windows_per_epoch, valid_windows, ecm_noise_p, ecm_noise_mm, threads, force, input_frame, rollout_p, max_minutes, active_weight,
-               rollout_leash_mm)
+               rollout_leash_mm, rollout_label, lr_final, rollout_weight)
 
     cmd.__doc__ = doc
     return cmd

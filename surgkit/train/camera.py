@@ -67,6 +67,8 @@ class TrainConfig:
     """Training options (defaults: the paper's, except where the docs say otherwise).
 
     :param lr: Adam learning rate (paper: 1e-5).
+    :param lr_final: with > 0, the rate decays geometrically from ``lr`` at epoch 1 to this at
+        ``epochs`` (a function of the epoch alone, so ``--resume`` follows it exactly); 0: constant.
     :param epochs: most epochs to run (early stopping usually ends sooner).
     :param batch_size: samples per step: frames (dense) or 6 s segments (GRU) (paper: 50).
     :param patience: epochs without a better validation loss before stopping (paper: 10).
@@ -82,6 +84,13 @@ class TrainConfig:
         model's own free-running output, labelled with the teacher's recorded ECM (DAgger-style).
     :param rollout_gain: fraction of the gap to the teacher's run the label closes per tick.
     :param rollout_leash_mm: the free run is kept within this distance of the teacher's (mm).
+    :param rollout_label: how free-running rows are labelled: ``gap`` (the teacher's recorded step
+        plus ``rollout_gain`` of the gap back to its run) or ``expert`` (what the autocamera would
+        command from the model's own camera pose, through the recorded servo lag; autocamera
+        episodes only, see :func:`expert_labels`) or ``expert-run`` (closed-loop training: gradients
+        through the model's own feedback, each ``tbptt`` chunk matched to the autocamera's run from
+        the model's state, see :func:`free_run_chunks`).
+    :param rollout_weight: ``expert-run``: loss weight of the closed-loop batches.
     :param active_weight: GRU loss weight of frames where the teacher acts (``teacher_active``:
         re-aim or zoom); 1 is plain MSE. These few frames are where copying the history fails.
     :param max_minutes: stop after the epoch that would overrun this wall-clock budget (0: none).
@@ -89,6 +98,7 @@ class TrainConfig:
     """
 
     lr: float = 1e-5
+    lr_final: float = 0.0
     epochs: int = 1000
     batch_size: int = 50
     patience: int = 10
@@ -103,6 +113,8 @@ class TrainConfig:
     rollout_p: float = 0.5
     rollout_gain: float = 0.1
     rollout_leash_mm: float = 3.0
+    rollout_label: str = "gap"
+    rollout_weight: float = 1.0
     active_weight: float = 1.0
     max_minutes: float = 0.0
     threads: int = 1
@@ -119,6 +131,7 @@ class CameraEpisode:
     operator: str = ""
     rate_hz: float = 100.0
     streams: dict[str, np.ndarray] = field(default_factory=dict)  # optional extras (ecm_cmd_m, teacher_active)
+    attrs: dict[str, Any] = field(default_factory=dict)
 
     @property
     def n(self) -> int:
@@ -154,7 +167,8 @@ def load_episodes(path: str | Path, ids: Sequence[str] | None = None, extras: Se
                 if s in names:
                     ex[s] = np.asarray(f.stream(eid, s))
             eps.append(CameraEpisode(eid, p1, p2, e, operator=str(attrs.get("operator", "")),
-                                     rate_hz=float(attrs.get("rate_hz", 100.0) or 100.0), streams=ex))
+                                     rate_hz=float(attrs.get("rate_hz", 100.0) or 100.0), streams=ex,
+                                     attrs=dict(attrs)))
         if not eps:
             raise SurgkitError("no episodes to read", path=path, field="episodes")
         return eps
@@ -201,13 +215,229 @@ def gru_rows(psm1: np.ndarray, psm2: np.ndarray, ecm: np.ndarray) -> np.ndarray:
     return np.concatenate([psm1, psm2, prev], 1)
 
 
-class GRUData:
-    """All rows of a split, each episode padded at its start by ``pad`` copies of its first row."""
+# ---------------------------------------------------------------- expert (DAgger) labels
 
-    def __init__(self, episodes: Sequence[CameraEpisode], pad: int, active_weight: float = 1.0):
-        rows, tgt, ends, starts, lens, wts = [], [], [], [], [], []
+# columns of the per-row teacher context: aim direction (3), aim distance from the keyhole,
+# re-aim this tick, both tools still, servo pole a = exp(-dt / tau), autocamera episode
+CTX_COLS = 8
+
+
+def _json_attr(v: Any) -> Any:
+    return json.loads(v) if isinstance(v, (str, bytes)) else v
+
+
+def expert_context(ep: CameraEpisode) -> np.ndarray:
+    """(N, 8) per-frame autocamera state that does not depend on the camera (see CTX_COLS).
+
+    Re-runs the autocamera teacher over the episode's measured tools: its aim point,
+    re-aim ticks and stationarity timers depend on the tools alone, so they hold for
+    any camera pose a model may be in. The run is checked against the recorded
+    ``ecm_cmd_m``, so a file made with other teacher settings is refused, not mislabelled.
+    """
+    from ..camera import KEYHOLE_M
+    from ..controllers.autocamera import AutoCamera, teacher_trace
+
+    tau = ep.attrs.get("ecm_tau_s")
+    if tau is None or "ecm_cmd_m" not in ep.streams:
+        raise SurgkitError(f"episode {ep.id!r}: expert labels need the synth camera's ecm_tau_s attribute "
+                           "and ecm_cmd_m stream", field="ecm_cmd_m")
+    keyhole = np.asarray(_json_attr(ep.attrs.get("keyhole_m", list(KEYHOLE_M))), float)
+    cmd = np.asarray(ep.streams["ecm_cmd_m"], float)
+    tr = teacher_trace(AutoCamera(rate_hz=ep.rate_hz, keyhole_m=keyhole), ep.psm1, ep.psm2, cmd[0])
+    dev = float(np.max(np.abs(tr["cmd"] - cmd)))
+    if dev > 1e-7:
+        raise SurgkitError(f"episode {ep.id!r}: the autocamera does not reproduce the recorded command "
+                           f"(max {dev * 1e3:.3g} mm apart); expert labels need the default teacher", field="ecm_cmd_m")
+    g = tr["aim"] - keyhole
+    L = np.linalg.norm(g, axis=1, keepdims=True)
+    a = math.exp(-1.0 / (float(tau) * ep.rate_hz)) if float(tau) > 0 else 0.0
+    n = ep.n
+    return np.concatenate([g / L, L, tr["reaim"][:, None], tr["still"][:, None], np.full((n, 1), a),
+                           np.ones((n, 1))], 1)
+
+
+def expert_labels(x: np.ndarray, ctx: np.ndarray, keyhole_m: np.ndarray | None = None) -> np.ndarray:
+    """What the autocamera would make the recorded ECM do next, from the ECM history in ``x``.
+
+    ``x`` (B, S, 9) rows ``[psm1(k), psm2(k), ecm(k-1)]`` whose ECM column may be a
+    model's own output; ``ctx`` (B, S, 8) from :func:`expert_context`. Returns the
+    label for ``ecm(k)`` at every row (B, S, 3), in metres:
+
+    1. the command the history implies, by inverting the servo lag
+       ``e(k) = a e(k-1) + (1 - a) c(k)``: ``c(k-1) = (e(k-1) - a e(k-2)) / (1 - a)``;
+    2. its direction is kept, unless the teacher re-aims at k (then: the tools' midpoint);
+    3. the zoom rule on that camera (both tools still; in below ``inner``, out beyond
+       ``outer``, 1 mm per tick) and the clamps, as in :class:`AutoCamera.tick`;
+    4. back through the servo: ``a e(k-1) + (1 - a) c(k)``.
+
+    On the teacher's own noise-free history this reproduces the recording exactly (tested);
+    from any other history it says how the teacher would carry on from there, which is a
+    label the model can read from its inputs (unlike the gap to a run it cannot see).
+    """
+    from ..camera import CAMERA_DISTANCE_RANGE_M, DEFAULT_CAMERA, KEYHOLE_M
+    from ..controllers.autocamera import VIEW_INSERTION_RANGE_M, AutoCamera
+
+    K = np.asarray(KEYHOLE_M if keyhole_m is None else keyhole_m, float)
+    t = AutoCamera()
+    fxw = DEFAULT_CAMERA.fx / DEFAULT_CAMERA.width_px
+    e1 = x[..., 6:9]
+    e2 = np.concatenate([e1[:, :1], e1[:, :-1]], 1)
+    a = ctx[..., 6:7]
+    c = (e1 - a * e2) / (1.0 - a)
+    g = c - K
+    cins = np.linalg.norm(g, axis=-1, keepdims=True)
+    d = np.where(ctx[..., 4:5] > 0.5, ctx[..., 0:3], g / np.maximum(cins, 1e-12))
+    cam = K + cins * d
+    r = np.zeros(cins.shape)
+    for j in (0, 3):
+        v = x[..., j:j + 3] - cam
+        z = np.sum(v * d, -1, keepdims=True)
+        lat = np.linalg.norm(v - z * d, axis=-1, keepdims=True)
+        rj = np.where(z > 1e-6, fxw * lat / np.maximum(z, 1e-6), np.inf)
+        r = np.maximum(r, rj)
+    still = ctx[..., 5:6] > 0.5
+    ins = cins + t.zoom_step_m * ((still & (r < t.inner)).astype(float) - (still & (r > t.outer)).astype(float))
+    L = ctx[..., 3:4]
+    lo = np.maximum(VIEW_INSERTION_RANGE_M[0], L - CAMERA_DISTANCE_RANGE_M[1])
+    hi = np.minimum(VIEW_INSERTION_RANGE_M[1], L - CAMERA_DISTANCE_RANGE_M[0])
+    bad = lo > hi
+    lo = np.where(bad, VIEW_INSERTION_RANGE_M[0], lo)
+    hi = np.where(bad, VIEW_INSERTION_RANGE_M[1], hi)
+    ins = np.minimum(np.maximum(ins, lo), hi)
+    return a * e1 + (1.0 - a) * (K + ins * d)
+
+
+def expert_run(e1: np.ndarray, e2: np.ndarray, tools: np.ndarray, ctx: np.ndarray,
+               keyhole_m: np.ndarray | None = None) -> np.ndarray:
+    """The autocamera's own closed-loop run for ``H`` ticks from a given ECM history.
+
+    ``e1``, ``e2`` (B, 3): the recorded (or a model's) ECM tip at the two ticks before the
+    run; ``tools`` (B, H, 6) the tool tips and ``ctx`` (B, H, 8) the teacher context of the
+    run's ticks. Returns the ECM tips the teacher would produce (B, H, 3): the command
+    inferred from the history (as in :func:`expert_labels`), then each tick the re-aim,
+    zoom rule, clamps and servo lag of :class:`AutoCamera` and :func:`ecm_response`. Its
+    first tick equals :func:`expert_labels`; from the teacher's own noise-free history
+    the whole run reproduces the recording (tested).
+    """
+    from ..camera import CAMERA_DISTANCE_RANGE_M, DEFAULT_CAMERA, KEYHOLE_M
+    from ..controllers.autocamera import VIEW_INSERTION_RANGE_M, AutoCamera
+
+    K = np.asarray(KEYHOLE_M if keyhole_m is None else keyhole_m, float)
+    t = AutoCamera()
+    fxw = DEFAULT_CAMERA.fx / DEFAULT_CAMERA.width_px
+    a = ctx[:, 0, 6:7]
+    g = (e1 - a * e2) / (1.0 - a) - K
+    ins = np.linalg.norm(g, axis=-1, keepdims=True)
+    d = g / np.maximum(ins, 1e-12)
+    e = e1
+    out = np.empty(tools.shape[:2] + (3,))
+    for h in range(tools.shape[1]):
+        c = ctx[:, h]
+        d = np.where(c[:, 4:5] > 0.5, c[:, 0:3], d)
+        cam = K + ins * d
+        r = np.zeros(ins.shape)
+        for j in (0, 3):
+            v = tools[:, h, j:j + 3] - cam
+            z = np.sum(v * d, -1, keepdims=True)
+            lat = np.linalg.norm(v - z * d, axis=-1, keepdims=True)
+            r = np.maximum(r, np.where(z > 1e-6, fxw * lat / np.maximum(z, 1e-6), np.inf))
+        still = c[:, 5:6] > 0.5
+        ins = ins + t.zoom_step_m * ((still & (r < t.inner)).astype(float) - (still & (r > t.outer)).astype(float))
+        L = c[:, 3:4]
+        lo = np.maximum(VIEW_INSERTION_RANGE_M[0], L - CAMERA_DISTANCE_RANGE_M[1])
+        hi = np.minimum(VIEW_INSERTION_RANGE_M[1], L - CAMERA_DISTANCE_RANGE_M[0])
+        bad = lo > hi
+        ins = np.minimum(np.maximum(ins, np.where(bad, VIEW_INSERTION_RANGE_M[0], lo)),
+                         np.where(bad, VIEW_INSERTION_RANGE_M[1], hi))
+        e = a * e + (1.0 - a) * (K + ins * d)
+        out[:, h] = e
+    return out
+
+
+def free_run_chunks(model, opt, x: np.ndarray, ctx: np.ndarray, start: int, chunk: int,
+                    keyhole: np.ndarray, target: np.ndarray | None = None, leash_m: float = 0.0,
+                    weight: float = 1.0, train: bool = True) -> tuple[float, int]:
+    """Closed-loop training on one batch of segments (``--rollout-label expert-run``).
+
+    Rows before ``start`` warm the state up on the recorded history. From there the
+    model runs free, its own output becoming its ECM history, with gradients flowing
+    through that feedback within each ``chunk`` of rows. Each chunk's target is the
+    autocamera's own run (:func:`expert_run`) from the state the model is in at the
+    chunk's start, so the loss sees how a small per-tick bias integrates over the
+    chunk (a one-step loss barely does: a 0.05 mm/tick creep is a 2 cm drift in 4 s)
+    and never asks the net to close a gap to a run it cannot see. The state and the
+    history are detached between chunks (optionally leashed to ``target``).
+    Returns (sum of squared errors in m^2, count); with ``train=False`` nothing is updated.
+    """
+    import torch
+
+    scale = model.cfg.out_scale_m
+    xt = torch.from_numpy(x.astype(np.float32))
+    with torch.no_grad():
+        _, st = model.forward_seq_raw(xt[:, :start - 1])
+    # row k0 = start - 1 is fed the recorded ecm(k0 - 1); from its output on, the model's
+    # outputs are its history. e_in, e_in2: the ECM fed to the chunk's first row and the one before.
+    k0 = start - 1
+    e_in, e_in2 = x[:, k0, 6:9].copy(), x[:, k0 - 1, 6:9].copy()
+    tot, cnt = 0.0, 0
+    S = x.shape[1]
+    was = model.training
+    model.train(train)
+    for c0 in range(k0, S, chunk):
+        c1 = min(S, c0 + chunk)
+        tgt = expert_run(e_in, e_in2, x[:, c0:c1, 0:6], ctx[:, c0:c1], keyhole)
+        tools = torch.from_numpy(x[:, c0:c1, 0:6].astype(np.float32))
+        e = torch.from_numpy(e_in.astype(np.float32))
+        st = tuple(h.detach() for h in st)
+        outs = []
+        with torch.set_grad_enabled(train):
+            for k in range(c1 - c0):
+                row = torch.cat([tools[:, k], e], -1)[:, None]
+                raw, st = model.forward_seq_raw(row, st)
+                e = e + raw[:, 0] * scale
+                outs.append(e)
+            pred = torch.stack(outs, 1)
+            err = (pred - torch.from_numpy(tgt.astype(np.float32))) / scale
+            loss = torch.mean(err ** 2)
+            if train:
+                opt.zero_grad(set_to_none=True)
+                (weight * loss).backward()
+                opt.step()
+        tot += float(loss.detach()) * err.numel() * scale ** 2
+        cnt += err.numel()
+        p = pred.detach().double().numpy()
+        e_in2 = p[:, -2] if c1 - c0 >= 2 else e_in
+        e_in = p[:, -1]
+        if target is not None and leash_m > 0:
+            dev = e_in - target[:, c1 - 1]
+            n = np.linalg.norm(dev, axis=1, keepdims=True)
+            f = np.minimum(1.0, leash_m / np.maximum(n, 1e-12))
+            if np.any(f < 1.0):
+                e_in, e_in2 = target[:, c1 - 1] + dev * f, target[:, c1 - 2] + (e_in2 - target[:, c1 - 2]) * f
+                zl = st[2].clone()  # the camera features' "previous row" must see the leashed history too
+                zl[:, :, 6:9] = torch.from_numpy(e_in2.astype(np.float32))[:, None]
+                st = (st[0], st[1], zl)
+    model.train(was)
+    return tot, cnt
+
+
+class GRUData:
+    """All rows of a split, each episode padded at its start by ``pad`` copies of its first row.
+
+    With ``expert`` the autocamera episodes also carry :func:`expert_context` per row
+    (``self.ctx``) and :attr:`ep_auto` marks them.
+    """
+
+    def __init__(self, episodes: Sequence[CameraEpisode], pad: int, active_weight: float = 1.0,
+                 expert: bool = False):
+        rows, tgt, ends, starts, lens, wts, ctxs, auto = [], [], [], [], [], [], [], []
         off = 0
         for ep in episodes:
+            if expert:
+                is_auto = ep.operator == "autocamera"
+                c = expert_context(ep) if is_auto else np.zeros((ep.n, CTX_COLS))
+                ctxs.append(np.concatenate([np.repeat(c[:1], pad, 0), c], 0))
+                auto.append(is_auto)
             r = gru_rows(ep.psm1, ep.psm2, ep.ecm)
             r = np.concatenate([np.repeat(r[:1], pad, 0), r], 0)
             y = np.concatenate([np.repeat(ep.ecm[:1], pad, 0), ep.ecm], 0)
@@ -224,10 +454,15 @@ class GRUData:
         self.weight = np.concatenate(wts).astype(np.float32)
         self.ends = np.concatenate(ends)
         self.ep_start, self.ep_len = np.array(starts), np.array(lens)
+        self.ctx = np.concatenate(ctxs) if expert else None
+        self.ep_auto = np.array(auto, bool) if expert else np.zeros(len(starts), bool)
 
-    def sample_starts(self, rng: np.random.Generator, n: int, seg_len: int) -> np.ndarray:
-        """``n`` segment start indices, uniform over every start whose segment fits in its episode."""
+    def sample_starts(self, rng: np.random.Generator, n: int, seg_len: int, only_auto: bool = False) -> np.ndarray:
+        """``n`` segment start indices, uniform over every start whose segment fits in its episode
+        (with ``only_auto``: in the autocamera episodes only)."""
         room = np.maximum(self.ep_len - seg_len + 1, 0)
+        if only_auto:
+            room = np.where(self.ep_auto, room, 0)
         cum = np.cumsum(room)
         k = rng.integers(0, cum[-1], n)
         e = np.searchsorted(cum, k, side="right")
@@ -236,6 +471,9 @@ class GRUData:
     def segments(self, starts: np.ndarray, seg_len: int) -> tuple[np.ndarray, np.ndarray]:
         idx = starts[:, None] + np.arange(seg_len)[None, :]
         return self.rows[idx], self.target[idx]
+
+    def seg_ctx(self, starts: np.ndarray, seg_len: int) -> np.ndarray:
+        return self.ctx[starts[:, None] + np.arange(seg_len)[None, :]]
 
 
 # ---------------------------------------------------------------- training
@@ -304,6 +542,22 @@ def self_rollout(model, x: np.ndarray, start: int, target: np.ndarray | None = N
     return x
 
 
+def epoch_lr(cfg: TrainConfig, epoch: int) -> float:
+    """Learning rate of ``epoch`` (1-based): constant, or geometric from lr to lr_final over cfg.epochs."""
+    if cfg.lr_final <= 0 or cfg.epochs <= 1:
+        return cfg.lr
+    f = min(1.0, (epoch - 1) / (cfg.epochs - 1))
+    return float(cfg.lr * (cfg.lr_final / cfg.lr) ** f)
+
+
+def _expert_step(xr: np.ndarray, target: np.ndarray, ctx: np.ndarray, start: int, keyhole: np.ndarray) -> np.ndarray:
+    """Residual labels (m) for a rolled-out segment: the recorded ECM for the warm-up rows
+    (before ``start``, still teacher-forced), :func:`expert_labels` from there on."""
+    lab = expert_labels(xr, ctx, keyhole)
+    lab[:, :start] = target[:, :start]
+    return lab - xr[..., 6:9]
+
+
 def _curves(out: Path, history: list[dict], model_name: str) -> None:
     import matplotlib
 
@@ -312,8 +566,8 @@ def _curves(out: Path, history: list[dict], model_name: str) -> None:
 
     from ..fileio import write_text_atomic, atomic_path
 
-    keys = ["epoch", "train_mse_m2", "valid_mse_m2", "valid_rmse_mm", "windows_per_s", "seconds"]
-    lines = [",".join(keys)] + [",".join(f"{h[k]:.6g}" if isinstance(h[k], float) else str(h[k]) for k in keys)
+    keys = ["epoch", "lr", "train_mse_m2", "valid_mse_m2", "valid_rmse_mm", "windows_per_s", "seconds"]
+    lines = [",".join(keys)] + [",".join(f"{h[k]:.6g}" if isinstance(h.get(k), float) else str(h.get(k, "")) for k in keys)
                                 for h in history]
     write_text_atomic(out / "loss.csv", "\n".join(lines) + "\n")
     fig, ax = plt.subplots(figsize=(6, 4))
@@ -368,8 +622,22 @@ def train(model_name: str, data: str | Path, out: str | Path, *, seed: int = 0, 
     train_ids, valid_ids, split_name = resolve_splits(data, model_name, split, seed)
     if resume:
         train_ids, valid_ids = payload["extra"]["train_episodes"], payload["extra"]["valid_episodes"]
-    extras = ("teacher_active",) if cfg.active_weight != 1.0 else ()
-    tr_eps, va_eps = load_episodes(data, train_ids, extras=extras), load_episodes(data, valid_ids)
+    if cfg.rollout_label not in ("gap", "expert", "expert-run"):
+        raise SurgkitError(f"must be 'gap', 'expert' or 'expert-run', got {cfg.rollout_label!r}",
+                           field="--rollout-label")
+    expert = model_name == "gru" and cfg.rollout_label in ("expert", "expert-run") and cfg.rollout_p > 0
+    run_mode = expert and cfg.rollout_label == "expert-run"
+    extras = (("teacher_active",) if cfg.active_weight != 1.0 else ()) + (("ecm_cmd_m",) if expert else ())
+    tr_eps = load_episodes(data, train_ids, extras=extras)
+    va_eps = load_episodes(data, valid_ids, extras=("ecm_cmd_m",) if expert else ())
+    if expert and not any(e.operator == "autocamera" for e in tr_eps + va_eps):
+        raise SurgkitError("--rollout-label expert needs autocamera episodes in both training and validation "
+                           "splits", path=data, field="operator")
+    keyhole = None
+    if expert:
+        from ..camera import KEYHOLE_M
+
+        keyhole = np.asarray(_json_attr(tr_eps[0].attrs.get("keyhole_m", list(KEYHOLE_M))), float)
 
     rng = np.random.default_rng(seed)
     norm: dict[str, list[float]] = {}
@@ -387,7 +655,10 @@ def train(model_name: str, data: str | Path, out: str | Path, *, seed: int = 0, 
         n_train_total = len(xtr)
     else:
         pad = mcfg.window - 1
-        gtr, gva = GRUData(tr_eps, pad, cfg.active_weight), GRUData(va_eps, pad)
+        gtr, gva = GRUData(tr_eps, pad, cfg.active_weight, expert=expert), GRUData(va_eps, pad, expert=expert)
+        if expert and not (gtr.ep_auto.any() and gva.ep_auto.any()):
+            raise SurgkitError("--rollout-label expert needs autocamera episodes in both training and validation "
+                               "splits", path=data, field="operator")
         seg = min(cfg.segment_len, int(gtr.ep_len.min()), int(gva.ep_len.min()))
         if seg < mcfg.window:
             raise SurgkitError(f"episodes are too short for a {mcfg.window}-step window", path=data, field="episodes")
@@ -429,6 +700,11 @@ def train(model_name: str, data: str | Path, out: str | Path, *, seed: int = 0, 
         xv_np, yv_np = gva.segments(np.sort(gva.sample_starts(vrng, n_vseg, seg)), seg)
         xv = torch.from_numpy(xv_np.astype(np.float32))
         yv = torch.from_numpy(((yv_np - xv_np[..., 6:9]) / mcfg.out_scale_m).astype(np.float32))
+        if expert:  # free-running validation: autocamera segments only (the expert is the autocamera)
+            n_auto = max(1, min(n_vseg, int(np.ceil(n_vseg * gva.ep_auto.mean()))))
+            vst = np.sort(gva.sample_starts(vrng, n_auto, seg, only_auto=True))
+            xva_r, yva_r = gva.segments(vst, seg)
+            cva_r = gva.seg_ctx(vst, seg)
 
     # the loss of "no change" (persistence) on the same validation targets, for scale
     valid_zero = None if model_name == "dense" else float(
@@ -450,9 +726,18 @@ def train(model_name: str, data: str | Path, out: str | Path, *, seed: int = 0, 
                 cnt += err.numel()
         loss = tot / cnt
         if model_name == "gru" and cfg.rollout_p > 0:
-            xr = self_rollout(model, xv_np, mcfg.window, yv_np, cfg.rollout_leash_mm * 1e-3)
-            clean = xv_np[..., 6:9]
-            step = yv_np - clean + cfg.rollout_gain * (clean - xr[..., 6:9])
+            if run_mode:
+                t_, c_ = free_run_chunks(model, None, xva_r, cva_r, mcfg.window, cfg.tbptt, keyhole, yva_r,
+                                         cfg.rollout_leash_mm * 1e-3, train=False)
+                model.train()
+                return (1 - cfg.rollout_p) * loss + cfg.rollout_p * t_ / max(c_, 1)
+            if expert:
+                xr = self_rollout(model, xva_r, mcfg.window, yva_r, cfg.rollout_leash_mm * 1e-3)
+                step = _expert_step(xr, yva_r, cva_r, mcfg.window, keyhole)
+            else:
+                xr = self_rollout(model, xv_np, mcfg.window, yv_np, cfg.rollout_leash_mm * 1e-3)
+                clean = xv_np[..., 6:9]
+                step = yv_np - clean + cfg.rollout_gain * (clean - xr[..., 6:9])
             with torch.inference_mode():
                 raw, _ = model.forward_seq_raw(torch.from_numpy(xr.astype(np.float32)))
             err = (raw.double().numpy() - step / mcfg.out_scale_m)[:, scored] * mcfg.out_scale_m
@@ -492,6 +777,9 @@ def train(model_name: str, data: str | Path, out: str | Path, *, seed: int = 0, 
             log(f"stopping before epoch {epoch}: it would overrun --max-minutes {cfg.max_minutes:g}")
             break
         t0 = time.perf_counter()
+        lr_now = epoch_lr(cfg, epoch)
+        for grp in opt.param_groups:
+            grp["lr"] = lr_now
         tot, cnt = 0.0, 0
         if model_name == "dense":
             sel = rng.permutation(len(xtr))
@@ -513,9 +801,23 @@ def train(model_name: str, data: str | Path, out: str | Path, *, seed: int = 0, 
             starts = gtr.sample_starts(rng, n_seg, seg)
             scored_t = torch.from_numpy(scored)
             for sl in _batches(n_seg, cfg.batch_size):
-                xb_np, yb_np = gtr.segments(starts[sl], seg)
-                wb = torch.from_numpy(gtr.weight[starts[sl][:, None] + np.arange(seg)[None, :]])
-                if epoch > 1 and cfg.rollout_p > 0 and rng.random() < cfg.rollout_p:
+                st_b = starts[sl]
+                rollout_batch = epoch > 1 and cfg.rollout_p > 0 and rng.random() < cfg.rollout_p
+                if rollout_batch and expert:  # the expert is the autocamera: its episodes only
+                    st_b = gtr.sample_starts(rng, len(st_b), seg, only_auto=True)
+                xb_np, yb_np = gtr.segments(st_b, seg)
+                wb = torch.from_numpy(gtr.weight[st_b[:, None] + np.arange(seg)[None, :]])
+                if rollout_batch and run_mode:
+                    t_, c_ = free_run_chunks(model, opt, xb_np, gtr.seg_ctx(st_b, seg), mcfg.window, cfg.tbptt,
+                                             keyhole, yb_np, cfg.rollout_leash_mm * 1e-3, weight=cfg.rollout_weight)
+                    tot += t_
+                    cnt += c_
+                    continue
+                if rollout_batch and expert:
+                    xb_np = self_rollout(model, xb_np, mcfg.window, yb_np, cfg.rollout_leash_mm * 1e-3)
+                    step = _expert_step(xb_np, yb_np, gtr.seg_ctx(st_b, seg), mcfg.window, keyhole)
+                    yb = torch.from_numpy((step / mcfg.out_scale_m).astype(np.float32))
+                elif rollout_batch:
                     # DAgger-style: the model's own history, the teacher's recorded ECM as the label
                     clean = xb_np[..., 6:9]
                     xb_np = self_rollout(model, xb_np, mcfg.window, yb_np, cfg.rollout_leash_mm * 1e-3)
@@ -556,10 +858,10 @@ def train(model_name: str, data: str | Path, out: str | Path, *, seed: int = 0, 
             best_state = copy.deepcopy(model.state_dict())
         else:
             bad += 1
-        history.append({"epoch": epoch, "train_mse_m2": tot / max(cnt, 1), "valid_mse_m2": vl,
+        history.append({"epoch": epoch, "lr": lr_now, "train_mse_m2": tot / max(cnt, 1), "valid_mse_m2": vl,
                         "valid_rmse_mm": 1000 * math.sqrt(vl * 3), "windows_per_s": n_windows / t_train,
                         "seconds": time.perf_counter() - t0})
-        log(f"epoch {epoch}: train {tot / max(cnt, 1):.3g} m2, valid {vl:.3g} m2 "
+        log(f"epoch {epoch} (lr {lr_now:.2g}): train {tot / max(cnt, 1):.3g} m2, valid {vl:.3g} m2 "
             f"({1000 * math.sqrt(vl * 3):.3f} mm rms), {n_windows / t_train:,.0f} windows/s"
             + (f" (persistence {valid_zero:.3g})" if valid_zero is not None else "") + ("  *" if bad == 0 else ""))
         stopped = bad >= cfg.patience

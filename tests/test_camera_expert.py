@@ -1,0 +1,194 @@
+"""Expert (autocamera) DAgger labels for the GRU: exact on the teacher's own history, hand-worked
+cases from other camera poses, and a tiny training run that uses them."""
+import math
+
+import numpy as np
+import pytest
+import torch
+
+from conftest import run_cli
+from surgkit.camera import KEYHOLE_M
+from surgkit.controllers.autocamera import AutoCamera, teacher_trace
+from surgkit.data.format import write_file
+from surgkit.synth.camera import make_episode, run_autocamera
+from surgkit.train.camera import (CTX_COLS, CameraEpisode, TrainConfig, epoch_lr, expert_context, expert_labels,
+                                  expert_run, free_run_chunks, gru_rows, train)
+
+
+def _camera_episode(ep):
+    s = ep.streams
+    return CameraEpisode(ep.id, s["psm1_tip_m"], s["psm2_tip_m"], s["ecm_tip_m"], ep.attrs["operator"], 100.0,
+                         {"ecm_cmd_m": s["ecm_cmd_m"]}, dict(ep.attrs))
+
+
+@pytest.fixture(scope="module")
+def clean_episode():
+    """A 20 s autocamera episode with a noise-free ECM (servo lag only)."""
+    return make_episode("e", "autocamera", 3, 1, 123, 20.0, ecm_noise_m=0.0)
+
+
+def test_trace_matches_the_teacher_run(clean_episode):
+    s = clean_episode.streams
+    tr = teacher_trace(AutoCamera(), s["psm1_tip_m"], s["psm2_tip_m"], s["ecm_cmd_m"][0])
+    cmd, ins, _ = run_autocamera(AutoCamera(), s["psm1_tip_m"], s["psm2_tip_m"], s["ecm_cmd_m"][0])
+    np.testing.assert_allclose(tr["cmd"], cmd, atol=1e-12)
+    np.testing.assert_allclose(tr["cmd"], s["ecm_cmd_m"], atol=1e-12)
+    np.testing.assert_allclose(tr["insertion"], ins, atol=1e-12)
+    # the aim point only moves on re-aim ticks, and then onto the tools' midpoint
+    mid = 0.5 * (s["psm1_tip_m"] + s["psm2_tip_m"])
+    moved = np.r_[False, np.any(np.diff(tr["aim"], axis=0) != 0, axis=1)]
+    assert np.array_equal(moved, tr["reaim"])
+    np.testing.assert_allclose(tr["aim"][tr["reaim"]], mid[tr["reaim"]], atol=1e-15)
+    assert 0 < tr["reaim"].sum() < len(mid) and 0 < tr["still"].mean() < 1
+
+
+def test_expert_labels_reproduce_the_recording_exactly(clean_episode):
+    ep = _camera_episode(clean_episode)
+    ctx = expert_context(ep)
+    assert ctx.shape == (ep.n, CTX_COLS)
+    x = gru_rows(ep.psm1, ep.psm2, ep.ecm)[None]
+    lab = expert_labels(x, ctx[None])[0]
+    # row k's label is ecm(k); rows 0-1 lack the two-step history the servo inversion needs
+    assert np.max(np.abs(lab[2:] - ep.ecm[2:])) < 1e-9
+    ins = np.linalg.norm(ep.streams["ecm_cmd_m"] - KEYHOLE_M, axis=1)
+    assert (np.abs(np.diff(ins)) > 1e-6).sum() > 5  # the check covers zoom ticks too
+
+
+def test_expert_run_reproduces_the_recording_and_starts_like_the_labels(clean_episode):
+    ep = _camera_episode(clean_episode)
+    ctx = expert_context(ep)
+    x = gru_rows(ep.psm1, ep.psm2, ep.ecm)
+    k0 = 100  # 19 s of closed-loop teacher from the history at ticks 98-99
+    run = expert_run(ep.ecm[k0 - 1][None], ep.ecm[k0 - 2][None], x[None, k0:, :6], ctx[None, k0:])[0]
+    assert np.max(np.abs(run - ep.ecm[k0:])) < 1e-9
+    lab = expert_labels(x[None], ctx[None])[0]
+    np.testing.assert_allclose(run[0], lab[k0], atol=1e-15)
+    # from a camera 4 mm deeper, the run keeps the offset while the teacher holds and is
+    # never further from the teacher's run than the offset plus a zoom's 1 mm step per tick
+    K = np.asarray(KEYHOLE_M)
+    u1, u2 = (ep.ecm[k0 - 1] - K), (ep.ecm[k0 - 2] - K)
+    deep = expert_run(ep.ecm[k0 - 1][None] + 4e-3 * u1 / np.linalg.norm(u1),
+                      ep.ecm[k0 - 2][None] + 4e-3 * u2 / np.linalg.norm(u2), x[None, k0:, :6], ctx[None, k0:])[0]
+    gap = np.linalg.norm(deep - ep.ecm[k0:], axis=1)
+    assert gap[0] == pytest.approx(4e-3, abs=1e-4) and gap.max() < 4e-3 + 1e-3 * 60
+
+
+def test_free_run_chunks_bookkeeping_with_a_persistence_net(clean_episode):
+    """The untrained residual GRU outputs "no change", so its free run holds still: worked by hand,
+    each chunk's target is the teacher's run from a camera at rest where the previous chunk ended."""
+    from surgkit.models import registry
+
+    ep = _camera_episode(clean_episode)
+    S = 600
+    ctx = expert_context(ep)[None, :S]
+    x = gru_rows(ep.psm1, ep.psm2, ep.ecm)[None, :S]
+    _, net = registry.build("gru", {"input_frame": "camera_axes"})
+    K = np.asarray(KEYHOLE_M)
+    tot, cnt = free_run_chunks(net, None, x, ctx, 50, 50, K, train=False)
+    assert cnt == (S - 49) * 3
+    want, e1, e2 = 0.0, x[0, 49, 6:9], x[0, 48, 6:9]
+    for c0 in range(49, S, 50):
+        c1 = min(S, c0 + 50)
+        run = expert_run(e1[None], e2[None], x[:, c0:c1, :6], ctx[:, c0:c1], K)[0]
+        want += float(np.sum((run - e1) ** 2))  # the net stays at e1 all chunk
+        e2 = e1  # at rest from now on
+    assert tot == pytest.approx(want, rel=1e-4)
+    assert math.sqrt(tot / cnt) > 1e-4  # the teacher moves within 0.5 s, so holding still is not free
+
+
+def test_expert_refuses_a_different_teacher(clean_episode):
+    from surgkit.errors import SurgkitError
+
+    ep = _camera_episode(clean_episode)
+    ep.streams["ecm_cmd_m"] = ep.streams["ecm_cmd_m"] + 1e-4
+    with pytest.raises(SurgkitError, match="does not reproduce"):
+        expert_context(ep)
+
+
+def _steady(ins, tools_off_axis_m, still=True, L=0.2, a=0.6):
+    """One row: a camera at rest at insertion ``ins`` on the line to an aim point L from the
+    keyhole, both tools ``tools_off_axis_m`` off the axis at the aim point's depth."""
+    K = np.asarray(KEYHOLE_M, float)
+    u = np.array([0.0, 0.6, -0.8])
+    aim = K + L * u
+    side = np.array([1.0, 0.0, 0.0])
+    e = K + ins * u
+    x = np.concatenate([aim + tools_off_axis_m * side, aim - tools_off_axis_m * side, e])[None, None]
+    x = np.repeat(x, 3, 1)  # e(k-1) = e(k-2): at rest
+    ctx = np.concatenate([u, [L, 0.0, float(still), a, 1.0]])[None, None]
+    return x, np.repeat(ctx, 3, 1), K, u, e, a
+
+
+@pytest.mark.parametrize("off_axis_mm,still,expect_mm", [
+    (1.0, True, +1.0),    # tools near the centre of the image: zoom in 1 mm
+    (60.0, True, -1.0),   # tools far out: zoom out
+    (30.0, True, 0.0),    # between the inner and outer zones: hold
+    (1.0, False, 0.0),    # tools not stationary: never zoom
+])
+def test_expert_zoom_hand_worked(off_axis_mm, still, expect_mm):
+    ins = 0.10  # camera 0.10 m short of the aim point (distance clamp [0.05, 0.20] is inactive)
+    x, ctx, K, u, e, a = _steady(ins, off_axis_mm * 1e-3, still)
+    from surgkit.camera import DEFAULT_CAMERA
+
+    # the tools' radial fraction seen from 0.1 m (fx / width = 0.65 for 60 deg, 640 x 480): 0.0065, 0.39, 0.19
+    r = DEFAULT_CAMERA.fx / DEFAULT_CAMERA.width_px * off_axis_mm * 1e-3 / 0.10
+    assert (r < 0.1) == (off_axis_mm == 1.0) and (r > 0.3) == (off_axis_mm == 60.0)
+    lab = expert_labels(x, ctx, K)[0, -1]
+    # the servo moves (1 - a) of the command's 1 mm step, along the camera axis
+    np.testing.assert_allclose(lab - e, (1 - a) * expect_mm * 1e-3 * u, atol=1e-12)
+
+
+def test_expert_clamps_and_keeps_an_offset_history():
+    # a camera 3 mm deeper than any teacher run, tools in the hold band: the label keeps it there
+    # (the teacher has no memory but the insertion), it does not pull back to a run it cannot see
+    x, ctx, K, u, e, a = _steady(0.103, 30e-3, True)
+    np.testing.assert_allclose(expert_labels(x, ctx, K)[0, -1], e, atol=1e-12)
+    # zooming in past the distance clamp (camera-to-aim >= 0.05 m): the command stops at L - 0.05
+    x, ctx, K, u, e, a = _steady(0.1505, 0.1e-3, True)
+    lab = expert_labels(x, ctx, K)[0, -1]
+    np.testing.assert_allclose(lab, a * e + (1 - a) * (K + 0.15 * u), atol=1e-12)
+
+
+def test_epoch_lr_schedule():
+    cfg = TrainConfig(lr=1e-3, lr_final=1e-5, epochs=3)
+    assert [epoch_lr(cfg, e) for e in (1, 2, 3)] == pytest.approx([1e-3, 1e-4, 1e-5])
+    assert epoch_lr(TrainConfig(lr=1e-3), 7) == 1e-3
+
+
+@pytest.fixture(scope="module")
+def synth_file(tmp_path_factory):
+    from surgkit.synth.camera import generate
+
+    p = tmp_path_factory.mktemp("synth") / "cam.h5"
+    generate(p, minutes=1.5, seed=5, episode_seconds=10.0)
+    return p
+
+
+@pytest.mark.parametrize("label", ["expert", "expert-run"])
+def test_training_with_expert_labels_and_resume(synth_file, tmp_path, label):
+    cfg = dict(lr=1e-3, batch_size=4, windows_per_epoch=600, valid_windows=600, rollout_p=1.0,
+               rollout_label=label, rollout_leash_mm=30.0, segment_len=200, lr_final=1e-4, rollout_weight=0.1)
+    mc = {"input_frame": "camera_axes"}
+    full = train("gru", synth_file, tmp_path / "full", seed=1, cfg=TrainConfig(epochs=2, **cfg), model_config=mc)
+    assert full["epochs"] == 2 and math.isfinite(full["best_valid_mse_m2"])
+    train("gru", synth_file, tmp_path / "part", seed=1, cfg=TrainConfig(epochs=1, **cfg), model_config=mc)
+    train("gru", synth_file, tmp_path / "part", seed=1, cfg=TrainConfig(epochs=2, **cfg), resume=True)
+    a = torch.load(tmp_path / "full" / "model.pt", weights_only=False)["train_state"]
+    b = torch.load(tmp_path / "part" / "model.pt", weights_only=False)["train_state"]
+    for k, v in a["model"].items():
+        assert torch.equal(v, b["model"][k]), k
+    assert [h["lr"] for h in a["history"]] == pytest.approx([1e-3, 1e-4])
+
+
+def test_expert_needs_autocamera_teacher_data(tmp_path):
+    from test_camera_models import stand_in_episodes
+
+    ids = [f"ep{e:02d}" for e in range(8)]
+    p = write_file(tmp_path / "s.h5", stand_in_episodes(), "test",
+                   splits={"gru/train": ids[:5], "gru/valid": ids[5:7], "gru/test": ids[7:]})
+    code, _, err = run_cli("train", "gru", "--data", p, "--out", tmp_path / "r", "--rollout-label", "expert",
+                           "--windows-per-epoch", "100", "--epochs", "1")
+    assert code == 2 and "ecm_tau_s" in err and len(err.strip().splitlines()) == 1
+    code, _, err = run_cli("train", "gru", "--data", p, "--out", tmp_path / "r", "--rollout-label", "bogus")
+    assert code == 2 and "--rollout-label" in err
+    assert not (tmp_path / "r" / "model.pt").exists()
