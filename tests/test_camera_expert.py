@@ -192,3 +192,25 @@ def test_expert_needs_autocamera_teacher_data(tmp_path):
     code, _, err = run_cli("train", "gru", "--data", p, "--out", tmp_path / "r", "--rollout-label", "bogus")
     assert code == 2 and "--rollout-label" in err
     assert not (tmp_path / "r" / "model.pt").exists()
+
+
+def test_fine_tune_from_another_run_keeps_its_options_and_statistics(synth_file, tmp_path):
+    base = dict(lr=1e-3, batch_size=4, windows_per_epoch=400, valid_windows=400, segment_len=200, normalize=True)
+    train("gru", synth_file, tmp_path / "stage1", seed=2, cfg=TrainConfig(epochs=1, rollout_p=0.0, **base),
+          model_config={"input_frame": "camera_axes"})
+    code, out, err = run_cli("train", "gru", "--data", synth_file, "--out", tmp_path / "stage2",
+                             "--init-from", tmp_path / "stage1", "--rollout-label", "expert-run",
+                             "--rollout-p", "1", "--rollout-noise-mm", "0.02", "--rollout-weight", "0.1",
+                             "--epochs", "1", "--windows-per-epoch", "400", "--valid-windows", "400",
+                             "--batch-size", "4", "--lr", "1e-4", "--normalize")
+    assert code == 0, err
+    a = torch.load(tmp_path / "stage1" / "model.pt", weights_only=False)
+    b = torch.load(tmp_path / "stage2" / "model.pt", weights_only=False)
+    assert b["config"]["input_frame"] == "camera_axes"  # taken from the first run, not the CLI default
+    assert b["norm"] == a["norm"]  # the weights were trained with these statistics
+    assert b["extra"]["init_from"].endswith("stage1/model.pt")
+    # one epoch of closed-loop batches moved the weights away from the first run's
+    assert not torch.equal(a["state_dict"]["dense_4.weight"], b["train_state"]["model"]["dense_4.weight"])
+    code, _, err = run_cli("train", "gru", "--data", synth_file, "--out", tmp_path / "s3",
+                           "--init-from", tmp_path / "nowhere")
+    assert code == 2 and len(err.strip().splitlines()) == 1

@@ -91,6 +91,8 @@ class TrainConfig:
         through the model's own feedback, each ``tbptt`` chunk matched to the autocamera's run from
         the model's state, see :func:`free_run_chunks`).
     :param rollout_weight: ``expert-run``: loss weight of the closed-loop batches.
+    :param rollout_noise_mm: ``expert-run``: std of the white noise on the fed-back ECM history
+        (the synthetic recordings carry 0.02 mm), so closed-loop and recorded inputs look alike.
     :param active_weight: GRU loss weight of frames where the teacher acts (``teacher_active``:
         re-aim or zoom); 1 is plain MSE. These few frames are where copying the history fails.
     :param max_minutes: stop after the epoch that would overrun this wall-clock budget (0: none).
@@ -115,6 +117,7 @@ class TrainConfig:
     rollout_leash_mm: float = 3.0
     rollout_label: str = "gap"
     rollout_weight: float = 1.0
+    rollout_noise_mm: float = 0.0
     active_weight: float = 1.0
     max_minutes: float = 0.0
     threads: int = 1
@@ -356,7 +359,8 @@ def expert_run(e1: np.ndarray, e2: np.ndarray, tools: np.ndarray, ctx: np.ndarra
 
 def free_run_chunks(model, opt, x: np.ndarray, ctx: np.ndarray, start: int, chunk: int,
                     keyhole: np.ndarray, target: np.ndarray | None = None, leash_m: float = 0.0,
-                    weight: float = 1.0, train: bool = True) -> tuple[float, int]:
+                    weight: float = 1.0, train: bool = True, noise_m: float = 0.0,
+                    rng: np.random.Generator | None = None) -> tuple[float, int]:
     """Closed-loop training on one batch of segments (``--rollout-label expert-run``).
 
     Rows before ``start`` warm the state up on the recorded history. From there the
@@ -367,6 +371,9 @@ def free_run_chunks(model, opt, x: np.ndarray, ctx: np.ndarray, start: int, chun
     chunk (a one-step loss barely does: a 0.05 mm/tick creep is a 2 cm drift in 4 s)
     and never asks the net to close a gap to a run it cannot see. The state and the
     history are detached between chunks (optionally leashed to ``target``).
+    With ``noise_m`` the history the model reads carries white noise of that std per axis
+    (the recording's encoder noise), while its state and the targets stay clean: the
+    closed-loop inputs then look like the recorded ones the teacher-forced batches use.
     Returns (sum of squared errors in m^2, count); with ``train=False`` nothing is updated.
     """
     import torch
@@ -389,10 +396,17 @@ def free_run_chunks(model, opt, x: np.ndarray, ctx: np.ndarray, start: int, chun
         tools = torch.from_numpy(x[:, c0:c1, 0:6].astype(np.float32))
         e = torch.from_numpy(e_in.astype(np.float32))
         st = tuple(h.detach() for h in st)
+        if noise_m > 0:
+            nz = torch.from_numpy((rng or np.random.default_rng(0)).normal(0.0, noise_m, (len(x), c1 - c0, 3))
+                                  .astype(np.float32))
+            noise = [nz[:, k] for k in range(c1 - c0)]
+        else:
+            noise = [None] * (c1 - c0)
         outs = []
         with torch.set_grad_enabled(train):
             for k in range(c1 - c0):
-                row = torch.cat([tools[:, k], e], -1)[:, None]
+                fed = e if noise[k] is None else e + noise[k]
+                row = torch.cat([tools[:, k], fed], -1)[:, None]
                 raw, st = model.forward_seq_raw(row, st)
                 e = e + raw[:, 0] * scale
                 outs.append(e)
@@ -587,7 +601,7 @@ def _curves(out: Path, history: list[dict], model_name: str) -> None:
 
 def train(model_name: str, data: str | Path, out: str | Path, *, seed: int = 0, split: str | None = None,
           cfg: TrainConfig | None = None, resume: bool = False, force: bool = False,
-          model_config: dict | None = None, log=None) -> dict:
+          model_config: dict | None = None, log=None, init_from: str | Path | None = None) -> dict:
     """Train ``dense`` or ``gru`` on ``data``; write ``<out>/model.pt`` and loss curves; return a summary."""
     import torch
 
@@ -613,6 +627,10 @@ def train(model_name: str, data: str | Path, out: str | Path, *, seed: int = 0, 
         raise SurgkitError("run directory already has a model.pt; pass --force to overwrite or --resume", path=out)
     torch.set_num_threads(max(1, cfg.threads))
     log = log or (lambda msg: None)
+    init = None
+    if init_from is not None and not resume:  # fine-tune: start from another run's best weights
+        init = ckpt.load(init_from, expect_model=model_name)
+        model_config = init["config"]
 
     torch.manual_seed(seed)
     try:
@@ -673,6 +691,13 @@ def train(model_name: str, data: str | Path, out: str | Path, *, seed: int = 0, 
     with torch.no_grad():
         for k, v in norm.items():
             getattr(model, k).copy_(torch.tensor(v))
+    if init is not None:
+        try:
+            model.load_state_dict(init["state_dict"])
+        except Exception as e:
+            raise SurgkitError(f"weights do not fit the model ({e.__class__.__name__})", path=init.get("path"),
+                               field="--init-from") from None
+        norm = init.get("norm") or {}  # the weights were trained with these statistics: keep them
 
     opt = torch.optim.Adam(model.parameters(), lr=cfg.lr)
     history: list[dict] = []
@@ -728,7 +753,8 @@ def train(model_name: str, data: str | Path, out: str | Path, *, seed: int = 0, 
         if model_name == "gru" and cfg.rollout_p > 0:
             if run_mode:
                 t_, c_ = free_run_chunks(model, None, xva_r, cva_r, mcfg.window, cfg.tbptt, keyhole, yva_r,
-                                         cfg.rollout_leash_mm * 1e-3, train=False)
+                                         cfg.rollout_leash_mm * 1e-3, train=False,
+                                         noise_m=cfg.rollout_noise_mm * 1e-3, rng=np.random.default_rng(seed + 11))
                 model.train()
                 return (1 - cfg.rollout_p) * loss + cfg.rollout_p * t_ / max(c_, 1)
             if expert:
@@ -747,7 +773,10 @@ def train(model_name: str, data: str | Path, out: str | Path, *, seed: int = 0, 
 
     n_target = cfg.windows_per_epoch or n_train_total
     summary_extra = {"train_episodes": list(train_ids), "valid_episodes": list(valid_ids),
-                     "train_config": asdict(cfg), "n_train_frames": int(n_train_total)}
+                     "train_config": asdict(cfg), "n_train_frames": int(n_train_total),
+                     "init_from": None if init is None else init.get("path")}
+    if resume:
+        summary_extra["init_from"] = payload["extra"].get("init_from")
 
     def save(epoch: int, t_train: float) -> None:
         ts = {"model": copy.deepcopy(model.state_dict()), "optimizer": copy.deepcopy(opt.state_dict()),
@@ -802,14 +831,15 @@ def train(model_name: str, data: str | Path, out: str | Path, *, seed: int = 0, 
             scored_t = torch.from_numpy(scored)
             for sl in _batches(n_seg, cfg.batch_size):
                 st_b = starts[sl]
-                rollout_batch = epoch > 1 and cfg.rollout_p > 0 and rng.random() < cfg.rollout_p
+                rollout_batch = (epoch > 1 or init is not None) and cfg.rollout_p > 0 and rng.random() < cfg.rollout_p
                 if rollout_batch and expert:  # the expert is the autocamera: its episodes only
                     st_b = gtr.sample_starts(rng, len(st_b), seg, only_auto=True)
                 xb_np, yb_np = gtr.segments(st_b, seg)
                 wb = torch.from_numpy(gtr.weight[st_b[:, None] + np.arange(seg)[None, :]])
                 if rollout_batch and run_mode:
                     t_, c_ = free_run_chunks(model, opt, xb_np, gtr.seg_ctx(st_b, seg), mcfg.window, cfg.tbptt,
-                                             keyhole, yb_np, cfg.rollout_leash_mm * 1e-3, weight=cfg.rollout_weight)
+                                             keyhole, yb_np, cfg.rollout_leash_mm * 1e-3, weight=cfg.rollout_weight,
+                                             noise_m=cfg.rollout_noise_mm * 1e-3, rng=rng)
                     tot += t_
                     cnt += c_
                     continue
