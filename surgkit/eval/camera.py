@@ -279,14 +279,17 @@ def reproduce_summary(data_dir: str | Path = "data", t0_file: str | Path | None 
     dt, ds = load("reproduce_camera_dense_test.json"), load("reproduce_camera_dense_seed1.json")
     lat = load("reproduce_camera_latency.json")
     runs = {}
-    for name in ("dense", "gru"):
-        p = ckpt.load(Path("checkpoints/reproduce-camera") / name, expect_model=name)
+    names = [n for n in ("dense", "gru_stage1", "gru") if n != "gru_stage1"
+             or (Path("checkpoints/reproduce-camera") / n / "model.pt").exists()]
+    for name in names:
+        p = ckpt.load(Path("checkpoints/reproduce-camera") / name, expect_model=name.split("_")[0])
         ts = p["train_state"]
         runs[name] = {"epochs": ts["epoch"], "best_epoch": ts["best_epoch"],
                       "best_valid_mse_m2": ts["best"], "config": p["config"],
                       "train_config": ts["train_config"],
                       "windows_per_s_median": float(np.median([h["windows_per_s"] for h in ts["history"]])),
-                      "train_seconds": float(sum(h["seconds"] for h in ts["history"]))}
+                      "train_seconds": float(sum(h["seconds"] for h in ts["history"])),
+                      "init_from": p.get("extra", {}).get("init_from")}
     bars = {
         "gru_within_1mm_test>=0.99": gt["within_1mm"] >= 0.99,
         "gru_within_1mm_seed1>=0.99": gs["within_1mm"] >= 0.99,
@@ -312,7 +315,8 @@ def reproduce_summary(data_dir: str | Path = "data", t0_file: str | Path | None 
         "latency": {k: lat[k] for k in ("dense_ms", "dense_p99_ms", "gru_windowed_ms", "gru_windowed_p99_ms",
                                         "gru_streaming_ms", "gru_streaming_p99_ms", "streaming_speedup",
                                         "dense_torch_ms", "gru_streaming_torch_ms", "streaming_vs_windowed_mm",
-                                        "load_average", "cpu")},
+                                        "dense_cold_ms", "gru_streaming_cold_ms", "block_ticks",
+                                        "load_average", "cpu") if k in lat},
         "training": runs,
         "files": {k: str(d / f"reproduce_camera_{k}.json") for k in ("gru_test", "gru_seed1", "dense_test",
                                                                       "dense_seed1", "latency")},

@@ -259,6 +259,34 @@ def expert_context(ep: CameraEpisode) -> np.ndarray:
                            np.ones((n, 1))], 1)
 
 
+def _teacher_insertion(ins: np.ndarray, d: np.ndarray, K: np.ndarray, p1: np.ndarray, p2: np.ndarray,
+                       still: np.ndarray, L: np.ndarray) -> np.ndarray:
+    """The autocamera's zoom rule and clamps (:meth:`AutoCamera.tick`), vectorised.
+
+    ``ins`` (..., 1) insertion before the tick, ``d`` (..., 3) unit camera direction after
+    any re-aim, tools ``p1``, ``p2`` (..., 3), ``still`` (..., 1) bool, ``L`` (..., 1) the aim
+    point's distance from the keyhole. Returns the insertion after the tick (..., 1).
+    """
+    from ..camera import CAMERA_DISTANCE_RANGE_M, DEFAULT_CAMERA
+    from ..controllers.autocamera import VIEW_INSERTION_RANGE_M, AutoCamera
+
+    t = AutoCamera()
+    fxw = DEFAULT_CAMERA.fx / DEFAULT_CAMERA.width_px
+    cam = K + ins * d
+    r = np.zeros(ins.shape)
+    for p in (p1, p2):  # radial fraction of the farther tool (radial_fraction_fast)
+        v = p - cam
+        z = np.sum(v * d, -1, keepdims=True)
+        lat = np.linalg.norm(v - z * d, axis=-1, keepdims=True)
+        r = np.maximum(r, np.where(z > 1e-6, fxw * lat / np.maximum(z, 1e-6), np.inf))
+    ins = ins + t.zoom_step_m * ((still & (r < t.inner)).astype(float) - (still & (r > t.outer)).astype(float))
+    lo = np.maximum(VIEW_INSERTION_RANGE_M[0], L - CAMERA_DISTANCE_RANGE_M[1])
+    hi = np.minimum(VIEW_INSERTION_RANGE_M[1], L - CAMERA_DISTANCE_RANGE_M[0])
+    bad = lo > hi  # aim point out of reach: the ECM's own range wins
+    return np.minimum(np.maximum(ins, np.where(bad, VIEW_INSERTION_RANGE_M[0], lo)),
+                      np.where(bad, VIEW_INSERTION_RANGE_M[1], hi))
+
+
 def expert_labels(x: np.ndarray, ctx: np.ndarray, keyhole_m: np.ndarray | None = None) -> np.ndarray:
     """What the autocamera would make the recorded ECM do next, from the ECM history in ``x``.
 
@@ -277,36 +305,16 @@ def expert_labels(x: np.ndarray, ctx: np.ndarray, keyhole_m: np.ndarray | None =
     from any other history it says how the teacher would carry on from there, which is a
     label the model can read from its inputs (unlike the gap to a run it cannot see).
     """
-    from ..camera import CAMERA_DISTANCE_RANGE_M, DEFAULT_CAMERA, KEYHOLE_M
-    from ..controllers.autocamera import VIEW_INSERTION_RANGE_M, AutoCamera
+    from ..camera import KEYHOLE_M
 
     K = np.asarray(KEYHOLE_M if keyhole_m is None else keyhole_m, float)
-    t = AutoCamera()
-    fxw = DEFAULT_CAMERA.fx / DEFAULT_CAMERA.width_px
     e1 = x[..., 6:9]
     e2 = np.concatenate([e1[:, :1], e1[:, :-1]], 1)
     a = ctx[..., 6:7]
-    c = (e1 - a * e2) / (1.0 - a)
-    g = c - K
+    g = (e1 - a * e2) / (1.0 - a) - K  # the command the history implies, from the keyhole
     cins = np.linalg.norm(g, axis=-1, keepdims=True)
     d = np.where(ctx[..., 4:5] > 0.5, ctx[..., 0:3], g / np.maximum(cins, 1e-12))
-    cam = K + cins * d
-    r = np.zeros(cins.shape)
-    for j in (0, 3):
-        v = x[..., j:j + 3] - cam
-        z = np.sum(v * d, -1, keepdims=True)
-        lat = np.linalg.norm(v - z * d, axis=-1, keepdims=True)
-        rj = np.where(z > 1e-6, fxw * lat / np.maximum(z, 1e-6), np.inf)
-        r = np.maximum(r, rj)
-    still = ctx[..., 5:6] > 0.5
-    ins = cins + t.zoom_step_m * ((still & (r < t.inner)).astype(float) - (still & (r > t.outer)).astype(float))
-    L = ctx[..., 3:4]
-    lo = np.maximum(VIEW_INSERTION_RANGE_M[0], L - CAMERA_DISTANCE_RANGE_M[1])
-    hi = np.minimum(VIEW_INSERTION_RANGE_M[1], L - CAMERA_DISTANCE_RANGE_M[0])
-    bad = lo > hi
-    lo = np.where(bad, VIEW_INSERTION_RANGE_M[0], lo)
-    hi = np.where(bad, VIEW_INSERTION_RANGE_M[1], hi)
-    ins = np.minimum(np.maximum(ins, lo), hi)
+    ins = _teacher_insertion(cins, d, K, x[..., 0:3], x[..., 3:6], ctx[..., 5:6] > 0.5, ctx[..., 3:4])
     return a * e1 + (1.0 - a) * (K + ins * d)
 
 
@@ -322,12 +330,9 @@ def expert_run(e1: np.ndarray, e2: np.ndarray, tools: np.ndarray, ctx: np.ndarra
     first tick equals :func:`expert_labels`; from the teacher's own noise-free history
     the whole run reproduces the recording (tested).
     """
-    from ..camera import CAMERA_DISTANCE_RANGE_M, DEFAULT_CAMERA, KEYHOLE_M
-    from ..controllers.autocamera import VIEW_INSERTION_RANGE_M, AutoCamera
+    from ..camera import KEYHOLE_M
 
     K = np.asarray(KEYHOLE_M if keyhole_m is None else keyhole_m, float)
-    t = AutoCamera()
-    fxw = DEFAULT_CAMERA.fx / DEFAULT_CAMERA.width_px
     a = ctx[:, 0, 6:7]
     g = (e1 - a * e2) / (1.0 - a) - K
     ins = np.linalg.norm(g, axis=-1, keepdims=True)
@@ -337,21 +342,7 @@ def expert_run(e1: np.ndarray, e2: np.ndarray, tools: np.ndarray, ctx: np.ndarra
     for h in range(tools.shape[1]):
         c = ctx[:, h]
         d = np.where(c[:, 4:5] > 0.5, c[:, 0:3], d)
-        cam = K + ins * d
-        r = np.zeros(ins.shape)
-        for j in (0, 3):
-            v = tools[:, h, j:j + 3] - cam
-            z = np.sum(v * d, -1, keepdims=True)
-            lat = np.linalg.norm(v - z * d, axis=-1, keepdims=True)
-            r = np.maximum(r, np.where(z > 1e-6, fxw * lat / np.maximum(z, 1e-6), np.inf))
-        still = c[:, 5:6] > 0.5
-        ins = ins + t.zoom_step_m * ((still & (r < t.inner)).astype(float) - (still & (r > t.outer)).astype(float))
-        L = c[:, 3:4]
-        lo = np.maximum(VIEW_INSERTION_RANGE_M[0], L - CAMERA_DISTANCE_RANGE_M[1])
-        hi = np.minimum(VIEW_INSERTION_RANGE_M[1], L - CAMERA_DISTANCE_RANGE_M[0])
-        bad = lo > hi
-        ins = np.minimum(np.maximum(ins, np.where(bad, VIEW_INSERTION_RANGE_M[0], lo)),
-                         np.where(bad, VIEW_INSERTION_RANGE_M[1], hi))
+        ins = _teacher_insertion(ins, d, K, tools[:, h, 0:3], tools[:, h, 3:6], c[:, 5:6] > 0.5, c[:, 3:4])
         e = a * e + (1.0 - a) * (K + ins * d)
         out[:, h] = e
     return out
