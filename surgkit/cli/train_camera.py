@@ -15,7 +15,7 @@ def _train(model: str, data: Path, split: Optional[str], out: Path, seed: int, l
            input_frame: str | None, rollout_p: float, max_minutes: float, active_weight: float,
            rollout_leash_mm: float = 3.0, rollout_label: str = "gap", lr_final: float = 0.0,
            rollout_weight: float = 1.0, init_from: Path | None = None, tbptt: int = 50,
-           rollout_noise_mm: float = 0.0) -> None:
+           rollout_noise_mm: float = 0.0, segment_len: int = 600) -> None:
     import json
 
     from ..train.camera import TrainConfig, train
@@ -27,7 +27,8 @@ def _train(model: str, data: Path, split: Optional[str], out: Path, seed: int, l
                       ecm_noise_p=ecm_noise_p, ecm_noise_mm=ecm_noise_mm, threads=threads,
                       rollout_p=rollout_p, max_minutes=max_minutes, active_weight=active_weight,
                       rollout_leash_mm=rollout_leash_mm, rollout_label=rollout_label,
-                      rollout_weight=rollout_weight, tbptt=tbptt, rollout_noise_mm=rollout_noise_mm)
+                      rollout_weight=rollout_weight, tbptt=tbptt, rollout_noise_mm=rollout_noise_mm,
+                      segment_len=segment_len)
     mc = {"input_frame": input_frame} if (model == "gru" and input_frame is not None) else {}
     summary = train(model, data, out, seed=seed, split=split, cfg=cfg, resume=resume, force=force, model_config=mc,
                     log=lambda m: con.print(m, highlight=False), init_from=init_from)
@@ -60,13 +61,15 @@ def _command(model: str, doc: str):
         threads: int = typer.Option(1, "--threads", help="torch CPU threads."),
         input_frame: Optional[str] = typer.Option(None, "--input-frame", help="GRU: 'absolute' (rows as recorded, the paper's), 'camera' (tools relative to the ECM + the ECM's last step, world axes) or 'camera_axes' (the same in the endoscope's own axes)."),
         rollout_noise_mm: float = typer.Option(0.0, "--rollout-noise-mm", help="GRU, expert-run: std (mm) of white noise on the fed-back ECM history, like the recording's encoder noise (synth: 0.02)."),
+        segment_len: int = typer.Option(600, "--segment-len", min=2, help="GRU: rows per training segment (6 s at 100 Hz), fed from a zero state; capped by the shortest episode."),
         tbptt: int = typer.Option(50, "--tbptt", min=1, help="GRU: rows per back-propagation chunk (state carried, gradients cut between chunks); also the closed-loop chunk of expert-run."),
         init_from: Optional[Path] = typer.Option(None, "--init-from", help="Fine-tune: start from this run's best weights, model options and normalisation (a new run; use --resume to continue one)."),
         force: bool = typer.Option(False, "--force", help="Overwrite an existing run in --out."),
     ) -> None:
         _train(model, data, split, out, seed, lr, epochs, batch_size, patience, normalize, resume,
                windows_per_epoch, valid_windows, ecm_noise_p, ecm_noise_mm, threads, force, input_frame, rollout_p, max_minutes, active_weight,
-               rollout_leash_mm, rollout_label, lr_final, rollout_weight, init_from, tbptt, rollout_noise_mm)
+               rollout_leash_mm, rollout_label, lr_final, rollout_weight, init_from, tbptt, rollout_noise_mm,
+               segment_len)
 
     cmd.__doc__ = doc
     return cmd
