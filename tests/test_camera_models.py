@@ -77,7 +77,7 @@ def test_unknown_model_is_a_clear_error():
         train("gru", "x.h5", "y", model_config={"input_frame": "sideways"})
 
 
-@pytest.mark.parametrize("frame", ["absolute", "camera", "camera_axes", "camera_ins"])
+@pytest.mark.parametrize("frame", ["absolute", "camera", "camera_axes", "camera_ins", "camera_image"])
 def test_gru_policies_match_torch_and_are_never_blind(frame):
     from surgkit.controllers.learned_camera import GRUPolicy
     from surgkit.models.gru import Config, Model

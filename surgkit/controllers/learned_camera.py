@@ -29,7 +29,8 @@ import numpy as np
 
 from ..errors import SurgkitError
 from ..camera import ECM_INSERTION_RANGE_M, KEYHOLE_M
-from ..models.gru import REL_SCALE_M, STEP_SCALE_M
+from ..models.gru import (IMAGE_FX_OVER_W, IMAGE_MIN_DEPTH_M, IMAGE_SCALE, REL_SCALE_M, SPEED_SCALE_M,  # noqa: E501
+                          STEP_SCALE_M)
 
 
 def _obs_xyz(obs: dict, key: str) -> np.ndarray:
@@ -147,6 +148,7 @@ class GRUPolicy:
         self._keyhole = np.asarray(KEYHOLE_M, dtype=np.float64)
         self._ins_hi = float(ECM_INSERTION_RANGE_M[1])
         self._prev_e: tuple[float, float, float] | None = None
+        self._prev_t: tuple[float, ...] | None = None
         self._started = False
         self.last: np.ndarray | None = None
         if mode == "windowed":
@@ -160,6 +162,7 @@ class GRUPolicy:
         self._h0[:] = 0.0
         self._h1[:] = 0.0
         self._prev_e = None
+        self._prev_t = None
         self._started = False
         self.last = None
 
@@ -171,10 +174,12 @@ class GRUPolicy:
             return f
         px, py, pz = self._prev_e if self._prev_e is not None else (ex, ey, ez)
         self._prev_e = (ex, ey, ez)
+        q = self._prev_t if self._prev_t is not None else (x1, y1, z1, x2, y2, z2)
+        self._prev_t = (x1, y1, z1, x2, y2, z2)
         a = (x1 - ex, y1 - ey, z1 - ez)
         b = (x2 - ex, y2 - ey, z2 - ez)
         d = (ex - px, ey - py, ez - pz)
-        if self.frame in ("camera_axes", "camera_ins"):
+        if self.frame in ("camera_axes", "camera_ins", "camera_image"):
             zx, zy, zz = ex - self._kx, ey - self._ky, ez - self._kz
             nz = math.sqrt(zx * zx + zy * zy + zz * zz) or 1e-9
             zx, zy, zz = zx / nz, zy / nz, zz / nz
@@ -184,6 +189,16 @@ class GRUPolicy:
             bx, by, bz = zy * az - zz * ay, zz * ax - zx * az, zx * ay - zy * ax  # z x x
             rot = lambda v: (v[0] * ax + v[1] * ay + v[2] * az, v[0] * bx + v[1] * by + v[2] * bz,  # noqa: E731
                              v[0] * zx + v[1] * zy + v[2] * zz)
+            if self.frame == "camera_image":
+                c1, c2, d = rot(a), rot(b), rot(d)
+                k = IMAGE_FX_OVER_W / IMAGE_SCALE
+                z1c, z2c = max(c1[2], IMAGE_MIN_DEPTH_M), max(c2[2], IMAGE_MIN_DEPTH_M)
+                v = max(math.sqrt((x1 - q[0]) ** 2 + (y1 - q[1]) ** 2 + (z1 - q[2]) ** 2),
+                        math.sqrt((x2 - q[3]) ** 2 + (y2 - q[4]) ** 2 + (z2 - q[5]) ** 2)) / SPEED_SCALE_M
+                s = 1.0 / STEP_SCALE_M
+                f[:] = (k * c1[0] / z1c, k * c1[1] / z1c, k * c2[0] / z2c, k * c2[1] / z2c,
+                        0.5 * (c1[2] + c2[2]) / REL_SCALE_M, v, d[0] * s, d[1] * s, d[2] * s)
+                return f
             if self.frame == "camera_ins":
                 m = rot((0.5 * (a[0] + b[0]), 0.5 * (a[1] + b[1]), 0.5 * (a[2] + b[2])))
                 h = rot((0.5 * (a[0] - b[0]), 0.5 * (a[1] - b[1]), 0.5 * (a[2] - b[2])))

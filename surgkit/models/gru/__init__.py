@@ -83,12 +83,18 @@ class Config:
 
 REL_SCALE_M = 0.05  # camera frame: tool offsets from the ECM in units of 5 cm
 STEP_SCALE_M = 0.5e-3  # camera frame: the ECM's displacement per tick in units of 0.5 mm
+# camera_image frame: image-plane offsets as the autocamera's radial fraction (px / image width),
+# fx / width of the default endoscope (60 deg vertical fov, 640 x 480), in units of 0.2
+IMAGE_FX_OVER_W = 0.5 * 480 / 640 / 0.5773502691896257
+IMAGE_SCALE = 0.2
+IMAGE_MIN_DEPTH_M = 0.01
+SPEED_SCALE_M = 1e-3  # camera_image frame: the faster tool's displacement per tick in mm
 
 
 class Model(nn.Module):
     def __init__(self, cfg: Config):
         super().__init__()
-        if cfg.input_frame not in ("absolute", "camera", "camera_axes", "camera_ins"):
+        if cfg.input_frame not in ("absolute", "camera", "camera_axes", "camera_ins", "camera_image"):
             raise ValueError(f"input_frame must be 'absolute' or 'camera', got {cfg.input_frame!r}")
         self.cfg = cfg
         h = cfg.hidden
@@ -128,6 +134,21 @@ class Model(nn.Module):
         if self.cfg.input_frame == "camera_axes":
             rot, _ = _endoscope_axes(e - self._keyhole)
             r1, r2, de = rot(r1), rot(r2), rot(de)
+        elif self.cfg.input_frame == "camera_image":
+            # the autocamera's two gates made explicit: where the tools sit in the image (its zone
+            # test), how far the tools' midpoint is, how fast the faster tool moves (its
+            # stationarity timer), and the ECM's last step (the servo's state)
+            rot, _ = _endoscope_axes(e - self._keyhole)
+            c1, c2 = rot(r1), rot(r2)
+            img = []
+            for c in (c1, c2):
+                z = c[..., 2:3].clamp_min(IMAGE_MIN_DEPTH_M)
+                img.append(IMAGE_FX_OVER_W * c[..., :2] / z / IMAGE_SCALE)
+            zmid = 0.5 * (c1[..., 2:3] + c2[..., 2:3]) / REL_SCALE_M
+            v1 = torch.linalg.norm(x[..., 0:3] - prev[..., 0:3], dim=-1, keepdim=True)
+            v2 = torch.linalg.norm(x[..., 3:6] - prev[..., 3:6], dim=-1, keepdim=True)
+            speed = torch.maximum(v1, v2) / SPEED_SCALE_M
+            return torch.cat([img[0], img[1], zmid, speed, rot(de) / STEP_SCALE_M], -1)
         elif self.cfg.input_frame == "camera_ins":
             # the same axes; midpoint (3), lateral half-separation (2), insertion (1), last step (3)
             rot, ins = _endoscope_axes(e - self._keyhole)
