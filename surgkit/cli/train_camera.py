@@ -59,7 +59,7 @@ def _command(model: str, doc: str):
         active_weight: float = typer.Option(1.0, "--active-weight", help="GRU: loss weight of frames where the teacher re-aims or zooms (teacher_active); 1 = plain MSE."),
         max_minutes: float = typer.Option(0.0, "--max-minutes", help="Wall-clock budget: stop (checkpoint kept, resumable) before an epoch that would overrun it; 0 = none."),
         threads: int = typer.Option(1, "--threads", help="torch CPU threads."),
-        input_frame: Optional[str] = typer.Option(None, "--input-frame", help="GRU: 'absolute' (rows as recorded, the paper's), 'camera' (tools relative to the ECM + the ECM's last step, world axes) or 'camera_axes' (the same in the endoscope's own axes)."),
+        input_frame: Optional[str] = typer.Option(None, "--input-frame", help="GRU: 'absolute' (rows as recorded, the paper's), 'camera' (tools relative to the ECM + the ECM's last step, world axes) 'camera_axes' (the same in the endoscope's own axes), 'camera_ins' (midpoint, half-separation and insertion in those axes) or 'camera_image' (the tools' image-plane offsets, midpoint depth, the faster tool's speed and the ECM's step)."),
         rollout_noise_mm: float = typer.Option(0.0, "--rollout-noise-mm", help="GRU, expert-run: std (mm) of white noise on the fed-back ECM history, like the recording's encoder noise (synth: 0.02)."),
         segment_len: int = typer.Option(600, "--segment-len", min=2, help="GRU: rows per training segment (6 s at 100 Hz), fed from a zero state; capped by the shortest episode."),
         tbptt: int = typer.Option(50, "--tbptt", min=1, help="GRU: rows per back-propagation chunk (state carried, gradients cut between chunks); also the closed-loop chunk of expert-run."),
