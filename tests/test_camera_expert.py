@@ -10,7 +10,7 @@ from conftest import run_cli
 from surgkit.camera import KEYHOLE_M
 from surgkit.controllers.autocamera import AutoCamera, teacher_trace
 from surgkit.data.format import write_file
-from surgkit.synth.camera import make_episode, run_autocamera
+from surgkit.synth.camera import make_episode
 from surgkit.train.camera import (CTX_COLS, CameraEpisode, TrainConfig, epoch_lr, expert_context, expert_labels,
                                   expert_run, free_run_chunks, gru_rows, train)
 
@@ -30,10 +30,21 @@ def clean_episode():
 def test_trace_matches_the_teacher_run(clean_episode):
     s = clean_episode.streams
     tr = teacher_trace(AutoCamera(), s["psm1_tip_m"], s["psm2_tip_m"], s["ecm_cmd_m"][0])
-    cmd, ins, _ = run_autocamera(AutoCamera(), s["psm1_tip_m"], s["psm2_tip_m"], s["ecm_cmd_m"][0])
-    np.testing.assert_allclose(tr["cmd"], cmd, atol=1e-12)
+    # the same teacher stepped through the Policy interface (what eval and the sim call)
+    pol = AutoCamera()
+    pol.reset()
+    cmd, ins, zoom = [], [], []
+    for k in range(len(s["ecm_cmd_m"])):
+        obs = {"psm1_tip_m": s["psm1_tip_m"][k], "psm2_tip_m": s["psm2_tip_m"][k]}
+        if k == 0:
+            obs["ecm_tip_m"] = s["ecm_cmd_m"][0]
+        cmd.append(pol.step(obs))
+        ins.append(pol.insertion_m)
+        zoom.append(pol.zoom_dir)
+    np.testing.assert_allclose(tr["cmd"], np.array(cmd), atol=1e-12)
     np.testing.assert_allclose(tr["cmd"], s["ecm_cmd_m"], atol=1e-12)
     np.testing.assert_allclose(tr["insertion"], ins, atol=1e-12)
+    assert np.array_equal(tr["zoom"], zoom) and (tr["zoom"] != 0).any()
     # the aim point only moves on re-aim ticks, and then onto the tools' midpoint
     mid = 0.5 * (s["psm1_tip_m"] + s["psm2_tip_m"])
     moved = np.r_[False, np.any(np.diff(tr["aim"], axis=0) != 0, axis=1)]

@@ -185,26 +185,28 @@ class AutoCamera:
 def teacher_trace(teacher: AutoCamera, p1: np.ndarray, p2: np.ndarray, ecm0: np.ndarray) -> dict[str, np.ndarray]:
     """Run ``teacher`` over measured tips (N, 3) and record its state after every tick.
 
-    Returns ``cmd`` (N, 3) commanded tip, ``insertion`` (N,), ``aim`` (N, 3) aim point,
-    ``reaim`` (N,) bool (the aim jumped to the midpoint this tick) and ``still`` (N,) bool
-    (both tools stationary long enough to zoom). Aim, re-aim and stillness depend on the
+    Returns ``cmd`` (N, 3) commanded tip, ``insertion`` (N,), ``zoom`` (N,) int8 zoom
+    direction, ``aim`` (N, 3) aim point, ``reaim`` (N,) bool (the aim jumped to the midpoint
+    this tick) and ``still`` (N,) bool (both tools stationary long enough to zoom). Aim, re-aim and stillness depend on the
     tools alone, never on the camera: that is what lets training ask "what would the
     teacher do from *this* camera pose?" (:func:`surgkit.train.camera.expert_labels`).
     """
     n = len(p1)
     teacher.reset()
     teacher.start(p1[0], p2[0], ecm0)
-    out = {"cmd": np.empty((n, 3)), "insertion": np.empty(n), "aim": np.empty((n, 3)),
-           "reaim": np.zeros(n, bool), "still": np.zeros(n, bool)}
-    rows = np.concatenate([p1, p2], axis=1).tolist()
+    cmd, ins, zoom, aim = np.empty((n, 3)), np.empty(n), np.empty(n, np.int8), np.empty((n, 3))
+    reaim, still = np.zeros(n, bool), np.zeros(n, bool)
+    tick, need = teacher.tick, teacher.stationary_ticks
+    rows = np.concatenate([p1, p2], axis=1).tolist()  # python floats: no per-tick numpy
     for i, (x1, y1, z1, x2, y2, z2) in enumerate(rows):
         a_before = teacher._a
-        out["cmd"][i] = teacher.tick(x1, y1, z1, x2, y2, z2)
-        out["insertion"][i] = teacher._ins
-        out["aim"][i] = teacher._a
-        out["reaim"][i] = teacher._a is not a_before
-        out["still"][i] = teacher._still1 >= teacher.stationary_ticks and teacher._still2 >= teacher.stationary_ticks
-    return out
+        cmd[i] = tick(x1, y1, z1, x2, y2, z2)
+        ins[i] = teacher._ins
+        zoom[i] = teacher.zoom_dir
+        aim[i] = teacher._a
+        reaim[i] = teacher._a is not a_before  # tick() rebinds _a only when it re-aims
+        still[i] = teacher._still1 >= need and teacher._still2 >= need
+    return {"cmd": cmd, "insertion": ins, "zoom": zoom, "aim": aim, "reaim": reaim, "still": still}
 
 
 def make(**kwargs: Any) -> AutoCamera:

@@ -170,7 +170,11 @@ def _read_attr(v: Any) -> Any:
 def _json_attr(attrs: h5py.AttributeManager, key: str, default: Any = None) -> Any:
     if key not in attrs:
         return default
-    v = _read_attr(attrs[key])
+    return decode_json_value(_read_attr(attrs[key]))
+
+
+def decode_json_value(v: Any) -> Any:
+    """An attribute value as read (:meth:`SurgFile.episode_attrs`), with stored lists and dicts decoded."""
     # Only lists and dicts are stored as JSON (see _attr_value); decoding any other string
     # would turn a user "1" or a unit "1" into an int.
     if isinstance(v, str) and v.lstrip()[:1] in ("[", "{"):

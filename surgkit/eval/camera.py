@@ -280,10 +280,10 @@ def reproduce_summary(data_dir: str | Path = "data", t0_file: str | Path | None 
     dt, ds = load("reproduce_camera_dense_test.json"), load("reproduce_camera_dense_seed1.json")
     lat = load("reproduce_camera_latency.json")
     runs = {}
-    names = [n for n in ("dense", "gru_stage1", "gru") if n != "gru_stage1"
-             or (Path("checkpoints/reproduce-camera") / n / "model.pt").exists()]
-    for name in names:
-        p = ckpt.load(Path("checkpoints/reproduce-camera") / name, expect_model=name.split("_")[0])
+    run_dir = Path("checkpoints/reproduce-camera")
+    stage1 = ["gru_stage1"] if (run_dir / "gru_stage1" / "model.pt").exists() else []  # two-stage GRU recipe
+    for name in ["dense", *stage1, "gru"]:
+        p = ckpt.load(run_dir / name, expect_model=name.split("_")[0])
         ts = p["train_state"]
         runs[name] = {"epochs": ts["epoch"], "best_epoch": ts["best_epoch"],
                       "best_valid_mse_m2": ts["best"], "config": p["config"],

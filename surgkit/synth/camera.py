@@ -26,7 +26,7 @@ from typing import Any
 import numpy as np
 
 from ..camera import DEFAULT_CAMERA, KEYHOLE_M, CameraModel
-from ..controllers.autocamera import VIEW_INSERTION_RANGE_M, AutoCamera
+from ..controllers.autocamera import VIEW_INSERTION_RANGE_M, AutoCamera, teacher_trace
 from ..controllers.joystick import JoystickOperator
 from ..data.format import Episode, FileWriter
 from ..data.streams import stream_attrs
@@ -218,19 +218,8 @@ def initial_ecm(p1: np.ndarray, p2: np.ndarray, distance_m: float, keyhole_m: np
 
 def run_autocamera(teacher: AutoCamera, p1: np.ndarray, p2: np.ndarray, ecm0: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Run the teacher over measured tips (N, 3); returns (command (N,3), insertion (N,), zoom_dir (N,))."""
-    n = len(p1)
-    teacher.reset()
-    teacher.start(p1[0], p2[0], ecm0)
-    out = np.empty((n, 3))
-    ins = np.empty(n)
-    zoom = np.empty(n, dtype=np.int8)
-    tick = teacher.tick
-    rows = np.concatenate([p1, p2], axis=1).tolist()  # python floats: no per-tick numpy
-    for i, (x1, y1, z1, x2, y2, z2) in enumerate(rows):
-        out[i] = tick(x1, y1, z1, x2, y2, z2)
-        ins[i] = teacher._ins
-        zoom[i] = teacher.zoom_dir
-    return out, ins, zoom
+    tr = teacher_trace(teacher, p1, p2, ecm0)
+    return tr["cmd"], tr["insertion"], tr["zoom"]
 
 
 def run_policy(policy: Any, p1: np.ndarray, p2: np.ndarray, ecm0: np.ndarray) -> np.ndarray:

@@ -45,7 +45,7 @@ validation loss (seed 000 §3.3-3.4).
 from __future__ import annotations
 
 import copy
-import json
+import functools
 import math
 import time
 from dataclasses import asdict, dataclass, field
@@ -225,8 +225,11 @@ def gru_rows(psm1: np.ndarray, psm2: np.ndarray, ecm: np.ndarray) -> np.ndarray:
 CTX_COLS = 8
 
 
-def _json_attr(v: Any) -> Any:
-    return json.loads(v) if isinstance(v, (str, bytes)) else v
+def _keyhole(ep: CameraEpisode) -> np.ndarray:
+    from ..camera import KEYHOLE_M
+    from ..data.format import decode_json_value
+
+    return np.asarray(decode_json_value(ep.attrs.get("keyhole_m", list(KEYHOLE_M))), float)
 
 
 def expert_context(ep: CameraEpisode) -> np.ndarray:
@@ -237,14 +240,13 @@ def expert_context(ep: CameraEpisode) -> np.ndarray:
     any camera pose a model may be in. The run is checked against the recorded
     ``ecm_cmd_m``, so a file made with other teacher settings is refused, not mislabelled.
     """
-    from ..camera import KEYHOLE_M
     from ..controllers.autocamera import AutoCamera, teacher_trace
 
     tau = ep.attrs.get("ecm_tau_s")
     if tau is None or "ecm_cmd_m" not in ep.streams:
         raise SurgkitError(f"episode {ep.id!r}: expert labels need the synth camera's ecm_tau_s attribute "
                            "and ecm_cmd_m stream", field="ecm_cmd_m")
-    keyhole = np.asarray(_json_attr(ep.attrs.get("keyhole_m", list(KEYHOLE_M))), float)
+    keyhole = _keyhole(ep)
     cmd = np.asarray(ep.streams["ecm_cmd_m"], float)
     tr = teacher_trace(AutoCamera(rate_hz=ep.rate_hz, keyhole_m=keyhole), ep.psm1, ep.psm2, cmd[0])
     dev = float(np.max(np.abs(tr["cmd"] - cmd)))
@@ -259,6 +261,24 @@ def expert_context(ep: CameraEpisode) -> np.ndarray:
                            np.ones((n, 1))], 1)
 
 
+@functools.lru_cache(maxsize=1)
+def _teacher_rule() -> tuple[float, float, float, float, tuple[float, float], tuple[float, float]]:
+    """The default autocamera's constants: fx / width, zoom step, inner and outer zones,
+    insertion range and camera-to-aim distance range."""
+    from ..controllers.autocamera import AutoCamera
+
+    t = AutoCamera()
+    return t._fxw, t.zoom_step_m, t.inner, t.outer, (t.ins_lo, t.ins_hi), (t.d_lo, t.d_hi)
+
+
+def _implied_command(e1: np.ndarray, e2: np.ndarray, a: np.ndarray, K: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Invert the servo lag ``e(k) = a e(k-1) + (1 - a) c(k)``: the command ``c(k-1)`` that the
+    ECM history ``e1 = e(k-1)``, ``e2 = e(k-2)`` implies, as (insertion (..., 1), unit direction (..., 3))."""
+    g = (e1 - a * e2) / (1.0 - a) - K
+    ins = np.linalg.norm(g, axis=-1, keepdims=True)
+    return ins, g / np.maximum(ins, 1e-12)
+
+
 def _teacher_insertion(ins: np.ndarray, d: np.ndarray, K: np.ndarray, p1: np.ndarray, p2: np.ndarray,
                        still: np.ndarray, L: np.ndarray) -> np.ndarray:
     """The autocamera's zoom rule and clamps (:meth:`AutoCamera.tick`), vectorised.
@@ -267,11 +287,7 @@ def _teacher_insertion(ins: np.ndarray, d: np.ndarray, K: np.ndarray, p1: np.nda
     any re-aim, tools ``p1``, ``p2`` (..., 3), ``still`` (..., 1) bool, ``L`` (..., 1) the aim
     point's distance from the keyhole. Returns the insertion after the tick (..., 1).
     """
-    from ..camera import CAMERA_DISTANCE_RANGE_M, DEFAULT_CAMERA
-    from ..controllers.autocamera import VIEW_INSERTION_RANGE_M, AutoCamera
-
-    t = AutoCamera()
-    fxw = DEFAULT_CAMERA.fx / DEFAULT_CAMERA.width_px
+    fxw, step, inner, outer, (ins_lo, ins_hi), (d_lo, d_hi) = _teacher_rule()
     cam = K + ins * d
     r = np.zeros(ins.shape)
     for p in (p1, p2):  # radial fraction of the farther tool (radial_fraction_fast)
@@ -279,12 +295,11 @@ def _teacher_insertion(ins: np.ndarray, d: np.ndarray, K: np.ndarray, p1: np.nda
         z = np.sum(v * d, -1, keepdims=True)
         lat = np.linalg.norm(v - z * d, axis=-1, keepdims=True)
         r = np.maximum(r, np.where(z > 1e-6, fxw * lat / np.maximum(z, 1e-6), np.inf))
-    ins = ins + t.zoom_step_m * ((still & (r < t.inner)).astype(float) - (still & (r > t.outer)).astype(float))
-    lo = np.maximum(VIEW_INSERTION_RANGE_M[0], L - CAMERA_DISTANCE_RANGE_M[1])
-    hi = np.minimum(VIEW_INSERTION_RANGE_M[1], L - CAMERA_DISTANCE_RANGE_M[0])
+    ins = ins + step * ((still & (r < inner)).astype(float) - (still & (r > outer)).astype(float))
+    lo = np.maximum(ins_lo, L - d_hi)
+    hi = np.minimum(ins_hi, L - d_lo)
     bad = lo > hi  # aim point out of reach: the ECM's own range wins
-    return np.minimum(np.maximum(ins, np.where(bad, VIEW_INSERTION_RANGE_M[0], lo)),
-                      np.where(bad, VIEW_INSERTION_RANGE_M[1], hi))
+    return np.minimum(np.maximum(ins, np.where(bad, ins_lo, lo)), np.where(bad, ins_hi, hi))
 
 
 def expert_labels(x: np.ndarray, ctx: np.ndarray, keyhole_m: np.ndarray | None = None) -> np.ndarray:
@@ -311,9 +326,8 @@ def expert_labels(x: np.ndarray, ctx: np.ndarray, keyhole_m: np.ndarray | None =
     e1 = x[..., 6:9]
     e2 = np.concatenate([e1[:, :1], e1[:, :-1]], 1)
     a = ctx[..., 6:7]
-    g = (e1 - a * e2) / (1.0 - a) - K  # the command the history implies, from the keyhole
-    cins = np.linalg.norm(g, axis=-1, keepdims=True)
-    d = np.where(ctx[..., 4:5] > 0.5, ctx[..., 0:3], g / np.maximum(cins, 1e-12))
+    cins, cdir = _implied_command(e1, e2, a, K)
+    d = np.where(ctx[..., 4:5] > 0.5, ctx[..., 0:3], cdir)
     ins = _teacher_insertion(cins, d, K, x[..., 0:3], x[..., 3:6], ctx[..., 5:6] > 0.5, ctx[..., 3:4])
     return a * e1 + (1.0 - a) * (K + ins * d)
 
@@ -334,9 +348,7 @@ def expert_run(e1: np.ndarray, e2: np.ndarray, tools: np.ndarray, ctx: np.ndarra
 
     K = np.asarray(KEYHOLE_M if keyhole_m is None else keyhole_m, float)
     a = ctx[:, 0, 6:7]
-    g = (e1 - a * e2) / (1.0 - a) - K
-    ins = np.linalg.norm(g, axis=-1, keepdims=True)
-    d = g / np.maximum(ins, 1e-12)
+    ins, d = _implied_command(e1, e2, a, K)
     e = e1
     out = np.empty(tools.shape[:2] + (3,))
     for h in range(tools.shape[1]):
@@ -369,6 +381,9 @@ def free_run_chunks(model, opt, x: np.ndarray, ctx: np.ndarray, start: int, chun
     """
     import torch
 
+    if noise_m > 0 and rng is None:
+        raise ValueError("free_run_chunks: noise_m needs an rng (runs must be seeded)")
+
     scale = model.cfg.out_scale_m
     xt = torch.from_numpy(x.astype(np.float32))
     with torch.no_grad():
@@ -387,16 +402,12 @@ def free_run_chunks(model, opt, x: np.ndarray, ctx: np.ndarray, start: int, chun
         tools = torch.from_numpy(x[:, c0:c1, 0:6].astype(np.float32))
         e = torch.from_numpy(e_in.astype(np.float32))
         st = tuple(h.detach() for h in st)
-        if noise_m > 0:
-            nz = torch.from_numpy((rng or np.random.default_rng(0)).normal(0.0, noise_m, (len(x), c1 - c0, 3))
-                                  .astype(np.float32))
-            noise = [nz[:, k] for k in range(c1 - c0)]
-        else:
-            noise = [None] * (c1 - c0)
+        nz = None if noise_m <= 0 else torch.from_numpy(
+            rng.normal(0.0, noise_m, (len(x), c1 - c0, 3)).astype(np.float32))
         outs = []
         with torch.set_grad_enabled(train):
             for k in range(c1 - c0):
-                fed = e if noise[k] is None else e + noise[k]
+                fed = e if nz is None else e + nz[:, k]
                 row = torch.cat([tools[:, k], fed], -1)[:, None]
                 raw, st = model.forward_seq_raw(row, st)
                 e = e + raw[:, 0] * scale
@@ -639,14 +650,10 @@ def train(model_name: str, data: str | Path, out: str | Path, *, seed: int = 0, 
     extras = (("teacher_active",) if cfg.active_weight != 1.0 else ()) + (("ecm_cmd_m",) if expert else ())
     tr_eps = load_episodes(data, train_ids, extras=extras)
     va_eps = load_episodes(data, valid_ids, extras=("ecm_cmd_m",) if expert else ())
-    if expert and not any(e.operator == "autocamera" for e in tr_eps + va_eps):
+    if expert and not all(any(e.operator == "autocamera" for e in eps) for eps in (tr_eps, va_eps)):
         raise SurgkitError("--rollout-label expert needs autocamera episodes in both training and validation "
                            "splits", path=data, field="operator")
-    keyhole = None
-    if expert:
-        from ..camera import KEYHOLE_M
-
-        keyhole = np.asarray(_json_attr(tr_eps[0].attrs.get("keyhole_m", list(KEYHOLE_M))), float)
+    keyhole = _keyhole(tr_eps[0]) if expert else None
 
     rng = np.random.default_rng(seed)
     norm: dict[str, list[float]] = {}
@@ -665,9 +672,6 @@ def train(model_name: str, data: str | Path, out: str | Path, *, seed: int = 0, 
     else:
         pad = mcfg.window - 1
         gtr, gva = GRUData(tr_eps, pad, cfg.active_weight, expert=expert), GRUData(va_eps, pad, expert=expert)
-        if expert and not (gtr.ep_auto.any() and gva.ep_auto.any()):
-            raise SurgkitError("--rollout-label expert needs autocamera episodes in both training and validation "
-                               "splits", path=data, field="operator")
         seg = min(cfg.segment_len, int(gtr.ep_len.min()), int(gva.ep_len.min()))
         if seg < mcfg.window:
             raise SurgkitError(f"episodes are too short for a {mcfg.window}-step window", path=data, field="episodes")
