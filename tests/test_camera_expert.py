@@ -11,8 +11,8 @@ from surgkit.camera import KEYHOLE_M
 from surgkit.controllers.autocamera import AutoCamera, teacher_trace
 from surgkit.data.format import write_file
 from surgkit.synth.camera import make_episode
-from surgkit.train.camera import (CTX_COLS, CameraEpisode, TrainConfig, epoch_lr, expert_context, expert_labels,
-                                  expert_run, free_run_chunks, gru_rows, train)
+from surgkit.train.camera import (CTX_COLS, EUCLID_SMOOTH, CameraEpisode, TrainConfig, epoch_lr, expert_context,
+                                  expert_labels, expert_run, frame_loss, free_run_chunks, gru_rows, loss_sum, train)
 
 
 def _camera_episode(ep):
@@ -175,13 +175,32 @@ def synth_file(tmp_path_factory):
     return p
 
 
-@pytest.mark.parametrize("label", ["expert", "expert-run"])
-def test_training_with_expert_labels_and_resume(synth_file, tmp_path, label):
+def test_frame_losses_hand_worked():
+    err = torch.tensor([[3.0, 4.0, 0.0], [0.0, 0.0, 1.0]])  # output units (mm)
+    assert float(frame_loss(err, "mse")) == pytest.approx((25 / 3 + 1 / 3) / 2)
+    d = math.hypot(5.0, EUCLID_SMOOTH) - EUCLID_SMOOTH, math.hypot(1.0, EUCLID_SMOOTH) - EUCLID_SMOOTH
+    assert float(frame_loss(err, "euclid")) == pytest.approx((d[0] + d[1]) / 2)
+    # frame weights: 1 and 3
+    assert float(frame_loss(err, "euclid", torch.tensor([1.0, 3.0]))) == pytest.approx((d[0] + 3 * d[1]) / 4)
+    # the smoothing keeps the gradient at zero error defined (and zero)
+    z = torch.zeros(1, 3, requires_grad=True)
+    frame_loss(z, "euclid").backward()
+    assert torch.equal(z.grad, torch.zeros(1, 3))
+    # the reported sums: per coordinate for mse (m^2), per frame for euclid (m)
+    e_m = err.numpy() * 1e-3
+    assert loss_sum(e_m, "mse") == (pytest.approx(26e-6), 6)
+    assert loss_sum(e_m, "euclid") == (pytest.approx(6e-3), 2)
+
+
+@pytest.mark.parametrize("label,loss,ema", [("expert", "mse", 0.0), ("expert-run", "mse", 0.0),
+                                            ("expert", "euclid", 0.9), ("expert-run", "euclid", 0.9)])
+def test_training_with_expert_labels_and_resume(synth_file, tmp_path, label, loss, ema):
     cfg = dict(lr=1e-3, batch_size=4, windows_per_epoch=600, valid_windows=600, rollout_p=1.0,
-               rollout_label=label, rollout_leash_mm=30.0, segment_len=200, lr_final=1e-4, rollout_weight=0.1)
+               rollout_label=label, rollout_leash_mm=30.0, segment_len=200, lr_final=1e-4, rollout_weight=0.1,
+               loss=loss, ema=ema)
     mc = {"input_frame": "camera_axes"}
     full = train("gru", synth_file, tmp_path / "full", seed=1, cfg=TrainConfig(epochs=2, **cfg), model_config=mc)
-    assert full["epochs"] == 2 and math.isfinite(full["best_valid_mse_m2"])
+    assert full["epochs"] == 2 and math.isfinite(full["best_valid_loss"])
     train("gru", synth_file, tmp_path / "part", seed=1, cfg=TrainConfig(epochs=1, **cfg), model_config=mc)
     train("gru", synth_file, tmp_path / "part", seed=1, cfg=TrainConfig(epochs=2, **cfg), resume=True)
     a = torch.load(tmp_path / "full" / "model.pt", weights_only=False)["train_state"]
@@ -189,6 +208,28 @@ def test_training_with_expert_labels_and_resume(synth_file, tmp_path, label):
     for k, v in a["model"].items():
         assert torch.equal(v, b["model"][k]), k
     assert [h["lr"] for h in a["history"]] == pytest.approx([1e-3, 1e-4])
+    if ema:  # the average is restored on resume
+        for k, v in a["ema"].items():
+            assert torch.equal(v, b["ema"][k]), k
+
+
+def test_a_vanishing_average_is_the_raw_weights(synth_file, tmp_path):
+    cfg = dict(lr=1e-3, batch_size=4, windows_per_epoch=400, valid_windows=400, rollout_p=0.0, segment_len=200,
+               epochs=1)
+    mc = {"input_frame": "camera_axes"}
+    train("gru", synth_file, tmp_path / "raw", seed=4, cfg=TrainConfig(**cfg), model_config=mc)
+    train("gru", synth_file, tmp_path / "avg", seed=4, cfg=TrainConfig(ema=1e-12, **cfg), model_config=mc)
+    a = torch.load(tmp_path / "raw" / "model.pt", weights_only=False)
+    b = torch.load(tmp_path / "avg" / "model.pt", weights_only=False)
+    for k, v in a["state_dict"].items():
+        torch.testing.assert_close(b["state_dict"][k], v, rtol=0, atol=1e-7)
+    # a real average: it is what is kept (epoch 1 is always the best so far), and it lags the raw weights
+    train("gru", synth_file, tmp_path / "avg9", seed=4, cfg=TrainConfig(ema=0.9, **cfg), model_config=mc)
+    c = torch.load(tmp_path / "avg9" / "model.pt", weights_only=False)
+    assert all(torch.equal(v, c["train_state"]["ema"][k]) for k, v in c["state_dict"].items())
+    assert not torch.equal(c["state_dict"]["dense_4.weight"], c["train_state"]["model"]["dense_4.weight"])
+    code, _, err = run_cli("train", "gru", "--data", synth_file, "--out", tmp_path / "bad", "--loss", "l1")
+    assert code == 2 and "--loss" in err and len(err.strip().splitlines()) == 1
 
 
 def test_expert_needs_autocamera_teacher_data(tmp_path):

@@ -172,8 +172,8 @@ def test_resume_continues_exactly(camfile, tmp_path):
         assert a["train_state"]["epoch"] == b["train_state"]["epoch"] == 2
         for k, v in a["train_state"]["model"].items():
             assert torch.equal(v, b["train_state"]["model"][k]), k
-        assert [h["valid_mse_m2"] for h in a["train_state"]["history"]] == \
-               [h["valid_mse_m2"] for h in b["train_state"]["history"]]
+        assert [h["valid_loss"] for h in a["train_state"]["history"]] == \
+               [h["valid_loss"] for h in b["train_state"]["history"]]
         assert (tmp_path / f"{name}_full" / "loss.csv").read_text().count("\n") == 3
 
 

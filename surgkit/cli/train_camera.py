@@ -15,7 +15,7 @@ def _train(model: str, data: Path, split: Optional[str], out: Path, seed: int, l
            input_frame: str | None, rollout_p: float, max_minutes: float, active_weight: float,
            rollout_leash_mm: float = 3.0, rollout_label: str = "gap", lr_final: float = 0.0,
            rollout_weight: float = 1.0, init_from: Path | None = None, tbptt: int = 50,
-           rollout_noise_mm: float = 0.0, segment_len: int = 600) -> None:
+           rollout_noise_mm: float = 0.0, segment_len: int = 600, loss: str = "mse", ema: float = 0.0) -> None:
     import json
 
     from ..train.camera import TrainConfig, train
@@ -28,7 +28,7 @@ def _train(model: str, data: Path, split: Optional[str], out: Path, seed: int, l
                       rollout_p=rollout_p, max_minutes=max_minutes, active_weight=active_weight,
                       rollout_leash_mm=rollout_leash_mm, rollout_label=rollout_label,
                       rollout_weight=rollout_weight, tbptt=tbptt, rollout_noise_mm=rollout_noise_mm,
-                      segment_len=segment_len)
+                      segment_len=segment_len, loss=loss, ema=ema)
     mc = {"input_frame": input_frame} if (model == "gru" and input_frame is not None) else {}
     summary = train(model, data, out, seed=seed, split=split, cfg=cfg, resume=resume, force=force, model_config=mc,
                     log=lambda m: con.print(m, highlight=False), init_from=init_from)
@@ -57,6 +57,8 @@ def _command(model: str, doc: str):
         rollout_label: str = typer.Option("gap", "--rollout-label", help="GRU: how free-running rows are labelled: 'gap' (the teacher's recorded step plus 10% of the gap back to its run) or 'expert' (what the autocamera would command from the model's own camera pose; autocamera episodes of a synth camera file only) or 'expert-run' (closed-loop: gradients through the model's own feedback, each 50-row chunk matched to the autocamera's run from the model's state)."),
         rollout_weight: float = typer.Option(1.0, "--rollout-weight", help="GRU, expert-run: loss weight of the closed-loop batches."),
         active_weight: float = typer.Option(1.0, "--active-weight", help="GRU: loss weight of frames where the teacher re-aims or zooms (teacher_active); 1 = plain MSE."),
+        loss: str = typer.Option("mse", "--loss", help="'mse' (the paper's) or 'euclid' (mean distance per frame, what the scores report; a median-like fit that does not hedge uncertain zoom steps into a creep)."),
+        ema: float = typer.Option(0.0, "--ema", min=0.0, max=0.999999, help="Validate and keep an exponential moving average of the weights with this decay per optimizer step (e.g. 0.999); 0 = the raw weights."),
         max_minutes: float = typer.Option(0.0, "--max-minutes", help="Wall-clock budget: stop (checkpoint kept, resumable) before an epoch that would overrun it; 0 = none."),
         threads: int = typer.Option(1, "--threads", help="torch CPU threads."),
         input_frame: Optional[str] = typer.Option(None, "--input-frame", help="GRU: 'absolute' (rows as recorded, the paper's), 'camera' (tools relative to the ECM + the ECM's last step, world axes) 'camera_axes' (the same in the endoscope's own axes), 'camera_ins' (midpoint, half-separation and insertion in those axes) or 'camera_image' (the tools' image-plane offsets, midpoint depth, the faster tool's speed and the ECM's step)."),
@@ -69,7 +71,7 @@ def _command(model: str, doc: str):
         _train(model, data, split, out, seed, lr, epochs, batch_size, patience, normalize, resume,
                windows_per_epoch, valid_windows, ecm_noise_p, ecm_noise_mm, threads, force, input_frame, rollout_p, max_minutes, active_weight,
                rollout_leash_mm, rollout_label, lr_final, rollout_weight, init_from, tbptt, rollout_noise_mm,
-               segment_len)
+               segment_len, loss, ema)
 
     cmd.__doc__ = doc
     return cmd

@@ -286,7 +286,8 @@ def reproduce_summary(data_dir: str | Path = "data", t0_file: str | Path | None 
         p = ckpt.load(run_dir / name, expect_model=name.split("_")[0])
         ts = p["train_state"]
         runs[name] = {"epochs": ts["epoch"], "best_epoch": ts["best_epoch"],
-                      "best_valid_mse_m2": ts["best"], "config": p["config"],
+                      "loss": ts["train_config"].get("loss", "mse"), "best_valid_loss": ts["best"],
+                      "config": p["config"],
                       "train_config": ts["train_config"],
                       "windows_per_s_median": float(np.median([h["windows_per_s"] for h in ts["history"]])),
                       "train_seconds": float(sum(h["seconds"] for h in ts["history"])),

@@ -95,6 +95,11 @@ class TrainConfig:
         (the synthetic recordings carry 0.02 mm), so closed-loop and recorded inputs look alike.
     :param active_weight: GRU loss weight of frames where the teacher acts (``teacher_active``:
         re-aim or zoom); 1 is plain MSE. These few frames are where copying the history fails.
+    :param loss: ``mse`` (the paper's) or ``euclid``: the mean Euclidean distance per frame,
+        the quantity the scores report. Under uncertainty MSE predicts the mean (a 5 % chance of
+        a 1 mm zoom step becomes a steady 0.05 mm creep), the distance loss a median-like value.
+    :param ema: with > 0, validate and keep an exponential moving average of the weights,
+        updated after every optimizer step with this decay (Polyak averaging); 0: the raw weights.
     :param max_minutes: stop after the epoch that would overrun this wall-clock budget (0: none).
     :param threads: torch CPU threads.
     """
@@ -119,6 +124,8 @@ class TrainConfig:
     rollout_weight: float = 1.0
     rollout_noise_mm: float = 0.0
     active_weight: float = 1.0
+    loss: str = "mse"
+    ema: float = 0.0
     max_minutes: float = 0.0
     threads: int = 1
 
@@ -360,10 +367,40 @@ def expert_run(e1: np.ndarray, e2: np.ndarray, tools: np.ndarray, ctx: np.ndarra
     return out
 
 
+LOSSES = ("mse", "euclid")
+EUCLID_SMOOTH = 1e-2  # output units (0.01 mm): rounds the distance's kink at zero so its gradient is defined
+
+
+def frame_loss(err, kind: str = "mse", weight=None):
+    """Training loss of errors ``err`` (..., 3) in output units, optionally frame-weighted (...,).
+
+    ``mse``: the mean squared coordinate error (the paper's); ``euclid``: the mean distance
+    per frame, smoothed within :data:`EUCLID_SMOOTH` of zero.
+    """
+    import torch
+
+    if kind == "mse":
+        per = torch.mean(err ** 2, -1)
+    else:
+        per = torch.sqrt(torch.sum(err ** 2, -1) + EUCLID_SMOOTH ** 2) - EUCLID_SMOOTH
+    if weight is None:
+        return torch.mean(per)
+    return torch.sum(weight * per) / torch.sum(weight)
+
+
+def loss_sum(err_m, kind: str = "mse") -> tuple[float, int]:
+    """(sum, count) of the reported loss of errors in metres (..., 3): squared coordinates
+    (m^2, per coordinate) for ``mse``, distances (m, per frame) for ``euclid``."""
+    e = np.asarray(err_m.detach().double() if hasattr(err_m, "detach") else err_m, float)
+    if kind == "mse":
+        return float(np.sum(e ** 2)), e.size
+    return float(np.sum(np.linalg.norm(e, axis=-1))), e.size // 3
+
+
 def free_run_chunks(model, opt, x: np.ndarray, ctx: np.ndarray, start: int, chunk: int,
                     keyhole: np.ndarray, target: np.ndarray | None = None, leash_m: float = 0.0,
                     weight: float = 1.0, train: bool = True, noise_m: float = 0.0,
-                    rng: np.random.Generator | None = None) -> tuple[float, int]:
+                    rng: np.random.Generator | None = None, loss_kind: str = "mse") -> tuple[float, int]:
     """Closed-loop training on one batch of segments (``--rollout-label expert-run``).
 
     Rows before ``start`` warm the state up on the recorded history. From there the
@@ -377,7 +414,7 @@ def free_run_chunks(model, opt, x: np.ndarray, ctx: np.ndarray, start: int, chun
     With ``noise_m`` the history the model reads carries white noise of that std per axis
     (the recording's encoder noise), while its state and the targets stay clean: the
     closed-loop inputs then look like the recorded ones the teacher-forced batches use.
-    Returns (sum of squared errors in m^2, count); with ``train=False`` nothing is updated.
+    Returns the loss's (sum, count) (:func:`loss_sum`); with ``train=False`` nothing is updated.
     """
     import torch
 
@@ -414,13 +451,14 @@ def free_run_chunks(model, opt, x: np.ndarray, ctx: np.ndarray, start: int, chun
                 outs.append(e)
             pred = torch.stack(outs, 1)
             err = (pred - torch.from_numpy(tgt.astype(np.float32))) / scale
-            loss = torch.mean(err ** 2)
+            loss = frame_loss(err, loss_kind)
             if train:
                 opt.zero_grad(set_to_none=True)
                 (weight * loss).backward()
                 opt.step()
-        tot += float(loss.detach()) * err.numel() * scale ** 2
-        cnt += err.numel()
+        t_, c_ = loss_sum(err.detach() * scale, loss_kind)
+        tot += t_
+        cnt += c_
         p = pred.detach().double().numpy()
         e_in2 = p[:, -2] if c1 - c0 >= 2 else e_in
         e_in = p[:, -1]
@@ -574,7 +612,15 @@ def _expert_step(xr: np.ndarray, target: np.ndarray, ctx: np.ndarray, start: int
     return lab - xr[..., 6:9]
 
 
-def _curves(out: Path, history: list[dict], model_name: str) -> None:
+LOSS_UNITS = {"mse": "m2", "euclid": "m"}
+
+
+def _loss_mm(value: float, kind: str) -> float:
+    """A validation loss in mm: the rms distance for ``mse`` (3 coordinates), the mean for ``euclid``."""
+    return 1000 * math.sqrt(value * 3) if kind == "mse" else 1000 * value
+
+
+def _curves(out: Path, history: list[dict], model_name: str, loss: str = "mse") -> None:
     import matplotlib
 
     matplotlib.use("Agg")
@@ -582,17 +628,17 @@ def _curves(out: Path, history: list[dict], model_name: str) -> None:
 
     from ..fileio import write_text_atomic, atomic_path
 
-    keys = ["epoch", "lr", "train_mse_m2", "valid_mse_m2", "valid_rmse_mm", "windows_per_s", "seconds"]
+    keys = ["epoch", "lr", "train_loss", "valid_loss", "valid_mm", "windows_per_s", "seconds"]
     lines = [",".join(keys)] + [",".join(f"{h[k]:.6g}" if isinstance(h.get(k), float) else str(h.get(k, "")) for k in keys)
                                 for h in history]
     write_text_atomic(out / "loss.csv", "\n".join(lines) + "\n")
     fig, ax = plt.subplots(figsize=(6, 4))
     ep = [h["epoch"] for h in history]
-    ax.plot(ep, [h["train_mse_m2"] for h in history], color="tab:red", label="train")  # seed 000 Figs. 4/8
-    ax.plot(ep, [h["valid_mse_m2"] for h in history], color="tab:blue", label="validation")
+    ax.plot(ep, [h.get("train_loss", h.get("train_mse_m2")) for h in history], color="tab:red", label="train")  # seed 000 Figs. 4/8
+    ax.plot(ep, [h.get("valid_loss", h.get("valid_mse_m2")) for h in history], color="tab:blue", label="validation")
     ax.set_yscale("log")
     ax.set_xlabel("epoch")
-    ax.set_ylabel("MSE (m$^2$)")
+    ax.set_ylabel("MSE (m$^2$)" if loss == "mse" else "mean distance (m)")
     ax.set_title(f"{model_name}: train and validation loss")
     ax.legend()
     fig.tight_layout()
@@ -642,6 +688,10 @@ def train(model_name: str, data: str | Path, out: str | Path, *, seed: int = 0, 
     train_ids, valid_ids, split_name = resolve_splits(data, model_name, split, seed)
     if resume:
         train_ids, valid_ids = payload["extra"]["train_episodes"], payload["extra"]["valid_episodes"]
+    if cfg.loss not in LOSSES:
+        raise SurgkitError(f"must be one of {', '.join(LOSSES)}, got {cfg.loss!r}", field="--loss")
+    if not 0.0 <= cfg.ema < 1.0:
+        raise SurgkitError(f"must be in [0, 1), got {cfg.ema!r}", field="--ema")
     if cfg.rollout_label not in ("gap", "expert", "expert-run"):
         raise SurgkitError(f"must be 'gap', 'expert' or 'expert-run', got {cfg.rollout_label!r}",
                            field="--rollout-label")
@@ -695,12 +745,26 @@ def train(model_name: str, data: str | Path, out: str | Path, *, seed: int = 0, 
         norm = init.get("norm") or {}  # the weights were trained with these statistics: keep them
 
     opt = torch.optim.Adam(model.parameters(), lr=cfg.lr)
+    ema = None
+    if cfg.ema > 0:  # Polyak averaging: the average is what is validated and kept
+        ema = {k: v.detach().clone() for k, v in model.state_dict().items()}
+        live = dict(model.state_dict(keep_vars=True))
+
+        def _ema_update(*_):
+            with torch.no_grad():
+                for k, v in live.items():
+                    if v.dtype.is_floating_point:
+                        ema[k].mul_(cfg.ema).add_(v.detach(), alpha=1.0 - cfg.ema)
+        opt.register_step_post_hook(_ema_update)
     history: list[dict] = []
     best, best_epoch, bad, epoch0 = math.inf, 0, 0, 0
     best_state = copy.deepcopy(model.state_dict())
     if state is not None:
         model.load_state_dict(state["model"])
         opt.load_state_dict(state["optimizer"])
+        if ema is not None:
+            for k, v in state["ema"].items():
+                ema[k].copy_(v)
         rng.bit_generator.state = state["np_rng"]
         torch.set_rng_state(state["torch_rng"])
         history, best, best_epoch, bad, epoch0 = (state["history"], state["best"], state["best_epoch"],
@@ -727,12 +791,25 @@ def train(model_name: str, data: str | Path, out: str | Path, *, seed: int = 0, 
             cva_r = gva.seg_ctx(vst, seg)
 
     # the loss of "no change" (persistence) on the same validation targets, for scale
-    valid_zero = None if model_name == "dense" else float(
-        (yv[:, torch.from_numpy(scored)].double() ** 2).mean()) * mcfg.out_scale_m ** 2
+    valid_zero = None
+    if model_name == "gru":
+        t_, c_ = loss_sum(yv[:, torch.from_numpy(scored)].double() * mcfg.out_scale_m, cfg.loss)
+        valid_zero = t_ / c_
 
     def valid_loss() -> float:
-        """Validation MSE (m^2); for a GRU trained with rollouts, the same mix of teacher-forced and
+        """Validation loss (MSE in m^2, or mean distance in m with ``--loss euclid``) of the averaged
+        weights with ``--ema``; for a GRU trained with rollouts, the same mix of teacher-forced and
         free-running (DAgger-labelled) segments that training optimises, so selection agrees with it."""
+        if ema is None:
+            return _valid_loss()
+        live_state = copy.deepcopy(model.state_dict())
+        model.load_state_dict(ema)
+        try:
+            return _valid_loss()
+        finally:
+            model.load_state_dict(live_state)
+
+    def _valid_loss() -> float:
         model.eval()
         tot, cnt = 0.0, 0
         with torch.inference_mode():
@@ -742,14 +819,16 @@ def train(model_name: str, data: str | Path, out: str | Path, *, seed: int = 0, 
                 else:
                     raw, _ = model.forward_seq_raw(xv[sl])
                     err = (raw - yv[sl])[:, scored] * mcfg.out_scale_m
-                tot += float((err.double() ** 2).sum())
-                cnt += err.numel()
+                t_, c_ = loss_sum(err, cfg.loss)
+                tot += t_
+                cnt += c_
         loss = tot / cnt
         if model_name == "gru" and cfg.rollout_p > 0:
             if run_mode:
                 t_, c_ = free_run_chunks(model, None, xva_r, cva_r, mcfg.window, cfg.tbptt, keyhole, yva_r,
                                          cfg.rollout_leash_mm * 1e-3, train=False,
-                                         noise_m=cfg.rollout_noise_mm * 1e-3, rng=np.random.default_rng(seed + 11))
+                                         noise_m=cfg.rollout_noise_mm * 1e-3, rng=np.random.default_rng(seed + 11),
+                                         loss_kind=cfg.loss)
                 model.train()
                 return (1 - cfg.rollout_p) * loss + cfg.rollout_p * t_ / max(c_, 1)
             if expert:
@@ -762,7 +841,8 @@ def train(model_name: str, data: str | Path, out: str | Path, *, seed: int = 0, 
             with torch.inference_mode():
                 raw, _ = model.forward_seq_raw(torch.from_numpy(xr.astype(np.float32)))
             err = (raw.double().numpy() - step / mcfg.out_scale_m)[:, scored] * mcfg.out_scale_m
-            loss = (1 - cfg.rollout_p) * loss + cfg.rollout_p * float(np.mean(err ** 2))
+            t_, c_ = loss_sum(err, cfg.loss)
+            loss = (1 - cfg.rollout_p) * loss + cfg.rollout_p * t_ / c_
         model.train()
         return loss
 
@@ -777,14 +857,15 @@ def train(model_name: str, data: str | Path, out: str | Path, *, seed: int = 0, 
         ts = {"model": copy.deepcopy(model.state_dict()), "optimizer": copy.deepcopy(opt.state_dict()),
               "np_rng": rng.bit_generator.state, "torch_rng": torch.get_rng_state(), "epoch": epoch,
               "history": history, "best": best, "best_epoch": best_epoch, "bad_epochs": bad,
-              "best_state": best_state, "train_config": asdict(cfg)}
-        extra = dict(summary_extra, best_epoch=best_epoch, best_valid_mse_m2=best, valid_persistence_mse_m2=valid_zero,
+              "best_state": best_state, "train_config": asdict(cfg),
+              "ema": None if ema is None else copy.deepcopy(ema)}
+        extra = dict(summary_extra, best_epoch=best_epoch, loss=cfg.loss, best_valid_loss=best, valid_persistence_loss=valid_zero,
                      windows_per_s=history[-1]["windows_per_s"] if history else None)
         ckpt.save(model_path, model_name=model_name, config=mcfg, state_dict=best_state, data_file=data,
                   split=split_name, seed=seed, norm=norm or None,
                   features=list(TOOLS) if model_name == "dense" else [*TOOLS, ECM + "(t-1)"],
                   extra=extra, train_state=ts, force=True)
-        _curves(out, history, model_name)
+        _curves(out, history, model_name, cfg.loss)
 
     out.mkdir(parents=True, exist_ok=True)
     model.train()
@@ -812,13 +893,14 @@ def train(model_name: str, data: str | Path, out: str | Path, *, seed: int = 0, 
             for sl in _batches(len(sel), cfg.batch_size):
                 i = sel[sl]
                 xb, yb = torch.from_numpy(xtr[i]), torch.from_numpy(ytr[i])
-                loss = torch.mean((model.raw(xb) - model.target_units(yb)) ** 2)  # MSE
+                loss = frame_loss(model.raw(xb) - model.target_units(yb), cfg.loss)  # paper: MSE
                 opt.zero_grad(set_to_none=True)
                 loss.backward()
                 opt.step()
                 with torch.no_grad():
-                    tot += float(torch.sum((model(xb) - yb).double() ** 2))
-                cnt += yb.numel()
+                    t_, c_ = loss_sum(model(xb) - yb, cfg.loss)
+                tot += t_
+                cnt += c_
             n_windows = len(sel)
         else:
             n_seg = max(1, math.ceil(n_target / k_scored))
@@ -834,7 +916,7 @@ def train(model_name: str, data: str | Path, out: str | Path, *, seed: int = 0, 
                 if rollout_batch and run_mode:
                     t_, c_ = free_run_chunks(model, opt, xb_np, gtr.seg_ctx(st_b, seg), mcfg.window, cfg.tbptt,
                                              keyhole, yb_np, cfg.rollout_leash_mm * 1e-3, weight=cfg.rollout_weight,
-                                             noise_m=cfg.rollout_noise_mm * 1e-3, rng=rng)
+                                             noise_m=cfg.rollout_noise_mm * 1e-3, rng=rng, loss_kind=cfg.loss)
                     tot += t_
                     cnt += c_
                     continue
@@ -865,7 +947,10 @@ def train(model_name: str, data: str | Path, out: str | Path, *, seed: int = 0, 
                     if not bool(m.any()):
                         continue
                     err = (raw - yb[:, c0:c1])[:, m]
-                    if cfg.active_weight != 1.0:
+                    if cfg.loss != "mse":
+                        w = wb[:, c0:c1][:, m] if cfg.active_weight != 1.0 else None
+                        loss = frame_loss(err, cfg.loss, w)
+                    elif cfg.active_weight != 1.0:
                         w = wb[:, c0:c1][:, m].unsqueeze(-1)
                         loss = torch.sum(w * err ** 2) / (3 * torch.sum(w))  # weighted MSE
                     else:
@@ -873,21 +958,24 @@ def train(model_name: str, data: str | Path, out: str | Path, *, seed: int = 0, 
                     opt.zero_grad(set_to_none=True)
                     loss.backward()
                     opt.step()
-                    tot += float(loss.detach()) * err.numel() * mcfg.out_scale_m ** 2
-                    cnt += err.numel()
+                    t_, c_ = loss_sum(err.detach() * mcfg.out_scale_m, cfg.loss)
+                    tot += t_
+                    cnt += c_
             n_windows = n_seg * k_scored
         t_train = time.perf_counter() - t0
         vl = valid_loss()
         if vl < best:
             best, best_epoch, bad = vl, epoch, 0
-            best_state = copy.deepcopy(model.state_dict())
+            best_state = copy.deepcopy(ema if ema is not None else model.state_dict())
         else:
             bad += 1
-        history.append({"epoch": epoch, "lr": lr_now, "train_mse_m2": tot / max(cnt, 1), "valid_mse_m2": vl,
-                        "valid_rmse_mm": 1000 * math.sqrt(vl * 3), "windows_per_s": n_windows / t_train,
+        history.append({"epoch": epoch, "lr": lr_now, "train_loss": tot / max(cnt, 1), "valid_loss": vl,
+                        "valid_mm": _loss_mm(vl, cfg.loss), "windows_per_s": n_windows / t_train,
                         "seconds": time.perf_counter() - t0})
-        log(f"epoch {epoch} (lr {lr_now:.2g}): train {tot / max(cnt, 1):.3g} m2, valid {vl:.3g} m2 "
-            f"({1000 * math.sqrt(vl * 3):.3f} mm rms), {n_windows / t_train:,.0f} windows/s"
+        unit = LOSS_UNITS[cfg.loss]
+        log(f"epoch {epoch} (lr {lr_now:.2g}): train {tot / max(cnt, 1):.3g} {unit}, valid {vl:.3g} {unit} "
+            f"({_loss_mm(vl, cfg.loss):.3f} mm {'rms' if cfg.loss == 'mse' else 'mean'}), "
+            f"{n_windows / t_train:,.0f} windows/s"
             + (f" (persistence {valid_zero:.3g})" if valid_zero is not None else "") + ("  *" if bad == 0 else ""))
         stopped = bad >= cfg.patience
         save(epoch, t_train)
@@ -895,6 +983,6 @@ def train(model_name: str, data: str | Path, out: str | Path, *, seed: int = 0, 
         raise SurgkitError("no epochs ran (the run had already finished; raise --epochs to continue)", path=out,
                            field="--epochs")
     return {"run": str(out), "model": model_name, "epochs": history[-1]["epoch"], "best_epoch": best_epoch,
-            "best_valid_mse_m2": best, "early_stopped": bool(stopped), "out_of_time": out_of_time,
+            "loss": cfg.loss, "best_valid_loss": best, "early_stopped": bool(stopped), "out_of_time": out_of_time,
             "windows_per_s": float(np.median([h["windows_per_s"] for h in history])),
             "train_seconds": float(sum(h["seconds"] for h in history)), "split": split_name}
