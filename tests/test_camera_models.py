@@ -77,14 +77,35 @@ def test_unknown_model_is_a_clear_error():
         train("gru", "x.h5", "y", model_config={"input_frame": "sideways"})
 
 
-@pytest.mark.parametrize("frame", ["absolute", "camera", "camera_axes", "camera_ins", "camera_image"])
-def test_gru_policies_match_torch_and_are_never_blind(frame):
+def test_gru_camera_out_axes_step_along_the_scope():
+    """A head that outputs (0, 0, 1) in the endoscope's axes moves the tip 1 mm along keyhole -> tip."""
+    from surgkit.camera import KEYHOLE_M
+    from surgkit.models.gru import Config, Model
+
+    m = Model(Config(input_frame="camera_axes", out_axes="camera")).eval()
+    with torch.no_grad():
+        m.dense_4.bias.copy_(torch.tensor([0.0, 0.0, 1.0]))
+        m.dense_4.weight.zero_()
+    e = np.asarray(KEYHOLE_M) + np.array([0.03, -0.02, -0.09])
+    row = np.concatenate([e + [0.01, 0, -0.05], e + [-0.01, 0, -0.05], e])
+    with torch.no_grad():
+        y = m(torch.tensor(np.repeat(row[None], 50, 0)[None], dtype=torch.float32))[0].double().numpy()
+    u = (e - KEYHOLE_M) / np.linalg.norm(e - KEYHOLE_M)
+    np.testing.assert_allclose(y, e + 1e-3 * u, atol=1e-7)
+    with pytest.raises(ValueError, match="out_axes"):
+        Model(Config(input_frame="absolute", out_axes="camera"))
+
+
+@pytest.mark.parametrize("frame,out_axes", [("absolute", "world"), ("camera", "world"), ("camera_axes", "world"),
+                                             ("camera_ins", "world"), ("camera_image", "world"),
+                                             ("camera_axes", "camera"), ("camera_image", "camera")])
+def test_gru_policies_match_torch_and_are_never_blind(frame, out_axes):
     from surgkit.controllers.learned_camera import GRUPolicy
     from surgkit.models.gru import Config, Model
     from surgkit.train.camera import gru_rows
 
     torch.manual_seed(0)
-    m = Model(Config(input_frame=frame)).eval()
+    m = Model(Config(input_frame=frame, out_axes=out_axes)).eval()
     with torch.no_grad():  # non-trivial head (it starts at zero) and normalisation
         m.dense_4.weight.normal_(0, 0.3)
         m.in_mean.copy_(torch.linspace(-0.01, 0.01, 9))

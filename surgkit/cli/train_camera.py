@@ -15,7 +15,8 @@ def _train(model: str, data: Path, split: Optional[str], out: Path, seed: int, l
            input_frame: str | None, rollout_p: float, max_minutes: float, active_weight: float,
            rollout_leash_mm: float = 3.0, rollout_label: str = "gap", lr_final: float = 0.0,
            rollout_weight: float = 1.0, init_from: Path | None = None, tbptt: int = 50,
-           rollout_noise_mm: float = 0.0, segment_len: int = 600, loss: str = "mse", ema: float = 0.0) -> None:
+           rollout_noise_mm: float = 0.0, segment_len: int = 600, loss: str = "mse", ema: float = 0.0,
+           out_axes: str | None = None) -> None:
     import json
 
     from ..train.camera import TrainConfig, train
@@ -29,7 +30,9 @@ def _train(model: str, data: Path, split: Optional[str], out: Path, seed: int, l
                       rollout_leash_mm=rollout_leash_mm, rollout_label=rollout_label,
                       rollout_weight=rollout_weight, tbptt=tbptt, rollout_noise_mm=rollout_noise_mm,
                       segment_len=segment_len, loss=loss, ema=ema)
-    mc = {"input_frame": input_frame} if (model == "gru" and input_frame is not None) else {}
+    mc = {}
+    if model == "gru":
+        mc.update({k: v for k, v in (("input_frame", input_frame), ("out_axes", out_axes)) if v is not None})
     summary = train(model, data, out, seed=seed, split=split, cfg=cfg, resume=resume, force=force, model_config=mc,
                     log=lambda m: con.print(m, highlight=False), init_from=init_from)
     typer.echo(json.dumps(summary, indent=2))
@@ -62,6 +65,7 @@ def _command(model: str, doc: str):
         max_minutes: float = typer.Option(0.0, "--max-minutes", help="Wall-clock budget: stop (checkpoint kept, resumable) before an epoch that would overrun it; 0 = none."),
         threads: int = typer.Option(1, "--threads", help="torch CPU threads."),
         input_frame: Optional[str] = typer.Option(None, "--input-frame", help="GRU: 'absolute' (rows as recorded, the paper's), 'camera' (tools relative to the ECM + the ECM's last step, world axes) 'camera_axes' (the same in the endoscope's own axes), 'camera_ins' (midpoint, half-separation and insertion in those axes) or 'camera_image' (the tools' image-plane offsets, midpoint depth, the faster tool's speed and the ECM's step)."),
+        out_axes: Optional[str] = typer.Option(None, "--out-axes", help="GRU: axes of the head's residual step: 'world' (default) or 'camera' (the endoscope axes the camera_* input frames use, rotated back to the world)."),
         rollout_noise_mm: float = typer.Option(0.0, "--rollout-noise-mm", help="GRU, expert-run: std (mm) of white noise on the fed-back ECM history, like the recording's encoder noise (synth: 0.02)."),
         segment_len: int = typer.Option(600, "--segment-len", min=2, help="GRU: rows per training segment (6 s at 100 Hz), fed from a zero state; capped by the shortest episode."),
         tbptt: int = typer.Option(50, "--tbptt", min=1, help="GRU: rows per back-propagation chunk (state carried, gradients cut between chunks); also the closed-loop chunk of expert-run."),
@@ -71,7 +75,7 @@ def _command(model: str, doc: str):
         _train(model, data, split, out, seed, lr, epochs, batch_size, patience, normalize, resume,
                windows_per_epoch, valid_windows, ecm_noise_p, ecm_noise_mm, threads, force, input_frame, rollout_p, max_minutes, active_weight,
                rollout_leash_mm, rollout_label, lr_final, rollout_weight, init_from, tbptt, rollout_noise_mm,
-               segment_len, loss, ema)
+               segment_len, loss, ema, out_axes)
 
     cmd.__doc__ = doc
     return cmd

@@ -180,13 +180,7 @@ class GRUPolicy:
         b = (x2 - ex, y2 - ey, z2 - ez)
         d = (ex - px, ey - py, ez - pz)
         if self.frame in ("camera_axes", "camera_ins", "camera_image"):
-            zx, zy, zz = ex - self._kx, ey - self._ky, ez - self._kz
-            nz = math.sqrt(zx * zx + zy * zy + zz * zz) or 1e-9
-            zx, zy, zz = zx / nz, zy / nz, zz / nz
-            ax, ay, az = 1.0 - zx * zx, -zx * zy, -zx * zz  # world +x minus its part along z
-            na = math.sqrt(ax * ax + ay * ay + az * az) or 1e-9
-            ax, ay, az = ax / na, ay / na, az / na
-            bx, by, bz = zy * az - zz * ay, zz * ax - zx * az, zx * ay - zy * ax  # z x x
+            nz, (ax, ay, az), (bx, by, bz), (zx, zy, zz) = self._axes(ex, ey, ez)
             rot = lambda v: (v[0] * ax + v[1] * ay + v[2] * az, v[0] * bx + v[1] * by + v[2] * bz,  # noqa: E731
                              v[0] * zx + v[1] * zy + v[2] * zz)
             if self.frame == "camera_image":
@@ -210,6 +204,18 @@ class GRUPolicy:
         r, s = 1.0 / REL_SCALE_M, 1.0 / STEP_SCALE_M
         f[:] = (a[0] * r, a[1] * r, a[2] * r, b[0] * r, b[1] * r, b[2] * r, d[0] * s, d[1] * s, d[2] * s)
         return f
+
+    def _axes(self, ex: float, ey: float, ez: float):
+        """Insertion and the endoscope's axes (x, y, z world unit vectors) at ECM tip ``e``
+        (plain-float twin of ``surgkit.models.gru._endoscope_axes``)."""
+        zx, zy, zz = ex - self._kx, ey - self._ky, ez - self._kz
+        nz = math.sqrt(zx * zx + zy * zy + zz * zz) or 1e-9
+        zx, zy, zz = zx / nz, zy / nz, zz / nz
+        ax, ay, az = 1.0 - zx * zx, -zx * zy, -zx * zz  # world +x minus its part along z
+        na = math.sqrt(ax * ax + ay * ay + az * az) or 1e-9
+        ax, ay, az = ax / na, ay / na, az / na
+        bx, by, bz = zy * az - zz * ay, zz * ax - zx * az, zx * ay - zy * ax  # z x x
+        return nz, (ax, ay, az), (bx, by, bz), (zx, zy, zz)
 
     def _cell(self, x, h, wih, whh, bih, bhh) -> None:
         """One GRU step in place on ``h`` (torch's gate order: reset, update, new)."""
@@ -292,6 +298,9 @@ class GRUPolicy:
                 raw = self.model.head(h1[0])[0].numpy()
         self._started = True
         d = raw.astype(np.float64) * self.cfg.out_scale_m
+        if self.cfg.out_axes == "camera":  # the head's step is in the endoscope axes at ecm_prev
+            _, xa, ya, za = self._axes(ex, ey, ez)
+            d = d[0] * np.asarray(xa) + d[1] * np.asarray(ya) + d[2] * np.asarray(za)
         out = ecm_prev + d if self.cfg.residual else d
         # the ECM cannot leave its insertion range (ECM.json [0, 0.255] m): clamp as its joint limit would
         k = self._keyhole

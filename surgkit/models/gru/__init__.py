@@ -60,6 +60,20 @@ def _endoscope_axes(kz: "torch.Tensor"):
     return rot, ins
 
 
+def _from_endoscope_axes(kz: "torch.Tensor", v: "torch.Tensor") -> "torch.Tensor":
+    """Inverse of ``rot`` of :func:`_endoscope_axes`: a vector in the endoscope's axes -> world axes."""
+    z = kz / torch.linalg.norm(kz, dim=-1, keepdim=True).clamp_min(1e-9)
+    hint = torch.zeros_like(z)
+    hint[..., 0] = 1.0
+    xa = hint - (hint * z).sum(-1, keepdim=True) * z
+    xa = xa / torch.linalg.norm(xa, dim=-1, keepdim=True).clamp_min(1e-9)
+    ya = torch.cross(z, xa, dim=-1)
+    return v[..., 0:1] * xa + v[..., 1:2] * ya + v[..., 2:3] * z
+
+
+CAMERA_FRAMES = ("camera_axes", "camera_ins", "camera_image")
+
+
 @dataclass
 class Config:
     """Architecture of the GRU camera network.
@@ -71,6 +85,11 @@ class Config:
     :param out_scale_m: metres per unit of the head's output (residual: 1 mm).
     :param input_frame: ``absolute``: the rows as they are (the paper's); ``camera``: each row
         re-coded as the tools relative to the ECM and the ECM's last displacement (see the module doc).
+    :param out_axes: ``world``: the head's 3 outputs are world-axis coordinates; ``camera`` (with the
+        ``camera_axes``/``camera_ins``/``camera_image`` frames): they are the step in the same
+        endoscope axes the inputs are expressed in (at the last ECM position), rotated back to the
+        world before use. Those frames rotate the camera's world direction out of the inputs, so a
+        world-axis output would have to guess it.
     """
 
     window: int = 50
@@ -79,6 +98,7 @@ class Config:
     residual: bool = True
     out_scale_m: float = 1e-3
     input_frame: str = "absolute"
+    out_axes: str = "world"
 
 
 REL_SCALE_M = 0.05  # camera frame: tool offsets from the ECM in units of 5 cm
@@ -96,6 +116,9 @@ class Model(nn.Module):
         super().__init__()
         if cfg.input_frame not in ("absolute", "camera", "camera_axes", "camera_ins", "camera_image"):
             raise ValueError(f"input_frame must be 'absolute' or 'camera', got {cfg.input_frame!r}")
+        if cfg.out_axes not in ("world", "camera") or (cfg.out_axes == "camera" and cfg.input_frame not in CAMERA_FRAMES):
+            raise ValueError(f"out_axes must be 'world', or 'camera' with one of {', '.join(CAMERA_FRAMES)}; "
+                             f"got {cfg.out_axes!r} with {cfg.input_frame!r}")
         self.cfg = cfg
         h = cfg.hidden
         self.dense = nn.Linear(cfg.n_features, h)
@@ -168,7 +191,14 @@ class Model(nn.Module):
         g, h0n = self.gru(u, h0)
         a = torch.relu(self.dense(u)) + g  # Table 1 "add"
         s, h1n = self.gru_1(a, h1)
-        return self.head(s), (h0n, h1n, zl)
+        return self.world_raw(self.head(s), x), (h0n, h1n, zl)
+
+    def world_raw(self, raw: torch.Tensor, x: torch.Tensor) -> torch.Tensor:
+        """Head output -> world axes (``out_axes='camera'``: rotate from the endoscope axes at each
+        row's ECM column, ``x[..., 6:9]``); identity for ``world``."""
+        if self.cfg.out_axes == "world":
+            return raw
+        return _from_endoscope_axes(x[..., 6:9] - self._keyhole, raw)
 
     def to_position(self, raw: torch.Tensor, x: torch.Tensor) -> torch.Tensor:
         """Raw head output -> ECM tip in m, using the ECM column (last 3) of the same rows."""
@@ -185,7 +215,7 @@ class Model(nn.Module):
         g, _ = self.gru(z)
         a = torch.relu(self.dense(z)) + g
         _, h1 = self.gru_1(a)
-        raw = self.head(h1[0])
+        raw = self.world_raw(self.head(h1[0]), x[:, -1])
         return self.to_position(raw, x[:, -1])
 
 
