@@ -12,7 +12,8 @@ from surgkit.controllers.autocamera import AutoCamera, teacher_trace
 from surgkit.data.format import write_file
 from surgkit.synth.camera import make_episode
 from surgkit.train.camera import (CTX_COLS, EUCLID_SMOOTH, CameraEpisode, TrainConfig, epoch_lr, expert_context,
-                                  expert_labels, expert_run, frame_loss, free_run_chunks, gru_rows, loss_sum, train)
+                                  expert_labels, expert_run, frame_loss, free_run_chunks, gru_rows, loss_sum, self_rollout,
+                                  train, zoom_kicks)
 
 
 def _camera_episode(ep):
@@ -105,6 +106,31 @@ def test_free_run_chunks_bookkeeping_with_a_persistence_net(clean_episode):
         e2 = e1  # at rest from now on
     assert tot == pytest.approx(want, rel=1e-4)
     assert math.sqrt(tot / cnt) > 1e-4  # the teacher moves within 0.5 s, so holding still is not free
+
+
+def test_zoom_kicks_push_a_resting_camera_along_the_scope(clean_episode):
+    from surgkit.models import registry
+    from surgkit.train.camera import KICK_SPEED_MM, KICK_TICKS
+
+    k = zoom_kicks(np.random.default_rng(0), 64, 300, 50, 2.0)
+    assert not k[:, :50].any()
+    speeds = np.abs(k[k != 0]) * 1e3
+    assert speeds.min() >= KICK_SPEED_MM[0] and speeds.max() <= KICK_SPEED_MM[1]
+    # runs of one kick are KICK_TICKS long unless cut by the segment's end or merged with another
+    assert 0.5 < np.mean(np.count_nonzero(k, 1)) / (2.0 * np.mean(KICK_TICKS)) < 1.2
+    # the untrained residual net holds still, so the free run moves by the kicks alone, along keyhole -> tip
+    ep = _camera_episode(clean_episode)
+    x = gru_rows(ep.psm1, ep.psm2, ep.ecm)[None, :120]
+    _, net = registry.build("gru", {"input_frame": "camera_axes"})
+    kick = np.zeros((1, 120))
+    kick[0, 60:70] = 0.5e-3  # 10 ticks at 0.5 mm
+    kick[0, 90:94] = -1e-3  # then 4 back at 1 mm
+    xr = self_rollout(net, x, 50, kicks=kick, keyhole_m=np.asarray(KEYHOLE_M))
+    e0 = x[0, 49, 6:9] + 0.0  # the warm-up's last output: the recorded e(48) (the net adds nothing)
+    u = (e0 - KEYHOLE_M) / np.linalg.norm(e0 - KEYHOLE_M)
+    np.testing.assert_allclose(xr[0, 65, 6:9], e0 + 6 * 0.5e-3 * u, atol=1e-9)
+    np.testing.assert_allclose(xr[0, -1, 6:9], e0 + (5e-3 - 4e-3) * u, atol=1e-9)
+    np.testing.assert_allclose(xr[0, :50], x[0, :50])  # the warm-up keeps the recorded history
 
 
 def test_expert_refuses_a_different_teacher(clean_episode):

@@ -300,7 +300,9 @@ class GRUPolicy:
         d = raw.astype(np.float64) * self.cfg.out_scale_m
         if self.cfg.out_axes == "camera":  # the head's step is in the endoscope axes at ecm_prev
             _, xa, ya, za = self._axes(ex, ey, ez)
-            d = d[0] * np.asarray(xa) + d[1] * np.asarray(ya) + d[2] * np.asarray(za)
+            u, v, w = float(d[0]), float(d[1]), float(d[2])
+            d = np.array([u * xa[0] + v * ya[0] + w * za[0], u * xa[1] + v * ya[1] + w * za[1],
+                          u * xa[2] + v * ya[2] + w * za[2]])
         out = ecm_prev + d if self.cfg.residual else d
         # the ECM cannot leave its insertion range (ECM.json [0, 0.255] m): clamp as its joint limit would
         k = self._keyhole

@@ -90,6 +90,9 @@ class TrainConfig:
         episodes only, see :func:`expert_labels`) or ``expert-run`` (closed-loop training: gradients
         through the model's own feedback, each ``tbptt`` chunk matched to the autocamera's run from
         the model's state, see :func:`free_run_chunks`).
+    :param rollout_kicks: ``expert``: mean number of spurious zoom kicks injected into each
+        free-running segment (:func:`zoom_kicks`), so the labels teach the net to stop a zoom
+        its own history shows but the teacher's gates do not allow; 0: none.
     :param rollout_weight: ``expert-run``: loss weight of the closed-loop batches.
     :param rollout_noise_mm: ``expert-run``: std of the white noise on the fed-back ECM history
         (the synthetic recordings carry 0.02 mm), so closed-loop and recorded inputs look alike.
@@ -122,6 +125,7 @@ class TrainConfig:
     rollout_leash_mm: float = 3.0
     rollout_label: str = "gap"
     rollout_weight: float = 1.0
+    rollout_kicks: float = 0.0
     rollout_noise_mm: float = 0.0
     active_weight: float = 1.0
     loss: str = "mse"
@@ -564,8 +568,28 @@ def _perturb_ecm(x: np.ndarray, rng: np.random.Generator, cfg: TrainConfig,
     return x, jitter
 
 
+KICK_TICKS = (3, 15)  # length of one zoom kick (ticks)
+KICK_SPEED_MM = (0.2, 1.0)  # its speed along the scope (mm per tick; the teacher zooms at 1)
+
+
+def zoom_kicks(rng: np.random.Generator, b: int, s: int, start: int, mean_kicks: float) -> np.ndarray:
+    """(B, S) axial speeds (m per tick) of spurious zooms to inject into free runs (DART-style).
+
+    Each segment gets a Poisson(``mean_kicks``) number of kicks at uniform rows from ``start``,
+    each :data:`KICK_TICKS` long at a signed speed from :data:`KICK_SPEED_MM`.
+    """
+    out = np.zeros((b, s))
+    for i in range(b):
+        for _ in range(rng.poisson(mean_kicks)):
+            k0 = int(rng.integers(start, s))
+            n = int(rng.integers(KICK_TICKS[0], KICK_TICKS[1] + 1))
+            out[i, k0:k0 + n] = rng.choice((-1.0, 1.0)) * rng.uniform(*KICK_SPEED_MM) * 1e-3
+    return out
+
+
 def self_rollout(model, x: np.ndarray, start: int, target: np.ndarray | None = None,
-                 leash_m: float = 0.005) -> np.ndarray:
+                 leash_m: float = 0.005, kicks: np.ndarray | None = None,
+                 keyhole_m: np.ndarray | None = None) -> np.ndarray:
     """Rows (B, S, 9) whose ECM column from row ``start`` on is the model's own previous output.
 
     Rows before ``start`` keep the recorded history (they warm the state up); from
@@ -573,6 +597,9 @@ def self_rollout(model, x: np.ndarray, start: int, target: np.ndarray | None = N
     With ``target`` (the recorded ECM, (B, S, 3)) the free run is kept within
     ``leash_m`` of it, so an early, poor model visits states near the teacher's
     rather than diverging into ones no label can repair.
+    With ``kicks`` (B, S) (:func:`zoom_kicks`) the free run is pushed along the scope
+    (keyhole -> tip) by that many metres per tick: a camera that has started a zoom it should
+    not have, from which the expert's labels teach it to stop.
     """
     import torch
 
@@ -583,7 +610,14 @@ def self_rollout(model, x: np.ndarray, start: int, target: np.ndarray | None = N
         xt = torch.from_numpy(x.astype(np.float32))
         raw, st = model.forward_seq_raw(xt[:, :start])
         prev = x[:, start - 1, 6:9] + raw[:, -1].double().numpy() * model.cfg.out_scale_m
+        if kicks is not None:
+            from ..camera import KEYHOLE_M
+
+            K = np.asarray(KEYHOLE_M if keyhole_m is None else keyhole_m, float)
         for k in range(start, x.shape[1]):
+            if kicks is not None and np.any(kicks[:, k]):
+                u = prev - K
+                prev = prev + kicks[:, k, None] * u / np.linalg.norm(u, axis=1, keepdims=True)
             x[:, k, 6:9] = prev
             xt[:, k, 6:9] = torch.from_numpy(prev.astype(np.float32))
             raw, st = model.forward_seq_raw(xt[:, k:k + 1], st)
@@ -921,7 +955,10 @@ def train(model_name: str, data: str | Path, out: str | Path, *, seed: int = 0, 
                     cnt += c_
                     continue
                 if rollout_batch and expert:
-                    xb_np = self_rollout(model, xb_np, mcfg.window, yb_np, cfg.rollout_leash_mm * 1e-3)
+                    kb = None if cfg.rollout_kicks <= 0 else zoom_kicks(rng, len(st_b), seg, mcfg.window,
+                                                                          cfg.rollout_kicks)
+                    xb_np = self_rollout(model, xb_np, mcfg.window, yb_np, cfg.rollout_leash_mm * 1e-3,
+                                         kicks=kb, keyhole_m=keyhole)
                     step = _expert_step(xb_np, yb_np, gtr.seg_ctx(st_b, seg), mcfg.window, keyhole)
                     yb = torch.from_numpy((step / mcfg.out_scale_m).astype(np.float32))
                 elif rollout_batch:
