@@ -244,10 +244,12 @@ def demo_step(out: Path, ckpt: Path, seed: int) -> dict:
     generate(data, 10.0, seed, force=True)
     d = train("dense", data, ckpt / "camera_dense", seed=seed, force=True,
               cfg=TrainConfig(lr=1e-3, epochs=3, batch_size=256, normalize=True))
-    g = train("gru", data, ckpt / "camera_gru", seed=seed, force=True, model_config={"input_frame": "camera_axes"},
+    g = train("gru", data, ckpt / "camera_gru", seed=seed, force=True,
+              model_config={"input_frame": "camera_axes", "out_axes": "camera"},
               cfg=TrainConfig(lr=1e-3, lr_final=2e-4, epochs=3, batch_size=16, normalize=True,
                               windows_per_epoch=12_000, rollout_p=0.3, rollout_label="expert",
-                              rollout_leash_mm=30.0, active_weight=20.0, valid_windows=6_000))
+                              rollout_leash_mm=30.0, active_weight=20.0, valid_windows=6_000,
+                              loss="euclid", ema=0.99))
     quiet = lambda m: None  # noqa: E731
     rd = evaluate(ckpt / "camera_dense", data, split="test", log=quiet, plot=out / "camera_dense_euclid.png")
     rg = evaluate(ckpt / "camera_gru", data, split="gru/test", log=quiet, rollout_episodes=1,
