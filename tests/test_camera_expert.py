@@ -292,3 +292,20 @@ def test_fine_tune_from_another_run_keeps_its_options_and_statistics(synth_file,
     code, _, err = run_cli("train", "gru", "--data", synth_file, "--out", tmp_path / "s3",
                            "--init-from", tmp_path / "nowhere")
     assert code == 2 and len(err.strip().splitlines()) == 1
+
+
+def test_cli_out_axes_loss_and_ema_reach_the_checkpoint(synth_file, tmp_path):
+    code, _, err = run_cli("train", "gru", "--data", synth_file, "--out", tmp_path / "r", "--input-frame",
+                           "camera_axes", "--out-axes", "camera", "--loss", "euclid", "--ema", "0.9",
+                           "--epochs", "1", "--windows-per-epoch", "200", "--valid-windows", "200",
+                           "--batch-size", "2", "--rollout-p", "0")
+    assert code == 0, err
+    ck = torch.load(tmp_path / "r" / "model.pt", weights_only=False)
+    assert ck["config"]["out_axes"] == "camera"
+    assert ck["train_state"]["train_config"]["loss"] == "euclid" and ck["train_state"]["train_config"]["ema"] == 0.9
+    assert ck["extra"]["loss"] == "euclid"
+    # the step in endoscope axes needs an endoscope-axes input frame
+    code, _, err = run_cli("train", "gru", "--data", synth_file, "--out", tmp_path / "r2", "--out-axes", "camera",
+                           "--epochs", "1")
+    assert code == 2 and "out_axes" in err and len(err.strip().splitlines()) == 1
+    assert not (tmp_path / "r2" / "model.pt").exists()
