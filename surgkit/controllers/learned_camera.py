@@ -149,6 +149,7 @@ class GRUPolicy:
         self._ins_hi = float(ECM_INSERTION_RANGE_M[1])
         self._prev_e: tuple[float, float, float] | None = None
         self._prev_t: tuple[float, ...] | None = None
+        self._axes_last: tuple | None = None
         self._started = False
         self.last: np.ndarray | None = None
         if mode == "windowed":
@@ -207,7 +208,10 @@ class GRUPolicy:
 
     def _axes(self, ex: float, ey: float, ez: float):
         """Insertion and the endoscope's axes (x, y, z world unit vectors) at ECM tip ``e``
-        (plain-float twin of ``surgkit.models.gru._endoscope_axes``)."""
+        (plain-float twin of ``surgkit.models.gru._scope_axes``). The last answer is kept: a
+        streaming tick asks twice for the same tip (input features, then the output step)."""
+        if self._axes_last is not None and self._axes_last[0] == (ex, ey, ez):
+            return self._axes_last[1]
         zx, zy, zz = ex - self._kx, ey - self._ky, ez - self._kz
         nz = math.sqrt(zx * zx + zy * zy + zz * zz) or 1e-9
         zx, zy, zz = zx / nz, zy / nz, zz / nz
@@ -215,7 +219,9 @@ class GRUPolicy:
         na = math.sqrt(ax * ax + ay * ay + az * az) or 1e-9
         ax, ay, az = ax / na, ay / na, az / na
         bx, by, bz = zy * az - zz * ay, zz * ax - zx * az, zx * ay - zy * ax  # z x x
-        return nz, (ax, ay, az), (bx, by, bz), (zx, zy, zz)
+        out = nz, (ax, ay, az), (bx, by, bz), (zx, zy, zz)
+        self._axes_last = ((ex, ey, ez), out)
+        return out
 
     def _cell(self, x, h, wih, whh, bih, bhh) -> None:
         """One GRU step in place on ``h`` (torch's gate order: reset, update, new)."""

@@ -984,14 +984,8 @@ def train(model_name: str, data: str | Path, out: str | Path, *, seed: int = 0, 
                     if not bool(m.any()):
                         continue
                     err = (raw - yb[:, c0:c1])[:, m]
-                    if cfg.loss != "mse":
-                        w = wb[:, c0:c1][:, m] if cfg.active_weight != 1.0 else None
-                        loss = frame_loss(err, cfg.loss, w)
-                    elif cfg.active_weight != 1.0:
-                        w = wb[:, c0:c1][:, m].unsqueeze(-1)
-                        loss = torch.sum(w * err ** 2) / (3 * torch.sum(w))  # weighted MSE
-                    else:
-                        loss = torch.mean(err ** 2)  # MSE on the scored steps
+                    w = wb[:, c0:c1][:, m] if cfg.active_weight != 1.0 else None
+                    loss = frame_loss(err, cfg.loss, w)  # on the scored steps, frame-weighted
                     opt.zero_grad(set_to_none=True)
                     loss.backward()
                     opt.step()

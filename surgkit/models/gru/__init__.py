@@ -40,11 +40,11 @@ import torch
 from torch import nn
 
 
-def _endoscope_axes(kz: "torch.Tensor"):
-    """Rotation into the endoscope's own axes (torch twin of ``camera.look_rotation``).
+def _scope_axes(kz: "torch.Tensor"):
+    """The endoscope's own axes as world unit vectors ``(x, y, z)`` and the insertion |kz|.
 
     z runs from the keyhole through the tip (``kz`` = tip - keyhole), x is as close to world +x as
-    possible. Returns ``(rot, insertion)``: ``rot(v)`` expresses world vectors in those axes.
+    possible (torch twin of ``camera.look_rotation``).
     """
     ins = torch.linalg.norm(kz, dim=-1, keepdim=True)
     z = kz / ins.clamp_min(1e-9)
@@ -52,7 +52,12 @@ def _endoscope_axes(kz: "torch.Tensor"):
     hint[..., 0] = 1.0
     xa = hint - (hint * z).sum(-1, keepdim=True) * z
     xa = xa / torch.linalg.norm(xa, dim=-1, keepdim=True).clamp_min(1e-9)
-    ya = torch.cross(z, xa, dim=-1)
+    return xa, torch.cross(z, xa, dim=-1), z, ins
+
+
+def _endoscope_axes(kz: "torch.Tensor"):
+    """Rotation into the endoscope's axes: ``(rot, insertion)``, ``rot(v)`` expresses world vectors in them."""
+    xa, ya, z, ins = _scope_axes(kz)
 
     def rot(v: "torch.Tensor") -> "torch.Tensor":
         return torch.stack([(v * xa).sum(-1), (v * ya).sum(-1), (v * z).sum(-1)], -1)
@@ -62,12 +67,7 @@ def _endoscope_axes(kz: "torch.Tensor"):
 
 def _from_endoscope_axes(kz: "torch.Tensor", v: "torch.Tensor") -> "torch.Tensor":
     """Inverse of ``rot`` of :func:`_endoscope_axes`: a vector in the endoscope's axes -> world axes."""
-    z = kz / torch.linalg.norm(kz, dim=-1, keepdim=True).clamp_min(1e-9)
-    hint = torch.zeros_like(z)
-    hint[..., 0] = 1.0
-    xa = hint - (hint * z).sum(-1, keepdim=True) * z
-    xa = xa / torch.linalg.norm(xa, dim=-1, keepdim=True).clamp_min(1e-9)
-    ya = torch.cross(z, xa, dim=-1)
+    xa, ya, z, _ = _scope_axes(kz)
     return v[..., 0:1] * xa + v[..., 1:2] * ya + v[..., 2:3] * z
 
 
