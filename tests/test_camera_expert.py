@@ -13,7 +13,7 @@ from surgkit.data.format import write_file
 from surgkit.synth.camera import make_episode
 from surgkit.train.camera import (CTX_COLS, EUCLID_SMOOTH, CameraEpisode, TrainConfig, epoch_lr, expert_context,
                                   expert_labels, expert_run, frame_loss, free_run_chunks, gru_rows, loss_sum, self_rollout,
-                                  train, zoom_kicks)
+                                  teacher_restarts, train, zoom_kicks)
 
 
 def _camera_episode(ep):
@@ -131,6 +131,55 @@ def test_zoom_kicks_push_a_resting_camera_along_the_scope(clean_episode):
     np.testing.assert_allclose(xr[0, 65, 6:9], e0 + 6 * 0.5e-3 * u, atol=1e-9)
     np.testing.assert_allclose(xr[0, -1, 6:9], e0 + (5e-3 - 4e-3) * u, atol=1e-9)
     np.testing.assert_allclose(xr[0, :50], x[0, :50])  # the warm-up keeps the recorded history
+
+
+def _segments(ep, starts, S):
+    ctx = expert_context(ep)
+    x = gru_rows(ep.psm1, ep.psm2, ep.ecm)
+    idx = np.asarray(starts)[:, None] + np.arange(S)
+    return x[idx], ep.ecm[idx], np.ones(idx.shape), ctx[idx]
+
+
+def test_teacher_restarts_from_the_recorded_depth_reproduce_the_recording(clean_episode):
+    ep = _camera_episode(clean_episode)
+    x, y, w, c = _segments(ep, [2, 300, 900, 1300], 600)
+    K = np.asarray(KEYHOLE_M)
+    x2, y2, w2, pick = teacher_restarts(x, y, w, c, K, np.random.default_rng(0), 1.0, 0.0, 20.0, noise_m=0.0)
+    assert list(pick) == [0, 1, 2, 3]
+    np.testing.assert_allclose(y2, y, atol=1e-9)
+    np.testing.assert_allclose(x2, x, atol=1e-9)
+    # the re-derived active frames are the recording's (teacher_active), weighted 20
+    from surgkit.synth.camera import active_frames
+
+    ins = np.linalg.norm(ep.streams["ecm_cmd_m"] - K, axis=1)
+    act = active_frames(ep.streams["ecm_cmd_m"], ins) > 0
+    for j, s0 in enumerate([2, 300, 900, 1300]):
+        assert np.array_equal(w2[j, 1:] == 20.0, act[s0 + 1:s0 + 600])
+    assert (w2 == 20.0).any() and w2[:, 0].tolist() == [1.0] * 4
+
+
+def test_teacher_restarts_move_the_camera_along_the_scope_and_keep_the_rows_consistent(clean_episode):
+    ep = _camera_episode(clean_episode)
+    x, y, w, c = _segments(ep, [100, 700, 1200], 600)
+    c[1, :, 7] = 0.0  # segment 1 pretends to be a joystick one: it must be left alone
+    K = np.asarray(KEYHOLE_M)
+    x2, y2, w2, pick = teacher_restarts(x, y, w, c, K, np.random.default_rng(3), 1.0, 15.0, 20.0, noise_m=0.0)
+    assert list(pick) == [0, 2]
+    assert np.array_equal(x2[1], x[1]) and np.array_equal(y2[1], y[1]) and np.array_equal(w2[1], w[1])
+    np.testing.assert_array_equal(x2[..., :6], x[..., :6])  # the tools are the recording's
+    np.testing.assert_array_equal(x2[:, 1:, 6:9], y2[:, :-1])  # row k reads ecm(k-1)
+    ins = lambda e: np.linalg.norm(e - K, axis=-1)
+    d0 = ins(y2[pick, 0]) - ins(y[pick, 0])
+    assert np.all(np.abs(d0) <= 15e-3) and np.all(np.abs(d0) > 1e-4)
+    # the first row moves along its own scope line only
+    u = (y[pick, 0] - K) / ins(y[pick, 0])[:, None]
+    np.testing.assert_allclose(y2[pick, 0], y[pick, 0] + d0[:, None] * u, atol=1e-12)
+    # and the rest is the teacher's own run from there
+    run = expert_run(y2[pick, 0], x2[pick, 0, 6:9], x[pick, 1:, :6], c[pick, 1:], K)
+    np.testing.assert_allclose(y2[pick, 1:], run, atol=1e-12)
+    # with p = 0 nothing changes
+    x3, y3, w3, p3 = teacher_restarts(x, y, w, c, K, np.random.default_rng(3), 0.0, 15.0)
+    assert len(p3) == 0 and x3 is x and y3 is y
 
 
 def test_expert_refuses_a_different_teacher(clean_episode):
@@ -309,3 +358,23 @@ def test_cli_out_axes_loss_and_ema_reach_the_checkpoint(synth_file, tmp_path):
                            "--epochs", "1")
     assert code == 2 and "out_axes" in err and len(err.strip().splitlines()) == 1
     assert not (tmp_path / "r2" / "model.pt").exists()
+
+
+def test_cli_teacher_restarts_train_and_reach_the_checkpoint(synth_file, tmp_path):
+    args = ["--input-frame", "camera_axes", "--epochs", "1", "--windows-per-epoch", "300", "--valid-windows", "200",
+            "--batch-size", "4", "--rollout-p", "0", "--segment-len", "200", "--seed", "3", "--lr", "1e-3"]
+    code, _, err = run_cli("train", "gru", "--data", synth_file, "--out", tmp_path / "r", "--restart-p", "1",
+                           "--restart-mm", "10", *args)
+    assert code == 0, err
+    code, _, err = run_cli("train", "gru", "--data", synth_file, "--out", tmp_path / "plain", *args)
+    assert code == 0, err
+    a = torch.load(tmp_path / "r" / "model.pt", weights_only=False)
+    b = torch.load(tmp_path / "plain" / "model.pt", weights_only=False)
+    tc = a["train_state"]["train_config"]
+    assert tc["restart_p"] == 1.0 and tc["restart_mm"] == 10.0
+    # the same seed, the same segments: only the restarted camera histories differ
+    assert not torch.equal(a["state_dict"]["dense_4.weight"], b["state_dict"]["dense_4.weight"])
+    code, _, err = run_cli("train", "gru", "--data", synth_file, "--out", tmp_path / "bad", "--restart-p", "2")
+    assert code == 2 and "--restart-p" in err
+    with pytest.raises(Exception, match="restart"):
+        train("gru", synth_file, tmp_path / "bad2", cfg=TrainConfig(restart_p=0.5, restart_mm=-1.0, epochs=1))

@@ -16,7 +16,8 @@ def _train(model: str, data: Path, split: Optional[str], out: Path, seed: int, l
            rollout_leash_mm: float = 3.0, rollout_label: str = "gap", lr_final: float = 0.0,
            rollout_weight: float = 1.0, init_from: Path | None = None, tbptt: int = 50,
            rollout_noise_mm: float = 0.0, segment_len: int = 600, loss: str = "mse", ema: float = 0.0,
-           out_axes: str | None = None, rollout_kicks: float = 0.0) -> None:
+           out_axes: str | None = None, rollout_kicks: float = 0.0, restart_p: float = 0.0,
+           restart_mm: float = 20.0) -> None:
     import json
 
     from ..train.camera import TrainConfig, train
@@ -30,7 +31,7 @@ def _train(model: str, data: Path, split: Optional[str], out: Path, seed: int, l
                       rollout_leash_mm=rollout_leash_mm, rollout_label=rollout_label,
                       rollout_weight=rollout_weight, tbptt=tbptt, rollout_noise_mm=rollout_noise_mm,
                       segment_len=segment_len, loss=loss, ema=ema,
-                      rollout_kicks=rollout_kicks)
+                      rollout_kicks=rollout_kicks, restart_p=restart_p, restart_mm=restart_mm)
     mc = {}
     if model == "gru":
         mc.update({k: v for k, v in (("input_frame", input_frame), ("out_axes", out_axes)) if v is not None})
@@ -60,6 +61,8 @@ def _command(model: str, doc: str):
         rollout_leash_mm: float = typer.Option(3.0, "--rollout-leash-mm", help="GRU: the free-running ECM history is kept within this distance (mm) of the teacher's; a wider leash teaches recovery from larger errors."),
         rollout_label: str = typer.Option("gap", "--rollout-label", help="GRU: how free-running rows are labelled: 'gap' (the teacher's recorded step plus 10% of the gap back to its run) or 'expert' (what the autocamera would command from the model's own camera pose; autocamera episodes of a synth camera file only) or 'expert-run' (closed-loop: gradients through the model's own feedback, each 50-row chunk matched to the autocamera's run from the model's state)."),
         rollout_kicks: float = typer.Option(0.0, "--rollout-kicks", min=0.0, help="GRU, expert: mean number of spurious zoom kicks (3-15 ticks at 0.2-1 mm/tick along the scope) injected into each free-running segment, so the labels teach the net to stop a zoom the teacher would not make; 0 = none."),
+        restart_p: float = typer.Option(0.0, "--restart-p", min=0.0, max=1.0, help="GRU: fraction of teacher-forced autocamera segments replaced by the autocamera's own run on the same tool motion from a camera moved along the scope (zooms that start and stop at depths the recording never visited); 0 = none."),
+        restart_mm: float = typer.Option(20.0, "--restart-mm", min=0.0, help="GRU: largest move (mm) along the scope for --restart-p, drawn uniformly in +/- this."),
         rollout_weight: float = typer.Option(1.0, "--rollout-weight", help="GRU, expert-run: loss weight of the closed-loop batches."),
         active_weight: float = typer.Option(1.0, "--active-weight", help="GRU: loss weight of frames where the teacher re-aims or zooms (teacher_active); 1 = plain MSE."),
         loss: str = typer.Option("mse", "--loss", help="'mse' (the paper's) or 'euclid' (mean distance per frame, what the scores report; a median-like fit that does not hedge uncertain zoom steps into a creep)."),
@@ -77,7 +80,7 @@ def _command(model: str, doc: str):
         _train(model, data, split, out, seed, lr, epochs, batch_size, patience, normalize, resume,
                windows_per_epoch, valid_windows, ecm_noise_p, ecm_noise_mm, threads, force, input_frame, rollout_p, max_minutes, active_weight,
                rollout_leash_mm, rollout_label, lr_final, rollout_weight, init_from, tbptt, rollout_noise_mm,
-               segment_len, loss, ema, out_axes, rollout_kicks)
+               segment_len, loss, ema, out_axes, rollout_kicks, restart_p, restart_mm)
 
     cmd.__doc__ = doc
     return cmd

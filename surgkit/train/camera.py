@@ -96,6 +96,9 @@ class TrainConfig:
     :param rollout_weight: ``expert-run``: loss weight of the closed-loop batches.
     :param rollout_noise_mm: ``expert-run``: std of the white noise on the fed-back ECM history
         (the synthetic recordings carry 0.02 mm), so closed-loop and recorded inputs look alike.
+    :param restart_p: fraction of teacher-forced GRU autocamera segments replaced by the
+        teacher's own run from a camera moved along the scope (:func:`teacher_restarts`).
+    :param restart_mm: largest such move (mm, uniform in +/- this).
     :param active_weight: GRU loss weight of frames where the teacher acts (``teacher_active``:
         re-aim or zoom); 1 is plain MSE. These few frames are where copying the history fails.
     :param loss: ``mse`` (the paper's) or ``euclid``: the mean Euclidean distance per frame,
@@ -127,6 +130,8 @@ class TrainConfig:
     rollout_weight: float = 1.0
     rollout_kicks: float = 0.0
     rollout_noise_mm: float = 0.0
+    restart_p: float = 0.0
+    restart_mm: float = 20.0
     active_weight: float = 1.0
     loss: str = "mse"
     ema: float = 0.0
@@ -344,7 +349,7 @@ def expert_labels(x: np.ndarray, ctx: np.ndarray, keyhole_m: np.ndarray | None =
 
 
 def expert_run(e1: np.ndarray, e2: np.ndarray, tools: np.ndarray, ctx: np.ndarray,
-               keyhole_m: np.ndarray | None = None) -> np.ndarray:
+               keyhole_m: np.ndarray | None = None, commands: bool = False):
     """The autocamera's own closed-loop run for ``H`` ticks from a given ECM history.
 
     ``e1``, ``e2`` (B, 3): the recorded (or a model's) ECM tip at the two ticks before the
@@ -353,7 +358,8 @@ def expert_run(e1: np.ndarray, e2: np.ndarray, tools: np.ndarray, ctx: np.ndarra
     inferred from the history (as in :func:`expert_labels`), then each tick the re-aim,
     zoom rule, clamps and servo lag of :class:`AutoCamera` and :func:`ecm_response`. Its
     first tick equals :func:`expert_labels`; from the teacher's own noise-free history
-    the whole run reproduces the recording (tested).
+    the whole run reproduces the recording (tested). With ``commands`` also returns the
+    commanded tips (B, H, 3) and insertions (B, H).
     """
     from ..camera import KEYHOLE_M
 
@@ -362,13 +368,60 @@ def expert_run(e1: np.ndarray, e2: np.ndarray, tools: np.ndarray, ctx: np.ndarra
     ins, d = _implied_command(e1, e2, a, K)
     e = e1
     out = np.empty(tools.shape[:2] + (3,))
+    cmd, cins = np.empty_like(out), np.empty(tools.shape[:2])
     for h in range(tools.shape[1]):
         c = ctx[:, h]
         d = np.where(c[:, 4:5] > 0.5, c[:, 0:3], d)
         ins = _teacher_insertion(ins, d, K, tools[:, h, 0:3], tools[:, h, 3:6], c[:, 5:6] > 0.5, c[:, 3:4])
-        e = a * e + (1.0 - a) * (K + ins * d)
+        cmd[:, h] = K + ins * d
+        cins[:, h] = ins[:, 0]
+        e = a * e + (1.0 - a) * cmd[:, h]
         out[:, h] = e
-    return out
+    return (out, cmd, cins) if commands else out
+
+
+def teacher_restarts(x: np.ndarray, y: np.ndarray, w: np.ndarray, ctx: np.ndarray, keyhole_m: np.ndarray,
+                     rng: np.random.Generator, p: float, max_mm: float, active_weight: float = 1.0,
+                     noise_m: float = 2e-5) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """Replace a fraction ``p`` of autocamera segments by the teacher's own run on the same tool
+    motion from a camera moved along the scope by a uniform offset in ``[-max_mm, max_mm]``.
+
+    The zoom rule has hysteresis (nothing moves between the inner and outer zones), so the
+    recorded runs show each tool motion at one depth only, and a net that ends a zoom a few
+    mm early never sees how the teacher behaves from there. A restarted run is real teacher
+    data (:func:`expert_run` reproduces the recording from the recorded history) from a
+    depth the recording never visited: its zooms start and stop elsewhere, and it shows the
+    teacher converging back. ``x`` (B, S, 9) rows, ``y`` (B, S, 3) the ECM at each row,
+    ``w`` (B, S) frame weights, ``ctx`` (B, S, 8). The restarted ECM carries white encoder
+    noise of ``noise_m`` (the synth recording's 0.02 mm); its active frames
+    (:func:`surgkit.synth.camera.active_frames`) get ``active_weight``.
+    Returns new ``x``, ``y``, ``w`` and the indices of the restarted segments.
+    """
+    from ..synth.camera import active_frames
+
+    pick = np.flatnonzero((ctx[:, 0, 7] > 0.5) & (rng.random(len(x)) < p))
+    if len(pick) == 0 or x.shape[1] < 3:
+        return x, y, w, pick
+    K = np.asarray(keyhole_m, float)
+    delta = rng.uniform(-max_mm, max_mm, (len(pick), 1)) * 1e-3
+
+    def along(e):  # move a tip along its own scope line (keyhole -> tip)
+        u = e - K
+        return e + delta * u / np.linalg.norm(u, axis=1, keepdims=True)
+
+    e2, e1 = along(x[pick, 0, 6:9]), along(y[pick, 0])
+    run, cmd, ins = expert_run(e1, e2, x[pick, 1:, 0:6], ctx[pick, 1:], K, commands=True)
+    ecm = np.concatenate([e1[:, None], run], 1)
+    ecm = ecm + rng.normal(0.0, noise_m, ecm.shape)
+    x, y, w = x.copy(), y.copy(), w.copy()
+    y[pick] = ecm
+    x[pick, 0, 6:9] = e2
+    x[pick, 1:, 6:9] = ecm[:, :-1]
+    for j, i in enumerate(pick):
+        act = active_frames(cmd[j], ins[j]) > 0
+        w[i, 0] = 1.0
+        w[i, 1:] = np.where(act, active_weight, 1.0)
+    return x, y, w, pick
 
 
 LOSSES = ("mse", "euclid")
@@ -729,15 +782,22 @@ def train(model_name: str, data: str | Path, out: str | Path, *, seed: int = 0, 
     if cfg.rollout_label not in ("gap", "expert", "expert-run"):
         raise SurgkitError(f"must be 'gap', 'expert' or 'expert-run', got {cfg.rollout_label!r}",
                            field="--rollout-label")
+    if not (0.0 <= cfg.restart_p <= 1.0 and cfg.restart_mm >= 0.0):
+        raise SurgkitError(f"need 0 <= --restart-p <= 1 and --restart-mm >= 0, got {cfg.restart_p!r}, "
+                           f"{cfg.restart_mm!r}", field="--restart-p")
     expert = model_name == "gru" and cfg.rollout_label in ("expert", "expert-run") and cfg.rollout_p > 0
+    restarts = model_name == "gru" and cfg.restart_p > 0
     run_mode = expert and cfg.rollout_label == "expert-run"
-    extras = (("teacher_active",) if cfg.active_weight != 1.0 else ()) + (("ecm_cmd_m",) if expert else ())
+    need_ctx = expert or restarts  # the teacher's tool-only state, per row
+    extras = (("teacher_active",) if cfg.active_weight != 1.0 else ()) + (("ecm_cmd_m",) if need_ctx else ())
     tr_eps = load_episodes(data, train_ids, extras=extras)
     va_eps = load_episodes(data, valid_ids, extras=("ecm_cmd_m",) if expert else ())
     if expert and not all(any(e.operator == "autocamera" for e in eps) for eps in (tr_eps, va_eps)):
         raise SurgkitError("--rollout-label expert needs autocamera episodes in both training and validation "
                            "splits", path=data, field="operator")
-    keyhole = _keyhole(tr_eps[0]) if expert else None
+    if restarts and not any(e.operator == "autocamera" for e in tr_eps):
+        raise SurgkitError("--restart-p needs autocamera episodes in the training split", path=data, field="operator")
+    keyhole = _keyhole(tr_eps[0]) if need_ctx else None
 
     rng = np.random.default_rng(seed)
     norm: dict[str, list[float]] = {}
@@ -755,7 +815,7 @@ def train(model_name: str, data: str | Path, out: str | Path, *, seed: int = 0, 
         n_train_total = len(xtr)
     else:
         pad = mcfg.window - 1
-        gtr, gva = GRUData(tr_eps, pad, cfg.active_weight, expert=expert), GRUData(va_eps, pad, expert=expert)
+        gtr, gva = GRUData(tr_eps, pad, cfg.active_weight, expert=need_ctx), GRUData(va_eps, pad, expert=expert)
         seg = min(cfg.segment_len, int(gtr.ep_len.min()), int(gva.ep_len.min()))
         if seg < mcfg.window:
             raise SurgkitError(f"episodes are too short for a {mcfg.window}-step window", path=data, field="episodes")
@@ -969,6 +1029,11 @@ def train(model_name: str, data: str | Path, out: str | Path, *, seed: int = 0, 
                     step = yb_np - clean + cfg.rollout_gain * (clean - xb_np[..., 6:9])
                     yb = torch.from_numpy((step / mcfg.out_scale_m).astype(np.float32))
                 else:
+                    if restarts:  # some autocamera segments re-run by the teacher from another depth
+                        xb_np, yb_np, wn, _ = teacher_restarts(
+                            xb_np, yb_np, wb.numpy(), gtr.seg_ctx(st_b, seg), keyhole, rng, cfg.restart_p,
+                            cfg.restart_mm, cfg.active_weight)
+                        wb = torch.from_numpy(wn.astype(np.float32))
                     # residual target from the clean history (minus the jitter): see _perturb_ecm
                     yb = torch.from_numpy(((yb_np - xb_np[..., 6:9]) / mcfg.out_scale_m).astype(np.float32))
                     xb_np, jitter = _perturb_ecm(xb_np, rng, cfg)
