@@ -364,17 +364,51 @@ def test_cli_teacher_restarts_train_and_reach_the_checkpoint(synth_file, tmp_pat
     args = ["--input-frame", "camera_axes", "--epochs", "1", "--windows-per-epoch", "300", "--valid-windows", "200",
             "--batch-size", "4", "--rollout-p", "0", "--segment-len", "200", "--seed", "3", "--lr", "1e-3"]
     code, _, err = run_cli("train", "gru", "--data", synth_file, "--out", tmp_path / "r", "--restart-p", "1",
-                           "--restart-mm", "10", *args)
+                           "--restart-mm", "10", "--warp-p", "0.5", *args)
     assert code == 0, err
     code, _, err = run_cli("train", "gru", "--data", synth_file, "--out", tmp_path / "plain", *args)
     assert code == 0, err
     a = torch.load(tmp_path / "r" / "model.pt", weights_only=False)
     b = torch.load(tmp_path / "plain" / "model.pt", weights_only=False)
     tc = a["train_state"]["train_config"]
-    assert tc["restart_p"] == 1.0 and tc["restart_mm"] == 10.0
-    # the same seed, the same segments: only the restarted camera histories differ
+    assert tc["restart_p"] == 1.0 and tc["restart_mm"] == 10.0 and tc["warp_p"] == 0.5
+    # the same seed, the same segments: only the restarted and sped-up camera histories differ
     assert not torch.equal(a["state_dict"]["dense_4.weight"], b["state_dict"]["dense_4.weight"])
     code, _, err = run_cli("train", "gru", "--data", synth_file, "--out", tmp_path / "bad", "--restart-p", "2")
     assert code == 2 and "--restart-p" in err
     with pytest.raises(Exception, match="restart"):
         train("gru", synth_file, tmp_path / "bad2", cfg=TrainConfig(restart_p=0.5, restart_mm=-1.0, epochs=1))
+
+
+def test_teacher_warps_play_the_tools_twice_as_fast_under_the_teacher(clean_episode):
+    from surgkit.synth.camera import active_frames
+    from surgkit.train.camera import GRUData, teacher_warps
+
+    ep = _camera_episode(clean_episode)
+    g = GRUData([ep], 49, 20.0, expert=True)
+    starts = np.array([60, 500])
+    S = 300
+    x, y, w = teacher_warps(g, starts, S, np.asarray(KEYHOLE_M), np.random.default_rng(0), 2, 20.0, noise_m=0.0)
+    assert x.shape == (2, S, 9) and y.shape == (2, S, 3) and w.shape == (2, S)
+    for j, s0 in enumerate(starts):
+        np.testing.assert_array_equal(x[j, :, :6], g.rows[s0 + 2 * np.arange(S), :6])  # every other row
+    np.testing.assert_array_equal(x[:, 1:, 6:9], y[:, :-1])  # row k reads ecm(k-1)
+    # worked independently: the teacher stepped as a Policy on the fast tools, then the servo lag
+    a = float(g.ctx[0, 6])
+    pol = AutoCamera()
+    pol.reset()
+    tools = x[0, :, :6]
+    e = g.target[60]
+    want, cmds, ins = [e], [], []
+    for k in range(S):
+        obs = {"psm1_tip_m": tools[k, :3], "psm2_tip_m": tools[k, 3:]}
+        if k == 0:
+            obs["ecm_tip_m"] = e
+        cmds.append(pol.step(obs))
+        ins.append(pol.insertion_m)
+        if k:
+            e = a * e + (1 - a) * cmds[-1]
+            want.append(e)
+    np.testing.assert_allclose(y[0], np.array(want), atol=1e-12)
+    act = active_frames(np.array(cmds), np.array(ins))[1:] > 0
+    assert np.array_equal(w[0, 1:] == 20.0, act) and act.any()

@@ -99,6 +99,8 @@ class TrainConfig:
     :param restart_p: fraction of teacher-forced GRU autocamera segments replaced by the
         teacher's own run from a camera moved along the scope (:func:`teacher_restarts`).
     :param restart_mm: largest such move (mm, uniform in +/- this).
+    :param warp_p: fraction of teacher-forced GRU segments replaced by autocamera tool motion
+        played twice as fast, with the teacher re-run on it (:func:`teacher_warps`).
     :param active_weight: GRU loss weight of frames where the teacher acts (``teacher_active``:
         re-aim or zoom); 1 is plain MSE. These few frames are where copying the history fails.
     :param loss: ``mse`` (the paper's) or ``euclid``: the mean Euclidean distance per frame,
@@ -132,6 +134,7 @@ class TrainConfig:
     rollout_noise_mm: float = 0.0
     restart_p: float = 0.0
     restart_mm: float = 20.0
+    warp_p: float = 0.0
     active_weight: float = 1.0
     loss: str = "mse"
     ema: float = 0.0
@@ -587,6 +590,46 @@ class GRUData:
         return self.ctx[starts[:, None] + np.arange(seg_len)[None, :]]
 
 
+def teacher_warps(data: "GRUData", starts: np.ndarray, seg: int, keyhole_m: np.ndarray, rng: np.random.Generator,
+                  factor: int = 2, active_weight: float = 1.0, noise_m: float = 2e-5,
+                  rate_hz: float = 100.0) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Segments (``seg`` rows) of autocamera episodes whose tool motion plays ``factor`` times
+    faster (every ``factor``-th row of ``factor * seg`` recorded rows from ``starts``), with
+    the camera the autocamera itself drives on that faster motion.
+
+    The synthetic tools move well under 0.1 m/s, real recordings faster (the dVRK bag's PSM2
+    at a median 73 mm/s); a net that has only seen slow tools lags fast ones. The teacher is
+    re-run (:func:`teacher_trace`) from the recorded camera at the segment's start, through
+    the episode's servo lag, with white encoder noise of ``noise_m`` on the ECM; its active
+    frames get ``active_weight``. Returns rows (B, S, 9), ECM (B, S, 3) and weights (B, S).
+    """
+    from ..controllers.autocamera import AutoCamera, teacher_trace
+    from ..synth.camera import active_frames
+
+    idx = starts[:, None] + factor * np.arange(seg)[None, :]
+    tools = data.rows[idx, :6]
+    a = data.ctx[starts, 6]
+    b = len(starts)
+    x = np.empty((b, seg, 9))
+    y = np.empty((b, seg, 3))
+    w = np.ones((b, seg))
+    teacher = AutoCamera(rate_hz=rate_hz, keyhole_m=np.asarray(keyhole_m, float))
+    for j in range(b):
+        e0 = data.target[starts[j]]
+        tr = teacher_trace(teacher, tools[j, :, 0:3], tools[j, :, 3:6], e0)
+        e = e0
+        y[j, 0] = e0
+        for k in range(1, seg):
+            e = a[j] * e + (1.0 - a[j]) * tr["cmd"][k]
+            y[j, k] = e
+        w[j, 1:] = np.where(active_frames(tr["cmd"], tr["insertion"])[1:] > 0, active_weight, 1.0)
+        x[j, 0, 6:9] = data.rows[starts[j], 6:9]
+    y = y + rng.normal(0.0, noise_m, y.shape)
+    x[..., :6] = tools
+    x[:, 1:, 6:9] = y[:, :-1]
+    return x, y, w
+
+
 # ---------------------------------------------------------------- training
 
 def _batches(n: int, bs: int):
@@ -785,18 +828,22 @@ def train(model_name: str, data: str | Path, out: str | Path, *, seed: int = 0, 
     if not (0.0 <= cfg.restart_p <= 1.0 and cfg.restart_mm >= 0.0):
         raise SurgkitError(f"need 0 <= --restart-p <= 1 and --restart-mm >= 0, got {cfg.restart_p!r}, "
                            f"{cfg.restart_mm!r}", field="--restart-p")
+    if not 0.0 <= cfg.warp_p <= 1.0:
+        raise SurgkitError(f"must be in [0, 1], got {cfg.warp_p!r}", field="--warp-p")
     expert = model_name == "gru" and cfg.rollout_label in ("expert", "expert-run") and cfg.rollout_p > 0
     restarts = model_name == "gru" and cfg.restart_p > 0
+    warps = model_name == "gru" and cfg.warp_p > 0
     run_mode = expert and cfg.rollout_label == "expert-run"
-    need_ctx = expert or restarts  # the teacher's tool-only state, per row
+    need_ctx = expert or restarts or warps  # the teacher's tool-only state, per row
     extras = (("teacher_active",) if cfg.active_weight != 1.0 else ()) + (("ecm_cmd_m",) if need_ctx else ())
     tr_eps = load_episodes(data, train_ids, extras=extras)
     va_eps = load_episodes(data, valid_ids, extras=("ecm_cmd_m",) if expert else ())
     if expert and not all(any(e.operator == "autocamera" for e in eps) for eps in (tr_eps, va_eps)):
         raise SurgkitError("--rollout-label expert needs autocamera episodes in both training and validation "
                            "splits", path=data, field="operator")
-    if restarts and not any(e.operator == "autocamera" for e in tr_eps):
-        raise SurgkitError("--restart-p needs autocamera episodes in the training split", path=data, field="operator")
+    if (restarts or warps) and not any(e.operator == "autocamera" for e in tr_eps):
+        raise SurgkitError(f"{'--restart-p' if restarts else '--warp-p'} needs autocamera episodes in the training "
+                           "split", path=data, field="operator")
     keyhole = _keyhole(tr_eps[0]) if need_ctx else None
 
     rng = np.random.default_rng(seed)
@@ -1034,6 +1081,14 @@ def train(model_name: str, data: str | Path, out: str | Path, *, seed: int = 0, 
                             xb_np, yb_np, wb.numpy(), gtr.seg_ctx(st_b, seg), keyhole, rng, cfg.restart_p,
                             cfg.restart_mm, cfg.active_weight)
                         wb = torch.from_numpy(wn.astype(np.float32))
+                    if warps:  # some segments: autocamera tool motion played twice as fast
+                        wp = np.flatnonzero(rng.random(len(st_b)) < cfg.warp_p)
+                        if len(wp) and np.any(gtr.ep_auto & (gtr.ep_len >= 2 * seg)):
+                            xw, yw, ww = teacher_warps(gtr, gtr.sample_starts(rng, len(wp), 2 * seg, only_auto=True),
+                                                       seg, keyhole, rng, 2, cfg.active_weight)
+                            xb_np, yb_np, wn = xb_np.copy(), yb_np.copy(), wb.numpy().copy()
+                            xb_np[wp], yb_np[wp], wn[wp] = xw, yw, ww
+                            wb = torch.from_numpy(wn.astype(np.float32))
                     # residual target from the clean history (minus the jitter): see _perturb_ecm
                     yb = torch.from_numpy(((yb_np - xb_np[..., 6:9]) / mcfg.out_scale_m).astype(np.float32))
                     xb_np, jitter = _perturb_ecm(xb_np, rng, cfg)
