@@ -412,3 +412,27 @@ def test_teacher_warps_play_the_tools_twice_as_fast_under_the_teacher(clean_epis
     np.testing.assert_allclose(y[0], np.array(want), atol=1e-12)
     act = active_frames(np.array(cmds), np.array(ins))[1:] > 0
     assert np.array_equal(w[0, 1:] == 20.0, act) and act.any()
+
+
+def test_decision_frames_hand_worked_and_weighted(clean_episode):
+    from surgkit.train.camera import GRUData, decision_frames, frame_weights
+
+    mm = 1e-3
+    # hold, zoom in 3 ticks, hold, clamp nudge of 0.2 mm (not a zoom), zoom out 2 ticks, hold
+    ins = np.cumsum([50, 0, 1, 1, 1, 0, 0, 0.2, -1, -1, 0, 0]) * mm
+    want = [0, 0, 1, 0, 0, 1, 0, 0, 1, 0, 1, 0]
+    assert decision_frames(ins).astype(int).tolist() == want
+    cmd = np.zeros((len(ins), 3))
+    cmd[:, 2] = ins
+    w = frame_weights(cmd, ins, 20.0, 200.0)
+    # decisions 200; other insertion changes (zoom ticks and the nudge) 20; the rest 1
+    assert w.tolist() == [1, 1, 200, 20, 20, 200, 1, 20, 200, 20, 200, 1]
+    assert frame_weights(cmd, ins, 20.0).tolist() == [1, 1, 20, 20, 20, 1, 1, 20, 20, 20, 1, 1]
+    # the training data: recorded zoom starts and stops get the weight
+    ep = _camera_episode(clean_episode)
+    ep.streams["teacher_active"] = clean_episode.streams["teacher_active"]
+    g = GRUData([ep], 49, 20.0, decision_weight=300.0)
+    ins_rec = np.linalg.norm(ep.streams["ecm_cmd_m"] - KEYHOLE_M, axis=1)
+    dec = decision_frames(ins_rec)
+    assert dec.sum() >= 4 and np.all(g.weight[49:][dec] == 300.0)
+    assert set(np.unique(g.weight[49:][~dec])) <= {1.0, 20.0}

@@ -101,6 +101,10 @@ class TrainConfig:
     :param restart_mm: largest such move (mm, uniform in +/- this).
     :param warp_p: fraction of teacher-forced GRU segments replaced by autocamera tool motion
         played twice as fast, with the teacher re-run on it (:func:`teacher_warps`).
+    :param decision_weight: GRU loss weight of teacher-forced frames where the teacher's zoom
+        starts, stops or reverses (:func:`decision_frames`, from ``ecm_cmd_m``): the frames
+        where copying the ECM history is wrong, so the net has to read the zoom's gates from
+        the tools and the camera (keyframe weighting against copycat imitation).
     :param active_weight: GRU loss weight of frames where the teacher acts (``teacher_active``:
         re-aim or zoom); 1 is plain MSE. These few frames are where copying the history fails.
     :param loss: ``mse`` (the paper's) or ``euclid``: the mean Euclidean distance per frame,
@@ -135,6 +139,7 @@ class TrainConfig:
     restart_p: float = 0.0
     restart_mm: float = 20.0
     warp_p: float = 0.0
+    decision_weight: float = 1.0
     active_weight: float = 1.0
     loss: str = "mse"
     ema: float = 0.0
@@ -383,9 +388,35 @@ def expert_run(e1: np.ndarray, e2: np.ndarray, tools: np.ndarray, ctx: np.ndarra
     return (out, cmd, cins) if commands else out
 
 
+def decision_frames(insertion: np.ndarray) -> np.ndarray:
+    """True at ticks where the commanded zoom changes: a zoom (a commanded insertion step of
+    more than half the autocamera's 1 mm) starts, stops or reverses.
+
+    These are the frames where a net that copies its own ECM history is wrong: the history
+    does not show a zoom that starts now, and still shows one that has just stopped.
+    """
+    step = np.zeros(len(insertion))
+    step[1:] = np.diff(insertion)
+    zdir = np.where(np.abs(step) > 0.5e-3, np.sign(step), 0.0)
+    out = np.zeros(len(insertion), bool)
+    out[1:] = zdir[1:] != zdir[:-1]
+    return out
+
+
+def frame_weights(cmd: np.ndarray, insertion: np.ndarray, active_weight: float = 1.0,
+                  decision_weight: float = 1.0) -> np.ndarray:
+    """Loss weights (N,) of a teacher run: ``active_weight`` on active frames
+    (:func:`surgkit.synth.camera.active_frames`), else 1; with ``decision_weight`` other than 1,
+    that weight on :func:`decision_frames` instead."""
+    from ..synth.camera import active_frames
+
+    w = np.where(active_frames(cmd, insertion) > 0, active_weight, 1.0)
+    return w if decision_weight == 1.0 else np.where(decision_frames(insertion), decision_weight, w)
+
+
 def teacher_restarts(x: np.ndarray, y: np.ndarray, w: np.ndarray, ctx: np.ndarray, keyhole_m: np.ndarray,
                      rng: np.random.Generator, p: float, max_mm: float, active_weight: float = 1.0,
-                     noise_m: float = 2e-5) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+                     noise_m: float = 2e-5, decision_weight: float = 1.0) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
     """Replace a fraction ``p`` of autocamera segments by the teacher's own run on the same tool
     motion from a camera moved along the scope by a uniform offset in ``[-max_mm, max_mm]``.
 
@@ -397,11 +428,10 @@ def teacher_restarts(x: np.ndarray, y: np.ndarray, w: np.ndarray, ctx: np.ndarra
     teacher converging back. ``x`` (B, S, 9) rows, ``y`` (B, S, 3) the ECM at each row,
     ``w`` (B, S) frame weights, ``ctx`` (B, S, 8). The restarted ECM carries white encoder
     noise of ``noise_m`` (the synth recording's 0.02 mm); its active frames
-    (:func:`surgkit.synth.camera.active_frames`) get ``active_weight``.
+    (:func:`surgkit.synth.camera.active_frames`) get ``active_weight``, its zoom changes
+    ``decision_weight`` (:func:`frame_weights`).
     Returns new ``x``, ``y``, ``w`` and the indices of the restarted segments.
     """
-    from ..synth.camera import active_frames
-
     pick = np.flatnonzero((ctx[:, 0, 7] > 0.5) & (rng.random(len(x)) < p))
     if len(pick) == 0 or x.shape[1] < 3:
         return x, y, w, pick
@@ -421,9 +451,8 @@ def teacher_restarts(x: np.ndarray, y: np.ndarray, w: np.ndarray, ctx: np.ndarra
     x[pick, 0, 6:9] = e2
     x[pick, 1:, 6:9] = ecm[:, :-1]
     for j, i in enumerate(pick):
-        act = active_frames(cmd[j], ins[j]) > 0
         w[i, 0] = 1.0
-        w[i, 1:] = np.where(act, active_weight, 1.0)
+        w[i, 1:] = frame_weights(cmd[j], ins[j], active_weight, decision_weight)
     return x, y, w, pick
 
 
@@ -543,7 +572,7 @@ class GRUData:
     """
 
     def __init__(self, episodes: Sequence[CameraEpisode], pad: int, active_weight: float = 1.0,
-                 expert: bool = False):
+                 expert: bool = False, decision_weight: float = 1.0):
         rows, tgt, ends, starts, lens, wts, ctxs, auto = [], [], [], [], [], [], [], []
         off = 0
         for ep in episodes:
@@ -556,7 +585,11 @@ class GRUData:
             r = np.concatenate([np.repeat(r[:1], pad, 0), r], 0)
             y = np.concatenate([np.repeat(ep.ecm[:1], pad, 0), ep.ecm], 0)
             act = np.asarray(ep.streams.get("teacher_active", np.zeros(ep.n))).reshape(-1) > 0
-            wts.append(np.concatenate([np.ones(pad), np.where(act, active_weight, 1.0)]))
+            w = np.where(act, active_weight, 1.0)
+            if decision_weight != 1.0 and "ecm_cmd_m" in ep.streams:
+                ins = np.linalg.norm(np.asarray(ep.streams["ecm_cmd_m"], float) - _keyhole(ep), axis=1)
+                w = np.where(decision_frames(ins), decision_weight, w)
+            wts.append(np.concatenate([np.ones(pad), w]))
             rows.append(r)
             tgt.append(y)
             ends.append(off + pad + np.arange(ep.n))  # padded index of every real frame
@@ -592,7 +625,7 @@ class GRUData:
 
 def teacher_warps(data: "GRUData", starts: np.ndarray, seg: int, keyhole_m: np.ndarray, rng: np.random.Generator,
                   factor: int = 2, active_weight: float = 1.0, noise_m: float = 2e-5,
-                  rate_hz: float = 100.0) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+                  rate_hz: float = 100.0, decision_weight: float = 1.0) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Segments (``seg`` rows) of autocamera episodes whose tool motion plays ``factor`` times
     faster (every ``factor``-th row of ``factor * seg`` recorded rows from ``starts``), with
     the camera the autocamera itself drives on that faster motion.
@@ -601,10 +634,10 @@ def teacher_warps(data: "GRUData", starts: np.ndarray, seg: int, keyhole_m: np.n
     at a median 73 mm/s); a net that has only seen slow tools lags fast ones. The teacher is
     re-run (:func:`teacher_trace`) from the recorded camera at the segment's start, through
     the episode's servo lag, with white encoder noise of ``noise_m`` on the ECM; its active
-    frames get ``active_weight``. Returns rows (B, S, 9), ECM (B, S, 3) and weights (B, S).
+    frames get ``active_weight``, its zoom changes ``decision_weight`` (:func:`frame_weights`).
+    Returns rows (B, S, 9), ECM (B, S, 3) and weights (B, S).
     """
     from ..controllers.autocamera import AutoCamera, teacher_trace
-    from ..synth.camera import active_frames
 
     idx = starts[:, None] + factor * np.arange(seg)[None, :]
     tools = data.rows[idx, :6]
@@ -622,7 +655,7 @@ def teacher_warps(data: "GRUData", starts: np.ndarray, seg: int, keyhole_m: np.n
         for k in range(1, seg):
             e = a[j] * e + (1.0 - a[j]) * tr["cmd"][k]
             y[j, k] = e
-        w[j, 1:] = np.where(active_frames(tr["cmd"], tr["insertion"])[1:] > 0, active_weight, 1.0)
+        w[j, 1:] = frame_weights(tr["cmd"], tr["insertion"], active_weight, decision_weight)[1:]
         x[j, 0, 6:9] = data.rows[starts[j], 6:9]
     y = y + rng.normal(0.0, noise_m, y.shape)
     x[..., :6] = tools
@@ -835,7 +868,10 @@ def train(model_name: str, data: str | Path, out: str | Path, *, seed: int = 0, 
     warps = model_name == "gru" and cfg.warp_p > 0
     run_mode = expert and cfg.rollout_label == "expert-run"
     need_ctx = expert or restarts or warps  # the teacher's tool-only state, per row
-    extras = (("teacher_active",) if cfg.active_weight != 1.0 else ()) + (("ecm_cmd_m",) if need_ctx else ())
+    if cfg.decision_weight <= 0:
+        raise SurgkitError(f"must be > 0, got {cfg.decision_weight!r}", field="--decision-weight")
+    extras = ((("teacher_active",) if cfg.active_weight != 1.0 or cfg.decision_weight != 1.0 else ())
+              + (("ecm_cmd_m",) if need_ctx or cfg.decision_weight != 1.0 else ()))
     tr_eps = load_episodes(data, train_ids, extras=extras)
     va_eps = load_episodes(data, valid_ids, extras=("ecm_cmd_m",) if expert else ())
     if expert and not all(any(e.operator == "autocamera" for e in eps) for eps in (tr_eps, va_eps)):
@@ -862,7 +898,8 @@ def train(model_name: str, data: str | Path, out: str | Path, *, seed: int = 0, 
         n_train_total = len(xtr)
     else:
         pad = mcfg.window - 1
-        gtr, gva = GRUData(tr_eps, pad, cfg.active_weight, expert=need_ctx), GRUData(va_eps, pad, expert=expert)
+        gtr = GRUData(tr_eps, pad, cfg.active_weight, expert=need_ctx, decision_weight=cfg.decision_weight)
+        gva = GRUData(va_eps, pad, expert=expert)
         seg = min(cfg.segment_len, int(gtr.ep_len.min()), int(gva.ep_len.min()))
         if seg < mcfg.window:
             raise SurgkitError(f"episodes are too short for a {mcfg.window}-step window", path=data, field="episodes")
@@ -1079,13 +1116,14 @@ def train(model_name: str, data: str | Path, out: str | Path, *, seed: int = 0, 
                     if restarts:  # some autocamera segments re-run by the teacher from another depth
                         xb_np, yb_np, wn, _ = teacher_restarts(
                             xb_np, yb_np, wb.numpy(), gtr.seg_ctx(st_b, seg), keyhole, rng, cfg.restart_p,
-                            cfg.restart_mm, cfg.active_weight)
+                            cfg.restart_mm, cfg.active_weight, decision_weight=cfg.decision_weight)
                         wb = torch.from_numpy(wn.astype(np.float32))
                     if warps:  # some segments: autocamera tool motion played twice as fast
                         wp = np.flatnonzero(rng.random(len(st_b)) < cfg.warp_p)
                         if len(wp) and np.any(gtr.ep_auto & (gtr.ep_len >= 2 * seg)):
                             xw, yw, ww = teacher_warps(gtr, gtr.sample_starts(rng, len(wp), 2 * seg, only_auto=True),
-                                                       seg, keyhole, rng, 2, cfg.active_weight)
+                                                       seg, keyhole, rng, 2, cfg.active_weight,
+                                                       decision_weight=cfg.decision_weight)
                             xb_np, yb_np, wn = xb_np.copy(), yb_np.copy(), wb.numpy().copy()
                             xb_np[wp], yb_np[wp], wn[wp] = xw, yw, ww
                             wb = torch.from_numpy(wn.astype(np.float32))
@@ -1104,7 +1142,7 @@ def train(model_name: str, data: str | Path, out: str | Path, *, seed: int = 0, 
                     if not bool(m.any()):
                         continue
                     err = (raw - yb[:, c0:c1])[:, m]
-                    w = wb[:, c0:c1][:, m] if cfg.active_weight != 1.0 else None
+                    w = wb[:, c0:c1][:, m] if cfg.active_weight != 1.0 or cfg.decision_weight != 1.0 else None
                     loss = frame_loss(err, cfg.loss, w)  # on the scored steps, frame-weighted
                     opt.zero_grad(set_to_none=True)
                     loss.backward()
