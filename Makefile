@@ -27,7 +27,7 @@ test: venv
 
 ## bench-ingest: JIGSAWS ingest MB/s vs bare pandas.read_csv, and HDF5 window reads vs numpy
 bench-ingest: venv
-	$(SURGKIT) bench ingest --json-out data/bench_ingest.json
+	$(SURGKIT) bench ingest --json-out data/bench_ingest.json --force
 
 bench: bench-ingest
 
@@ -48,7 +48,7 @@ reproduce-video: venv
 
 ## bench-video: video ingest frames/s vs bare OpenCV decode; peak RSS full video vs a 10% clip (/usr/bin/time -v)
 bench-video: venv
-	$(SURGKIT) bench video $(JIG_VIDEO)/Suturing_D001_capture1.avi --json-out data/bench_video.json
+	$(SURGKIT) bench video $(JIG_VIDEO)/Suturing_D001_capture1.avi --json-out data/bench_video.json --force
 
 ## reproduce-gestures (docs/GESTURES.md): GRACE LOUO on real GRACE (users 1,3,6) + JIGSAWS Suturing + synthetic, closed loop grace vs scan; < 45 min
 .PHONY: reproduce-gestures

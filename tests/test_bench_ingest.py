@@ -46,5 +46,14 @@ def test_bench_cli_json_and_bad_dir(tmp_path):
     assert code == 0, err
     d = json.loads(out.read_text())
     assert d["frames"] == 60 and "profile" not in d and "MB/s" in o
+    # an existing result is kept unless --force, and refused before the benchmark runs
+    out.write_text("keep")
+    code, o, err = run_cli("bench", "ingest", "--data-dir", root, "--repeats", "1", "--windows", "10",
+                           "--window", "5", "--no-profile", "--json-out", out)
+    assert code == 2 and "--force" in err and out.read_text() == "keep" and "MB/s" not in o
+    code, o, err = run_cli("bench", "ingest", "--data-dir", root, "--repeats", "1", "--windows", "10",
+                           "--window", "5", "--no-profile", "--json-out", out, "--force")
+    assert code == 0, err
+    assert json.loads(out.read_text())["frames"] == 60
     code, o, err = run_cli("bench", "ingest", "--data-dir", tmp_path / "nope")
     assert code == 2 and "--data-dir" in err and "Traceback" not in err

@@ -176,6 +176,16 @@ def test_tiny_train_eval_beats_trivial_baselines(trained, camfile, tmp_path):
     code, _, _ = run_cli("eval", "--metric", "euclid", "--checkpoint", trained["gru"], "--data", camfile,
                          "--split", "test", "--json-out", tmp_path / "g2.json", "--fail-under", "within_1mm=1.01")
     assert code == 1
+    # an existing --plot is never overwritten without --force, even with no --json-out
+    png = tmp_path / "mine.png"
+    png.write_bytes(b"keep")
+    code, out, err = run_cli("eval", "--metric", "euclid", "--checkpoint", trained["dense"], "--data", camfile,
+                             "--split", "test", "--plot", png)
+    assert code == 2 and "--force" in err and png.read_bytes() == b"keep"
+    code, out, err = run_cli("eval", "--metric", "euclid", "--checkpoint", trained["dense"], "--data", camfile,
+                             "--split", "test", "--plot", png, "--force")
+    assert code == 0, err
+    assert png.read_bytes()[:4] == b"\x89PNG"
 
 
 def test_resume_continues_exactly(camfile, tmp_path):

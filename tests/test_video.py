@@ -278,3 +278,18 @@ def test_jigsaws_video_option(tmp_path):
     assert code == 2 and "capture2" in err and not (tmp_path / "k.h5").exists()
     code, _, err = run_cli("ingest", "jigsaws", root, "--video", tmp_path / "nope", "-o", tmp_path / "k.h5")
     assert code == 2 and "--video" in err
+
+
+def test_bench_video_writes_json_and_keeps_an_existing_one(tmp_path):
+    vid = make_video(tmp_path / "v.avi", n=40)
+    out = tmp_path / "b.json"
+    code, o, err = run_cli("bench", "video", vid, "--json-out", out, "--clip-frac", "0.25")
+    assert code == 0, err
+    d = json.loads(out.read_text())
+    assert d["frames"] == 40 and d["ingest_fps"] > 0 and d["bare_decode_fps"] > 0
+    out.write_text("keep")
+    code, o, err = run_cli("bench", "video", vid, "--json-out", out)
+    assert code == 2 and "--force" in err and out.read_text() == "keep"
+    code, o, err = run_cli("bench", "video", vid, "--json-out", out, "--clip-frac", "0.25", "--force")
+    assert code == 0, err
+    assert json.loads(out.read_text())["frames"] == 40

@@ -23,6 +23,7 @@ def ingest_cmd(
         None, "--compression-level", help="gzip level passed to the reader (0 = uncompressed); default: the reader's."),
     profile: Optional[bool] = typer.Option(None, "--profile/--no-profile",
                                            help="Profile one ingest (default: only when it misses the 1.5x goal)."),
+    force: bool = typer.Option(False, "--force", help="Overwrite an existing --json-out."),
 ) -> None:
     """JIGSAWS ingest MB/s vs a bare pandas.read_csv, and HDF5 window reads vs in-memory numpy."""
     from rich.console import Console
@@ -35,6 +36,10 @@ def ingest_cmd(
         from ..errors import SurgkitError
 
         raise SurgkitError("no such folder (give the JIGSAWS root with --data-dir)", path=data_dir, field="--data-dir")
+    if json_out is not None and str(json_out) != "-":
+        from ..fileio import check_output
+
+        check_output(json_out, force)  # refuse before the (long) benchmark, not after it
     console().print(f"[dim]benchmarking JIGSAWS Suturing ingest from {data_dir} ({repeats} repeats)…[/]")
     res = run(data_dir, repeats=repeats, windows=windows, window=window, seed=seed,
               compression_level=compression_level, profile=profile)
@@ -54,5 +59,5 @@ def ingest_cmd(
             p.add_row(r["function"], str(r["calls"]), f"{r['cumulative_s']:.3f}", f"{r['self_s']:.3f}")
         Console(width=160).print(p)
     if json_out is not None:
-        write_json(res, json_out)
+        write_json(res, json_out, force=force)
         typer.echo(f"wrote {json_out}")

@@ -15,13 +15,18 @@ def bench_video_cmd(
     clip_frac: float = typer.Option(0.1, "--clip-frac", help="Length of the short clip, as a fraction of the video, for the peak-RSS comparison."),
     size: Optional[str] = typer.Option(None, "--size", help="Resize to WxH while ingesting (default: keep the size)."),
     json_out: Optional[Path] = typer.Option(None, "--json-out", help="Write the results as JSON here (default: stdout)."),
+    force: bool = typer.Option(False, "--force", help="Overwrite an existing --json-out."),
 ) -> None:
     """Video ingest frames/s against bare OpenCV decoding, and peak RSS of the full video vs a short clip."""
     from ..bench.video import bench_video
     from ._common import write_json
 
+    if json_out is not None and str(json_out) != "-":
+        from ..fileio import check_output
+
+        check_output(json_out, force)  # refuse before the (long) benchmark, not after it
     r = bench_video(video, clip_frac=clip_frac, size=size)
-    write_json(r, json_out)
+    write_json(r, json_out, force=force)
     if json_out is not None:
         typer.echo(f"{r['frames']} frames: ingest {r['ingest_fps']:g} frames/s vs bare decode "
                    f"{r['bare_decode_fps']:g} frames/s ({r['ingest_vs_bare']:.3f}x); peak RSS full "

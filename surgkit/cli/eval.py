@@ -42,7 +42,7 @@ def register(app: typer.Typer) -> None:
         plot: Optional[Path] = typer.Option(None, "--plot", help="Write the metric's plot (PNG) here; default next to --json-out."),
         fail_under: Optional[List[str]] = typer.Option(None, "--fail-under", help="METRIC=VALUE (dotted keys allowed); exit 1 if the metric is below VALUE. Repeatable or comma-separated."),
         seed: int = typer.Option(0, "--seed", help="Random seed for anything stochastic in evaluation."),
-        force: bool = typer.Option(False, "--force", help="Overwrite an existing --json-out (and its plot)."),
+        force: bool = typer.Option(False, "--force", help="Overwrite an existing --json-out or --plot (and the plot next to --json-out)."),
     ) -> None:
         """Score a trained checkpoint with a paper's metric and write JSON."""
         bars = parse_fail_under(fail_under)
@@ -51,6 +51,10 @@ def register(app: typer.Typer) -> None:
             from ..fileio import check_output
 
             check_output(json_out, force)  # refuse before the (long) evaluation, not after it
+        if plot is not None:
+            from ..fileio import check_output
+
+            check_output(plot, force)
         result = fn(checkpoint=checkpoint, data=data, split=split, episodes=episode,
                     json_out=json_out, plot=plot, seed=seed)
         write_json(result, json_out, force=force)
