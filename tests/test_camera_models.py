@@ -98,7 +98,8 @@ def test_gru_camera_out_axes_step_along_the_scope():
 
 @pytest.mark.parametrize("frame,out_axes", [("absolute", "world"), ("camera", "world"), ("camera_axes", "world"),
                                              ("camera_ins", "world"), ("camera_image", "world"),
-                                             ("camera_axes", "camera"), ("camera_image", "camera")])
+                                             ("camera_axes", "camera"), ("camera_image", "camera"),
+                                             ("camera_still", "world"), ("camera_still", "camera")])
 def test_gru_policies_match_torch_and_are_never_blind(frame, out_axes):
     from surgkit.controllers.learned_camera import GRUPolicy
     from surgkit.models.gru import Config, Model
@@ -253,3 +254,34 @@ def test_policies_from_the_registry_and_latency_bench(trained, tmp_path):
     # an existing result is kept unless --force
     code, _, err = run_cli("bench", "latency", "--ticks", "30", "--json-out", tmp_path / "lat.json")
     assert code == 2 and "--force" in err
+
+
+def test_still_cue_hand_worked_and_carried_across_chunks():
+    from surgkit.models.gru import STILL_ALPHA, Config, Model, still_cue
+
+    # tool 1 still at the origin, tool 2 steps 1 mm along x at row 1, then stays
+    tools = torch.zeros(1, 4, 6, dtype=torch.float64)
+    tools[0, 1:, 3] = 1e-3
+    cue, m = still_cue(tools)
+    # row 0: at its own mean; row 1: 1 mm from it; then the mean closes in by (1 - a) per row
+    want = [0.0, 1.0, 1.0 - STILL_ALPHA, (1.0 - STILL_ALPHA) ** 2]
+    np.testing.assert_allclose(cue[0, :, 0].numpy(), want, atol=1e-12)
+    np.testing.assert_allclose(m[0, 0, 3].item(), 1e-3 * (1 - (1 - STILL_ALPHA) ** 3), atol=1e-15)
+    # the model carries the means (and the last row) across chunks: two chunks equal one pass
+    torch.manual_seed(1)
+    net = Model(Config(input_frame="camera_still", out_axes="camera")).eval()
+    with torch.no_grad():
+        net.dense_4.weight.normal_(0, 0.3)
+    ep = stand_in_episodes(1, 90, seed=4)[0]
+    from surgkit.train.camera import gru_rows
+
+    x = torch.tensor(gru_rows(ep.streams["psm1_tip_m"], ep.streams["psm2_tip_m"], ep.streams["ecm_tip_m"]),
+                     dtype=torch.float32)[None]
+    with torch.no_grad():
+        whole, _ = net.forward_seq_raw(x)
+        a, st = net.forward_seq_raw(x[:, :37])
+        assert st[2].shape == (1, 1, 15)
+        b, _ = net.forward_seq_raw(x[:, 37:], st)
+    torch.testing.assert_close(torch.cat([a, b], 1), whole, rtol=0, atol=1e-6)
+    f = net.features(x)
+    assert f.shape == (1, 90, 9) and float(f[0, 0, 8]) == 0.0 and float(f[0, 1:, 8].min()) > 0.0

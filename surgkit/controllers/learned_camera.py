@@ -29,8 +29,8 @@ import numpy as np
 
 from ..errors import SurgkitError
 from ..camera import ECM_INSERTION_RANGE_M, KEYHOLE_M
-from ..models.gru import (IMAGE_FX_OVER_W, IMAGE_MIN_DEPTH_M, IMAGE_SCALE, REL_SCALE_M, SPEED_SCALE_M,  # noqa: E501
-                          STEP_SCALE_M)
+from ..models.gru import (CAMERA_FRAMES, IMAGE_FX_OVER_W, IMAGE_MIN_DEPTH_M, IMAGE_SCALE, REL_SCALE_M,  # noqa: E501
+                          SPEED_SCALE_M, STEP_SCALE_M, STILL_ALPHA, STILL_SCALE_M)
 
 
 def _obs_xyz(obs: dict, key: str) -> np.ndarray:
@@ -149,6 +149,7 @@ class GRUPolicy:
         self._ins_hi = float(ECM_INSERTION_RANGE_M[1])
         self._prev_e: tuple[float, float, float] | None = None
         self._prev_t: tuple[float, ...] | None = None
+        self._mean_t: list[float] | None = None  # camera_still: the tools' running means
         self._axes_last: tuple | None = None
         self._started = False
         self.last: np.ndarray | None = None
@@ -164,6 +165,7 @@ class GRUPolicy:
         self._h1[:] = 0.0
         self._prev_e = None
         self._prev_t = None
+        self._mean_t = None
         self._started = False
         self.last = None
 
@@ -180,7 +182,7 @@ class GRUPolicy:
         a = (x1 - ex, y1 - ey, z1 - ez)
         b = (x2 - ex, y2 - ey, z2 - ez)
         d = (ex - px, ey - py, ez - pz)
-        if self.frame in ("camera_axes", "camera_ins", "camera_image"):
+        if self.frame in CAMERA_FRAMES:
             nz, (ax, ay, az), (bx, by, bz), (zx, zy, zz) = self._axes(ex, ey, ez)
             rot = lambda v: (v[0] * ax + v[1] * ay + v[2] * az, v[0] * bx + v[1] * by + v[2] * bz,  # noqa: E731
                              v[0] * zx + v[1] * zy + v[2] * zz)
@@ -193,6 +195,17 @@ class GRUPolicy:
                 s = 1.0 / STEP_SCALE_M
                 f[:] = (k * c1[0] / z1c, k * c1[1] / z1c, k * c2[0] / z2c, k * c2[1] / z2c,
                         0.5 * (c1[2] + c2[2]) / REL_SCALE_M, v, d[0] * s, d[1] * s, d[2] * s)
+                return f
+            if self.frame == "camera_still":  # surgkit.models.gru.still_cue, on plain floats
+                m = self._mean_t if self._mean_t is not None else [x1, y1, z1, x2, y2, z2]
+                t = (x1, y1, z1, x2, y2, z2)
+                dv = [t[i] - m[i] for i in range(6)]
+                cue = max(math.sqrt(dv[0] ** 2 + dv[1] ** 2 + dv[2] ** 2), math.sqrt(dv[3] ** 2 + dv[4] ** 2 + dv[5] ** 2))
+                self._mean_t = [m[i] + STILL_ALPHA * dv[i] for i in range(6)]
+                c1, c2, d = rot(a), rot(b), rot(d)
+                r, s = 1.0 / REL_SCALE_M, 1.0 / STEP_SCALE_M
+                f[:] = (c1[0] * r, c1[1] * r, c1[2] * r, c2[0] * r, c2[1] * r, c2[2] * r, d[0] * s, d[1] * s,
+                        cue / STILL_SCALE_M)
                 return f
             if self.frame == "camera_ins":
                 m = rot((0.5 * (a[0] + b[0]), 0.5 * (a[1] + b[1]), 0.5 * (a[2] + b[2])))

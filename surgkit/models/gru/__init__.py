@@ -71,7 +71,8 @@ def _from_endoscope_axes(kz: "torch.Tensor", v: "torch.Tensor") -> "torch.Tensor
     return v[..., 0:1] * xa + v[..., 1:2] * ya + v[..., 2:3] * z
 
 
-CAMERA_FRAMES = ("camera_axes", "camera_ins", "camera_image")
+CAMERA_FRAMES = ("camera_axes", "camera_ins", "camera_image", "camera_still")
+FRAMES = ("absolute", "camera") + CAMERA_FRAMES
 
 
 @dataclass
@@ -109,13 +110,36 @@ IMAGE_FX_OVER_W = 0.5 * 480 / 640 / 0.5773502691896257
 IMAGE_SCALE = 0.2
 IMAGE_MIN_DEPTH_M = 0.01
 SPEED_SCALE_M = 1e-3  # camera_image frame: the faster tool's displacement per tick in mm
+# camera_still frame: each tool's running mean (exponential, 10 ticks) and the stillness cue,
+# the larger of the two tools' distances from their means, in mm
+STILL_ALPHA = 0.1
+STILL_SCALE_M = 1e-3
+
+
+def still_cue(tools: torch.Tensor, mean: torch.Tensor | None = None) -> tuple[torch.Tensor, torch.Tensor]:
+    """Stillness cue of the ``camera_still`` frame for tool rows (B, T, 6), and the last running mean.
+
+    ``c(t) = max_i |p_i(t) - m_i(t-1)|`` with ``m(t) = (1 - a) m(t-1) + a p(t)`` (a = STILL_ALPHA),
+    starting from ``mean`` (B, 1, 6) or the first row. The autocamera zooms only when each tip has
+    stayed within 1 mm of where it came to rest for 0.3 s; a sub-millimetre test that positions
+    relative to the camera (a spread of centimetres) hide, and this cue shows at 0.1 mm resolution.
+    Returns (B, T, 1) in units of STILL_SCALE_M and the mean after the last row (B, 1, 6).
+    """
+    m = tools[:, :1] if mean is None else mean
+    out = []
+    for t in range(tools.shape[1]):
+        p = tools[:, t:t + 1]
+        d = p - m
+        out.append(torch.maximum(torch.linalg.norm(d[..., 0:3], dim=-1), torch.linalg.norm(d[..., 3:6], dim=-1)))
+        m = m + STILL_ALPHA * d
+    return torch.stack(out, 1) / STILL_SCALE_M, m  # (B, T, 1)
 
 
 class Model(nn.Module):
     def __init__(self, cfg: Config):
         super().__init__()
-        if cfg.input_frame not in ("absolute", "camera", "camera_axes", "camera_ins", "camera_image"):
-            raise ValueError(f"input_frame must be 'absolute' or 'camera', got {cfg.input_frame!r}")
+        if cfg.input_frame not in FRAMES:
+            raise ValueError(f"input_frame must be one of {', '.join(FRAMES)}, got {cfg.input_frame!r}")
         if cfg.out_axes not in ("world", "camera") or (cfg.out_axes == "camera" and cfg.input_frame not in CAMERA_FRAMES):
             raise ValueError(f"out_axes must be 'world', or 'camera' with one of {', '.join(CAMERA_FRAMES)}; "
                              f"got {cfg.out_axes!r} with {cfg.input_frame!r}")
@@ -149,9 +173,15 @@ class Model(nn.Module):
 
     def features(self, x: torch.Tensor, x_prev: torch.Tensor | None = None) -> torch.Tensor:
         """Rows (B, T, 9) in m -> the 9 features the layers see (before normalisation)."""
+        return self._features(x, x_prev)[0]
+
+    def _features(self, x: torch.Tensor, x_prev: torch.Tensor | None = None):
+        """(features, carried) where ``carried`` (B, 1, 9 or 15) is what the next chunk's first row
+        needs: the last raw row, and for ``camera_still`` the tools' running means after it.
+        ``x_prev`` is the previous chunk's ``carried`` (None: the chunk starts a sequence)."""
         if self.cfg.input_frame == "absolute":
-            return x
-        prev = torch.cat([x[:, :1] if x_prev is None else x_prev, x[:, :-1]], 1)
+            return x, x[:, -1:]
+        prev = torch.cat([x[:, :1] if x_prev is None else x_prev[..., :9], x[:, :-1]], 1)
         e = x[..., 6:9]
         r1, r2, de = x[..., 0:3] - e, x[..., 3:6] - e, e - prev[..., 6:9]
         if self.cfg.input_frame == "camera_axes":
@@ -171,18 +201,28 @@ class Model(nn.Module):
             v1 = torch.linalg.norm(x[..., 0:3] - prev[..., 0:3], dim=-1, keepdim=True)
             v2 = torch.linalg.norm(x[..., 3:6] - prev[..., 3:6], dim=-1, keepdim=True)
             speed = torch.maximum(v1, v2) / SPEED_SCALE_M
-            return torch.cat([img[0], img[1], zmid, speed, rot(de) / STEP_SCALE_M], -1)
+            return torch.cat([img[0], img[1], zmid, speed, rot(de) / STEP_SCALE_M], -1), x[:, -1:]
+        elif self.cfg.input_frame == "camera_still":
+            # camera_axes with the ECM's step along the scope (the zoom's echo, which a net that
+            # copies its history follows) replaced by the stillness cue (the zoom's real gate)
+            rot, _ = _endoscope_axes(e - self._keyhole)
+            m0 = None if x_prev is None or x_prev.shape[-1] < 15 else x_prev[..., 9:15]
+            cue, m = still_cue(x[..., 0:6], m0)
+            return (torch.cat([rot(r1) / REL_SCALE_M, rot(r2) / REL_SCALE_M, rot(de)[..., :2] / STEP_SCALE_M, cue], -1),
+                    torch.cat([x[:, -1:], m], -1))
         elif self.cfg.input_frame == "camera_ins":
             # the same axes; midpoint (3), lateral half-separation (2), insertion (1), last step (3)
             rot, ins = _endoscope_axes(e - self._keyhole)
             mid, half = rot(0.5 * (r1 + r2)), rot(0.5 * (r1 - r2))
             return torch.cat([mid / REL_SCALE_M, half[..., :2] / REL_SCALE_M, ins / REL_SCALE_M,
-                              rot(de) / STEP_SCALE_M], -1)
-        return torch.cat([r1 / REL_SCALE_M, r2 / REL_SCALE_M, de / STEP_SCALE_M], -1)
+                              rot(de) / STEP_SCALE_M], -1), x[:, -1:]
+        return torch.cat([r1 / REL_SCALE_M, r2 / REL_SCALE_M, de / STEP_SCALE_M], -1), x[:, -1:]
 
     def inputs(self, x: torch.Tensor, x_prev: torch.Tensor | None = None):
-        """Normalised features, and the last raw row (the state the ``camera`` frame carries)."""
-        return (self.features(x, x_prev) - self.in_mean) / self.in_std, x[:, -1:]
+        """Normalised features, and what the next chunk needs (the last raw row; the ``camera``
+        frames' state, see :meth:`_features`)."""
+        f, carried = self._features(x, x_prev)
+        return (f - self.in_mean) / self.in_std, carried
 
     def forward_seq_raw(self, x: torch.Tensor, state: tuple | None = None):
         """(B, T, 9) -> raw head output at every step (B, T, 3) and the final state (h0, h1, z_last)."""
