@@ -378,6 +378,13 @@ def test_cli_teacher_restarts_train_and_reach_the_checkpoint(synth_file, tmp_pat
     assert code == 2 and "--restart-p" in err
     with pytest.raises(Exception, match="restart"):
         train("gru", synth_file, tmp_path / "bad2", cfg=TrainConfig(restart_p=0.5, restart_mm=-1.0, epochs=1))
+    # the eval's rollout breaks the free run's zoom down by the teacher's gates on a synth file
+    from surgkit.eval.camera import GATE_STATES, evaluate
+
+    res = evaluate(tmp_path / "r", synth_file, rollout_episodes=1, log=lambda m: None)
+    zg = res["rollout"]["zoom_gates"]
+    assert zg["episodes"] == 1 and set(GATE_STATES) <= set(zg)
+    assert sum(zg[k]["n"] for k in GATE_STATES) == res["rollout"]["n"] - 2
 
 
 def test_teacher_warps_play_the_tools_twice_as_fast_under_the_teacher(clean_episode):
@@ -436,3 +443,28 @@ def test_decision_frames_hand_worked_and_weighted(clean_episode):
     dec = decision_frames(ins_rec)
     assert dec.sum() >= 4 and np.all(g.weight[49:][dec] == 300.0)
     assert set(np.unique(g.weight[49:][~dec])) <= {1.0, 20.0}
+
+
+def test_zoom_gate_steps_on_the_teachers_own_run_and_a_frozen_camera(clean_episode):
+    from surgkit.eval.camera import GATE_STATES, _gate_summary, zoom_gate_steps
+
+    ep = _camera_episode(clean_episode)
+    g = zoom_gate_steps(ep, ep.ecm)  # the teacher's own (noise-free) run: model step == teacher step
+    assert set(g) == set(GATE_STATES)
+    assert sum(len(v) for v in g.values()) == ep.n - 2
+    for v in g.values():
+        np.testing.assert_allclose(v[:, 0], v[:, 1], atol=1e-6)
+    s = _gate_summary([g])
+    assert s["still_zoom_in"]["n"] > 0 and s["still_zoom_in"]["teacher_step_mm"] > 0.3
+    # holding: no zoom steps (a re-aim or the distance clamp can still move the tip along the scope)
+    assert abs(s["moving_zoom_in"]["teacher_step_mm"]) < 0.05 and s["still_hold"]["model_frac_over_0.3mm"] < 0.02
+    # a camera frozen far back along its first scope line never steps; the tools look small from
+    # there, so whenever they are still the teacher would zoom in
+    K = np.asarray(KEYHOLE_M)
+    frozen = np.repeat((K + 0.3 * (ep.ecm[0] - K))[None], ep.n, 0)
+    f = _gate_summary([zoom_gate_steps(ep, frozen)])
+    assert all(v["model_step_mm"] == 0.0 for v in f.values() if v["n"])
+    assert f["still_zoom_in"]["n"] > 0 and f["still_zoom_in"]["teacher_step_mm"] > 0.3
+    # not an autocamera recording that the teacher can label: no breakdown
+    bad = CameraEpisode("x", ep.psm1, ep.psm2, ep.ecm, "autocamera", 100.0, {}, {})
+    assert zoom_gate_steps(bad, ep.ecm) is None

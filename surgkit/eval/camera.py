@@ -120,6 +120,58 @@ def rollout(policy, ep) -> np.ndarray:
     return out
 
 
+GATE_STATES = tuple(f"{s}_{z}" for s in ("still", "moving") for z in ("zoom_in", "hold", "zoom_out"))
+
+
+def zoom_gate_steps(ep, run: np.ndarray) -> dict[str, np.ndarray] | None:
+    """Per-tick step along the scope (mm) of a free run ``run`` (N, 3) and of the autocamera from
+    the same camera, sorted by the teacher's two zoom gates at that camera (session-4 diagnosis).
+
+    The camera at tick k is the command the run's last two tips imply through the servo lag; the
+    tools' stillness comes from the teacher's own trace (it depends on the tools alone); the zone
+    from the farther tool's radial fraction (inner / outer zone). Returns ``{state: (n, 2)
+    array of [model step, teacher step]}`` for :data:`GATE_STATES`, or None where the episode
+    cannot be labelled (not a synth autocamera episode with the default teacher).
+    """
+    from ..train.camera import _implied_command, _keyhole, _teacher_rule, expert_context, expert_labels, gru_rows
+
+    try:
+        ctx = expert_context(ep)
+    except SurgkitError:
+        return None
+    K = _keyhole(ep)
+    fxw, _, inner, outer, _, _ = _teacher_rule()
+    prev = np.concatenate([run[:1], run[:-1]])  # ecm(k-1): the history the model read at tick k
+    prev2 = np.concatenate([prev[:1], prev[:-1]])
+    ins, d = _implied_command(prev[None], prev2[None], ctx[None, :, 6:7], K)
+    cam = K + ins[0] * d[0]
+    r = np.zeros(ep.n)
+    for p in (ep.psm1, ep.psm2):
+        v = p - cam
+        z = np.sum(v * d[0], 1)
+        lat = np.linalg.norm(v - z[:, None] * d[0], axis=1)
+        r = np.maximum(r, np.where(z > 1e-6, fxw * lat / np.maximum(z, 1e-6), np.inf))
+    teacher = expert_labels(gru_rows(ep.psm1, ep.psm2, run)[None], ctx[None], K)[0]
+    u = (prev - K) / np.linalg.norm(prev - K, axis=1, keepdims=True)
+    steps = np.stack([np.sum((run - prev) * u, 1), np.sum((teacher - prev) * u, 1)], 1) * 1e3
+    still = ctx[:, 5] > 0.5
+    zones = {"zoom_in": r < inner, "hold": (r >= inner) & (r <= outer), "zoom_out": r > outer}
+    ok = np.arange(ep.n) >= 2  # the servo inversion needs two ticks of history
+    return {f"{sn}_{zn}": steps[ok & sm & zm] for sn, sm in (("still", still), ("moving", ~still))
+            for zn, zm in zones.items()}
+
+
+def _gate_summary(parts: list[dict[str, np.ndarray]]) -> dict:
+    out = {}
+    for state in GATE_STATES:
+        a = np.concatenate([p[state] for p in parts]) if parts else np.zeros((0, 2))
+        out[state] = {"n": int(len(a)),
+                      "model_step_mm": float(np.mean(a[:, 0])) if len(a) else None,
+                      "teacher_step_mm": float(np.mean(a[:, 1])) if len(a) else None,
+                      "model_frac_over_0.3mm": float(np.mean(np.abs(a[:, 0]) > 0.3)) if len(a) else None}
+    return out
+
+
 def evaluate(checkpoint, data, split=None, episodes=None, json_out=None, plot=None, seed=0, *,
              rollout_episodes: int | None = None, log=None) -> dict:
     """Score ``checkpoint`` on ``data`` (``split`` or ``episodes``; default every episode)."""
@@ -203,9 +255,13 @@ def evaluate(checkpoint, data, split=None, episodes=None, json_out=None, plot=No
         if rollout_episodes is not None:
             ro_eps = ro_eps[:rollout_episodes]
         if ro_eps:
-            errs, finals, per = [], [], []
+            errs, finals, per, gates = [], [], [], []
             for ep in ro_eps:
-                e = euclid.distances_mm(rollout(pol, ep), ep.ecm)
+                run = rollout(pol, ep)
+                e = euclid.distances_mm(run, ep.ecm)
+                g = zoom_gate_steps(ep, run)
+                if g is not None:
+                    gates.append(g)
                 errs.append(e)
                 last = max(1, int(round(ep.rate_hz)))
                 finals.append(float(np.mean(e[-last:])))
@@ -217,6 +273,8 @@ def evaluate(checkpoint, data, split=None, episodes=None, json_out=None, plot=No
                                  "episodes": len(ro_eps), "last_second_mean_mm": float(np.mean(finals)),
                                  "worst_episode_mean_mm": float(np.max(per)), "reference": "teacher (autocamera episodes' recorded ECM)",
                                  "n": int(e.size)}
+            if gates:  # where the free run's zoom goes wrong: its step against the teacher's, by gate
+                result["rollout"]["zoom_gates"] = {"episodes": len(gates), **_gate_summary(gates)}
 
     err = np.concatenate([euclid.distances_mm(p, ep.ecm) for p, ep in zip(preds, eps)])
     png = Path(plot) if plot else (Path(json_out).with_suffix(".png") if json_out and str(json_out) != "-" else None)
