@@ -99,7 +99,8 @@ def test_gru_camera_out_axes_step_along_the_scope():
 @pytest.mark.parametrize("frame,out_axes", [("absolute", "world"), ("camera", "world"), ("camera_axes", "world"),
                                              ("camera_ins", "world"), ("camera_image", "world"),
                                              ("camera_axes", "camera"), ("camera_image", "camera"),
-                                             ("camera_still", "world"), ("camera_still", "camera")])
+                                             ("camera_still", "world"), ("camera_still", "camera"),
+                                             ("camera_cue", "camera")])
 def test_gru_policies_match_torch_and_are_never_blind(frame, out_axes):
     from surgkit.controllers.learned_camera import GRUPolicy
     from surgkit.models.gru import Config, Model
@@ -285,3 +286,27 @@ def test_still_cue_hand_worked_and_carried_across_chunks():
     torch.testing.assert_close(torch.cat([a, b], 1), whole, rtol=0, atol=1e-6)
     f = net.features(x)
     assert f.shape == (1, 90, 9) and float(f[0, 0, 8]) == 0.0 and float(f[0, 1:, 8].min()) > 0.0
+
+
+def test_camera_cue_frame_is_camera_axes_with_mean_depth_and_the_cue():
+    from surgkit.models.gru import Config, Model, still_cue
+    from surgkit.train.camera import gru_rows
+
+    ep = stand_in_episodes(1, 80, seed=5)[0]
+    x = torch.tensor(gru_rows(ep.streams["psm1_tip_m"], ep.streams["psm2_tip_m"], ep.streams["ecm_tip_m"]),
+                     dtype=torch.float64)[None]
+    ax = Model(Config(input_frame="camera_axes")).double().features(x)
+    net = Model(Config(input_frame="camera_cue", out_axes="camera")).double()
+    cue = net.features(x)
+    # lateral tool offsets as camera_axes gives them, their mean depth, the ECM's full step, the cue
+    torch.testing.assert_close(cue[..., [0, 1, 2, 3]], ax[..., [0, 1, 3, 4]], rtol=0, atol=1e-12)
+    torch.testing.assert_close(cue[..., 4], 0.5 * (ax[..., 2] + ax[..., 5]), rtol=0, atol=1e-12)
+    torch.testing.assert_close(cue[..., 5:8], ax[..., 6:9], rtol=0, atol=1e-12)
+    torch.testing.assert_close(cue[..., 8:9], still_cue(x[..., 0:6])[0], rtol=0, atol=1e-12)
+    # the means are carried across chunks as in camera_still
+    with torch.no_grad():
+        net.dense_4.weight.normal_(0, 0.3)
+        whole, _ = net.forward_seq_raw(x)
+        a, st = net.forward_seq_raw(x[:, :29])
+        b, _ = net.forward_seq_raw(x[:, 29:], st)
+    torch.testing.assert_close(torch.cat([a, b], 1), whole, rtol=0, atol=1e-9)

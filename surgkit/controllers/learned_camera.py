@@ -196,7 +196,7 @@ class GRUPolicy:
                 f[:] = (k * c1[0] / z1c, k * c1[1] / z1c, k * c2[0] / z2c, k * c2[1] / z2c,
                         0.5 * (c1[2] + c2[2]) / REL_SCALE_M, v, d[0] * s, d[1] * s, d[2] * s)
                 return f
-            if self.frame == "camera_still":  # surgkit.models.gru.still_cue, on plain floats
+            if self.frame in ("camera_still", "camera_cue"):  # surgkit.models.gru.still_cue, on plain floats
                 m = self._mean_t if self._mean_t is not None else [x1, y1, z1, x2, y2, z2]
                 t = (x1, y1, z1, x2, y2, z2)
                 dv = [t[i] - m[i] for i in range(6)]
@@ -204,8 +204,12 @@ class GRUPolicy:
                 self._mean_t = [m[i] + STILL_ALPHA * dv[i] for i in range(6)]
                 c1, c2, d = rot(a), rot(b), rot(d)
                 r, s = 1.0 / REL_SCALE_M, 1.0 / STEP_SCALE_M
-                f[:] = (c1[0] * r, c1[1] * r, c1[2] * r, c2[0] * r, c2[1] * r, c2[2] * r, d[0] * s, d[1] * s,
-                        cue / STILL_SCALE_M)
+                if self.frame == "camera_still":
+                    f[:] = (c1[0] * r, c1[1] * r, c1[2] * r, c2[0] * r, c2[1] * r, c2[2] * r, d[0] * s, d[1] * s,
+                            cue / STILL_SCALE_M)
+                else:
+                    f[:] = (c1[0] * r, c1[1] * r, c2[0] * r, c2[1] * r, 0.5 * (c1[2] + c2[2]) * r, d[0] * s, d[1] * s,
+                            d[2] * s, cue / STILL_SCALE_M)
                 return f
             if self.frame == "camera_ins":
                 m = rot((0.5 * (a[0] + b[0]), 0.5 * (a[1] + b[1]), 0.5 * (a[2] + b[2])))

@@ -71,7 +71,7 @@ def _from_endoscope_axes(kz: "torch.Tensor", v: "torch.Tensor") -> "torch.Tensor
     return v[..., 0:1] * xa + v[..., 1:2] * ya + v[..., 2:3] * z
 
 
-CAMERA_FRAMES = ("camera_axes", "camera_ins", "camera_image", "camera_still")
+CAMERA_FRAMES = ("camera_axes", "camera_ins", "camera_image", "camera_still", "camera_cue")
 FRAMES = ("absolute", "camera") + CAMERA_FRAMES
 
 
@@ -202,14 +202,22 @@ class Model(nn.Module):
             v2 = torch.linalg.norm(x[..., 3:6] - prev[..., 3:6], dim=-1, keepdim=True)
             speed = torch.maximum(v1, v2) / SPEED_SCALE_M
             return torch.cat([img[0], img[1], zmid, speed, rot(de) / STEP_SCALE_M], -1), x[:, -1:]
-        elif self.cfg.input_frame == "camera_still":
-            # camera_axes with the ECM's step along the scope (the zoom's echo, which a net that
-            # copies its history follows) replaced by the stillness cue (the zoom's real gate)
+        elif self.cfg.input_frame in ("camera_still", "camera_cue"):
             rot, _ = _endoscope_axes(e - self._keyhole)
             m0 = None if x_prev is None or x_prev.shape[-1] < 15 else x_prev[..., 9:15]
             cue, m = still_cue(x[..., 0:6], m0)
-            return (torch.cat([rot(r1) / REL_SCALE_M, rot(r2) / REL_SCALE_M, rot(de)[..., :2] / STEP_SCALE_M, cue], -1),
-                    torch.cat([x[:, -1:], m], -1))
+            c1, c2 = rot(r1) / REL_SCALE_M, rot(r2) / REL_SCALE_M
+            if self.cfg.input_frame == "camera_still":
+                # camera_axes with the ECM's step along the scope (the zoom's echo, which a net that
+                # copies its history follows) replaced by the stillness cue (the zoom's real gate)
+                f = torch.cat([c1, c2, rot(de)[..., :2] / STEP_SCALE_M, cue], -1)
+            else:
+                # camera_axes with the tools' depth difference folded into their mean depth, which
+                # frees the slot for the stillness cue: the ECM's full step (the servo's state, which
+                # the one-step score needs) and the cue (the zoom's gate) side by side
+                f = torch.cat([c1[..., :2], c2[..., :2], 0.5 * (c1[..., 2:3] + c2[..., 2:3]),
+                               rot(de) / STEP_SCALE_M, cue], -1)
+            return f, torch.cat([x[:, -1:], m], -1)
         elif self.cfg.input_frame == "camera_ins":
             # the same axes; midpoint (3), lateral half-separation (2), insertion (1), last step (3)
             rot, ins = _endoscope_axes(e - self._keyhole)
