@@ -468,3 +468,43 @@ def test_zoom_gate_steps_on_the_teachers_own_run_and_a_frozen_camera(clean_episo
     # not an autocamera recording that the teacher can label: no breakdown
     bad = CameraEpisode("x", ep.psm1, ep.psm2, ep.ecm, "autocamera", 100.0, {}, {})
     assert zoom_gate_steps(bad, ep.ecm) is None
+
+
+def test_start_p_moves_segments_to_episode_starts_and_is_inert_at_zero():
+    from surgkit.train.camera import CameraEpisode, GRUData
+
+    rng = np.random.default_rng(0)
+    eps = [CameraEpisode(id=f"e{i}", psm1=rng.normal(size=(n, 3)), psm2=rng.normal(size=(n, 3)),
+                         ecm=rng.normal(size=(n, 3)), operator=op)
+           for i, (n, op) in enumerate([(400, "autocamera"), (300, "joystick"), (500, "autocamera"), (100, "joystick")])]
+    g = GRUData(eps, 49)
+    g.ep_auto = np.array([e.operator == "autocamera" for e in eps])
+    seg = 200  # the last episode (100 + 49 rows) cannot hold a segment
+    # start_p = 0 draws exactly what the uniform sampler always drew
+    a = g.sample_starts(np.random.default_rng(5), 1000, seg)
+    b = g.sample_starts(np.random.default_rng(5), 1000, seg, start_p=0.0)
+    np.testing.assert_array_equal(a, b)
+    firsts = set(g.ep_start[:3].tolist())
+    assert np.mean([s in firsts for s in a]) < 0.02  # uniform starts: an episode's first row is rare
+    # start_p = 1: every segment starts at an eligible episode's first (padded) row, all of them drawn
+    c = g.sample_starts(np.random.default_rng(5), 600, seg, start_p=1.0)
+    assert set(c.tolist()) == firsts
+    # only_auto keeps to the autocamera episodes; a fraction p moves (binomial, n = 4000, 5 sigma)
+    d = g.sample_starts(np.random.default_rng(6), 4000, seg, only_auto=True, start_p=0.3)
+    auto_firsts = {int(g.ep_start[0]), int(g.ep_start[2])}
+    moved = np.array([s in auto_firsts for s in d])
+    assert abs(moved.mean() - 0.3) < 5 * np.sqrt(0.3 * 0.7 / 4000) + 0.01
+    ends = g.ep_start + g.ep_len
+    e = np.searchsorted(g.ep_start, d, side="right") - 1
+    assert np.all(g.ep_auto[e]) and np.all(d + seg <= ends[e])
+
+
+def test_cli_start_p_reaches_the_checkpoint_and_is_validated(synth_file, tmp_path):
+    args = ["--input-frame", "camera_cue", "--out-axes", "camera", "--epochs", "1", "--windows-per-epoch", "300",
+            "--valid-windows", "200", "--batch-size", "4", "--rollout-p", "0", "--segment-len", "200", "--seed", "3"]
+    code, _, err = run_cli("train", "gru", "--data", synth_file, "--out", tmp_path / "s", "--start-p", "0.5", *args)
+    assert code == 0, err
+    a = torch.load(tmp_path / "s" / "model.pt", weights_only=False)
+    assert a["train_state"]["train_config"]["start_p"] == 0.5 and a["config"]["input_frame"] == "camera_cue"
+    code, _, err = run_cli("train", "gru", "--data", synth_file, "--out", tmp_path / "bad", "--start-p", "1.5")
+    assert code == 2 and "--start-p" in err

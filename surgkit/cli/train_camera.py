@@ -17,7 +17,8 @@ def _train(model: str, data: Path, split: Optional[str], out: Path, seed: int, l
            rollout_weight: float = 1.0, init_from: Path | None = None, tbptt: int = 50,
            rollout_noise_mm: float = 0.0, segment_len: int = 600, loss: str = "mse", ema: float = 0.0,
            out_axes: str | None = None, rollout_kicks: float = 0.0, restart_p: float = 0.0,
-           restart_mm: float = 20.0, warp_p: float = 0.0, decision_weight: float = 1.0) -> None:
+           restart_mm: float = 20.0, warp_p: float = 0.0, decision_weight: float = 1.0,
+           start_p: float = 0.0) -> None:
     import json
 
     from ..train.camera import TrainConfig, train
@@ -32,7 +33,7 @@ def _train(model: str, data: Path, split: Optional[str], out: Path, seed: int, l
                       rollout_weight=rollout_weight, tbptt=tbptt, rollout_noise_mm=rollout_noise_mm,
                       segment_len=segment_len, loss=loss, ema=ema,
                       rollout_kicks=rollout_kicks, restart_p=restart_p, restart_mm=restart_mm,
-                      warp_p=warp_p, decision_weight=decision_weight)
+                      warp_p=warp_p, decision_weight=decision_weight, start_p=start_p)
     mc = {}
     if model == "gru":
         mc.update({k: v for k, v in (("input_frame", input_frame), ("out_axes", out_axes)) if v is not None})
@@ -64,6 +65,7 @@ def _command(model: str, doc: str):
         rollout_kicks: float = typer.Option(0.0, "--rollout-kicks", min=0.0, help="GRU, expert: mean number of spurious zoom kicks (3-15 ticks at 0.2-1 mm/tick along the scope) injected into each free-running segment, so the labels teach the net to stop a zoom the teacher would not make; 0 = none."),
         restart_p: float = typer.Option(0.0, "--restart-p", min=0.0, max=1.0, help="GRU: fraction of teacher-forced autocamera segments replaced by the autocamera's own run on the same tool motion from a camera moved along the scope (zooms that start and stop at depths the recording never visited); 0 = none."),
         restart_mm: float = typer.Option(20.0, "--restart-mm", min=0.0, help="GRU: largest move (mm) along the scope for --restart-p, drawn uniformly in +/- this."),
+        start_p: float = typer.Option(0.0, "--start-p", min=0.0, max=1.0, help="GRU: fraction of training segments that start at their episode's first frame, from the same cold, padded state the policies start in (uniform starts almost never train an episode's first second, whose errors a free run keeps); 0 = uniform."),
         warp_p: float = typer.Option(0.0, "--warp-p", min=0.0, max=1.0, help="GRU: fraction of teacher-forced segments replaced by autocamera tool motion played twice as fast, with the autocamera re-run on it (real tools move faster than the synthetic ones); 0 = none."),
         rollout_weight: float = typer.Option(1.0, "--rollout-weight", help="GRU, expert-run: loss weight of the closed-loop batches."),
         decision_weight: float = typer.Option(1.0, "--decision-weight", help="GRU: loss weight of frames where the teacher's zoom starts, stops or reverses (from ecm_cmd_m), where copying the ECM history is wrong; 1 = no special weight (they keep --active-weight or 1)."),
@@ -83,7 +85,7 @@ def _command(model: str, doc: str):
         _train(model, data, split, out, seed, lr, epochs, batch_size, patience, normalize, resume,
                windows_per_epoch, valid_windows, ecm_noise_p, ecm_noise_mm, threads, force, input_frame, rollout_p, max_minutes, active_weight,
                rollout_leash_mm, rollout_label, lr_final, rollout_weight, init_from, tbptt, rollout_noise_mm,
-               segment_len, loss, ema, out_axes, rollout_kicks, restart_p, restart_mm, warp_p, decision_weight)
+               segment_len, loss, ema, out_axes, rollout_kicks, restart_p, restart_mm, warp_p, decision_weight, start_p)
 
     cmd.__doc__ = doc
     return cmd

@@ -99,6 +99,11 @@ class TrainConfig:
     :param restart_p: fraction of teacher-forced GRU autocamera segments replaced by the
         teacher's own run from a camera moved along the scope (:func:`teacher_restarts`).
     :param restart_mm: largest such move (mm, uniform in +/- this).
+    :param start_p: fraction of GRU training segments (teacher-forced and closed-loop) that start
+        at their episode's first frame, from the cold, padded state the policies start in. Uniform
+        starts score an episode's first second about 1 % as often as its middle, yet a free run
+        carries any error made there (a zoom before the teacher's 0.3 s stillness timer has run)
+        to the episode's end.
     :param warp_p: fraction of teacher-forced GRU segments replaced by autocamera tool motion
         played twice as fast, with the teacher re-run on it (:func:`teacher_warps`).
     :param decision_weight: GRU loss weight of teacher-forced frames where the teacher's zoom
@@ -139,6 +144,7 @@ class TrainConfig:
     restart_p: float = 0.0
     restart_mm: float = 20.0
     warp_p: float = 0.0
+    start_p: float = 0.0
     decision_weight: float = 1.0
     active_weight: float = 1.0
     loss: str = "mse"
@@ -604,16 +610,24 @@ class GRUData:
         self.ctx = np.concatenate(ctxs) if expert else None
         self.ep_auto = np.array(auto, bool) if expert else np.zeros(len(starts), bool)
 
-    def sample_starts(self, rng: np.random.Generator, n: int, seg_len: int, only_auto: bool = False) -> np.ndarray:
+    def sample_starts(self, rng: np.random.Generator, n: int, seg_len: int, only_auto: bool = False,
+                      start_p: float = 0.0) -> np.ndarray:
         """``n`` segment start indices, uniform over every start whose segment fits in its episode
-        (with ``only_auto``: in the autocamera episodes only)."""
+        (with ``only_auto``: in the autocamera episodes only). With ``start_p`` each start is, with
+        that probability, moved to the first padded row of an episode drawn uniformly from the
+        eligible ones (:attr:`TrainConfig.start_p`); ``start_p = 0`` draws exactly as before."""
         room = np.maximum(self.ep_len - seg_len + 1, 0)
         if only_auto:
             room = np.where(self.ep_auto, room, 0)
         cum = np.cumsum(room)
         k = rng.integers(0, cum[-1], n)
         e = np.searchsorted(cum, k, side="right")
-        return self.ep_start[e] + k - (cum[e] - room[e])
+        out = self.ep_start[e] + k - (cum[e] - room[e])
+        if start_p > 0:
+            pick = rng.random(n) < start_p
+            ok = np.flatnonzero(room > 0)
+            out[pick] = self.ep_start[ok[rng.integers(0, len(ok), int(pick.sum()))]]
+        return out
 
     def segments(self, starts: np.ndarray, seg_len: int) -> tuple[np.ndarray, np.ndarray]:
         idx = starts[:, None] + np.arange(seg_len)[None, :]
@@ -861,6 +875,8 @@ def train(model_name: str, data: str | Path, out: str | Path, *, seed: int = 0, 
     if not (0.0 <= cfg.restart_p <= 1.0 and cfg.restart_mm >= 0.0):
         raise SurgkitError(f"need 0 <= --restart-p <= 1 and --restart-mm >= 0, got {cfg.restart_p!r}, "
                            f"{cfg.restart_mm!r}", field="--restart-p")
+    if not 0.0 <= cfg.start_p <= 1.0:
+        raise SurgkitError(f"must be in [0, 1], got {cfg.start_p!r}", field="--start-p")
     if not 0.0 <= cfg.warp_p <= 1.0:
         raise SurgkitError(f"must be in [0, 1], got {cfg.warp_p!r}", field="--warp-p")
     expert = model_name == "gru" and cfg.rollout_label in ("expert", "expert-run") and cfg.rollout_p > 0
@@ -1082,13 +1098,13 @@ def train(model_name: str, data: str | Path, out: str | Path, *, seed: int = 0, 
             n_windows = len(sel)
         else:
             n_seg = max(1, math.ceil(n_target / k_scored))
-            starts = gtr.sample_starts(rng, n_seg, seg)
+            starts = gtr.sample_starts(rng, n_seg, seg, start_p=cfg.start_p)
             scored_t = torch.from_numpy(scored)
             for sl in _batches(n_seg, cfg.batch_size):
                 st_b = starts[sl]
                 rollout_batch = (epoch > 1 or init is not None) and cfg.rollout_p > 0 and rng.random() < cfg.rollout_p
                 if rollout_batch and expert:  # the expert is the autocamera: its episodes only
-                    st_b = gtr.sample_starts(rng, len(st_b), seg, only_auto=True)
+                    st_b = gtr.sample_starts(rng, len(st_b), seg, only_auto=True, start_p=cfg.start_p)
                 xb_np, yb_np = gtr.segments(st_b, seg)
                 wb = torch.from_numpy(gtr.weight[st_b[:, None] + np.arange(seg)[None, :]])
                 if rollout_batch and run_mode:
