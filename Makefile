@@ -77,18 +77,18 @@ reproduce-camera: venv
 		--normalize --epochs 4 --windows-per-epoch 250000 --valid-windows 50000 --max-minutes 4 --force
 	# GRU stage 1: teacher forcing + one-step expert (DAgger) labels, lr decayed 1e-3 -> 5e-5, the camera_cue
 	# frame (endoscope axes + a stillness cue), the step in endoscope axes, mean-distance loss, averaged weights
-	# (10-17 min; the epoch count ends it, the 16-minute cap only on a slower machine)
+	# (9-17 min; the epoch count ends it, the 15-minute cap only on a slower machine)
 	$(SURGKIT) train gru --data $(CAM_BENCH) --out $(CAM_RUNS)/gru_stage1 --seed 0 --lr 1e-3 --lr-final 5e-5 \
 		--batch-size 16 --normalize --input-frame camera_cue --out-axes camera --loss euclid --ema 0.999 \
 		--rollout-label expert --rollout-p 0.5 --rollout-leash-mm 30 --active-weight 20 --epochs 24 \
-		--windows-per-epoch 250000 --valid-windows 30000 --patience 30 --max-minutes 16 --force
+		--windows-per-epoch 250000 --valid-windows 30000 --patience 30 --max-minutes 15 --force
 	# GRU stage 2: a gentle closed-loop fine-tune against the autocamera's own runs, MSE, lr 1e-4 -> 1e-5 over
-	# 24 epochs (14-17 min; the 20-minute cap only on a slower machine)
+	# 36 epochs (~20 min; the 24-minute cap only on a slower machine)
 	$(SURGKIT) train gru --data $(CAM_BENCH) --out $(CAM_RUNS)/gru --init-from $(CAM_RUNS)/gru_stage1 --seed 0 \
 		--lr 1e-4 --lr-final 1e-5 --batch-size 16 --normalize --rollout-label expert-run --rollout-p 0.5 \
 		--rollout-weight 0.02 --rollout-noise-mm 0.02 --tbptt 100 --rollout-leash-mm 30 --active-weight 20 \
-		--ema 0.999 --epochs 24 --windows-per-epoch 250000 --valid-windows 30000 --patience 30 \
-		--max-minutes 20 --force
+		--ema 0.999 --epochs 36 --windows-per-epoch 250000 --valid-windows 30000 --patience 30 \
+		--max-minutes 24 --force
 	$(SURGKIT) eval --metric euclid --checkpoint $(CAM_RUNS)/dense --data $(CAM_BENCH) --split test \
 		--json-out data/reproduce_camera_dense_test.json --force
 	$(SURGKIT) eval --metric euclid --checkpoint $(CAM_RUNS)/dense --data $(CAM_SEED1) \
