@@ -12,7 +12,7 @@ from surgkit.controllers.autocamera import AutoCamera, teacher_trace
 from surgkit.data.format import write_file
 from surgkit.synth.camera import make_episode
 from surgkit.train.camera import (CTX_COLS, EUCLID_SMOOTH, CameraEpisode, TrainConfig, epoch_lr, expert_context,
-                                  expert_labels, expert_run, frame_loss, free_run_chunks, gru_rows, loss_sum, self_rollout,
+                                  expert_active, expert_labels, expert_run, frame_loss, free_run_chunks, gru_rows, loss_sum, self_rollout,
                                   teacher_restarts, train, zoom_kicks)
 
 
@@ -64,6 +64,43 @@ def test_expert_labels_reproduce_the_recording_exactly(clean_episode):
     assert np.max(np.abs(lab[2:] - ep.ecm[2:])) < 1e-9
     ins = np.linalg.norm(ep.streams["ecm_cmd_m"] - KEYHOLE_M, axis=1)
     assert (np.abs(np.diff(ins)) > 1e-6).sum() > 5  # the check covers zoom ticks too
+
+
+def test_expert_active_is_the_recordings_active_frames_on_its_own_history(clean_episode):
+    from surgkit.synth.camera import active_frames
+
+    ep = _camera_episode(clean_episode)
+    ctx = expert_context(ep)
+    x = gru_rows(ep.psm1, ep.psm2, ep.ecm)[None]
+    act = expert_active(x, ctx[None])[0]
+    cmd = ep.streams["ecm_cmd_m"]
+    rec = active_frames(cmd, np.linalg.norm(cmd - KEYHOLE_M, axis=1)) > 0
+    assert act.shape == (ep.n,) and 20 < rec[2:].sum() < ep.n - 2  # both kinds of rows are checked
+    assert np.array_equal(act[2:], rec[2:])  # rows 0-1 lack the servo inversion's two-tick history
+
+
+def test_expert_active_judges_the_models_own_camera(clean_episode):
+    """A camera pushed 2 cm deeper than the recording, with the tools still: the teacher would zoom
+    out from there (active) on rows where the recording itself holds (idle)."""
+    from surgkit.synth.camera import active_frames
+
+    ep = _camera_episode(clean_episode)
+    ctx = expert_context(ep)
+    K = np.asarray(KEYHOLE_M)
+    u = (ep.ecm - K) / np.linalg.norm(ep.ecm - K, axis=1, keepdims=True)
+    deep = ep.ecm + 0.02 * u
+    xd = gru_rows(ep.psm1, ep.psm2, deep)[None]  # row k reads deep(k - 1)
+    act = expert_active(xd, ctx[None])[0]
+    cmd = ep.streams["ecm_cmd_m"]
+    rec = active_frames(cmd, np.linalg.norm(cmd - K, axis=1)) > 0
+    still_idle = (ctx[:, 5] > 0.5) & ~rec
+    still_idle[:2] = False
+    assert still_idle.sum() > 20
+    # deeper in, the tools sit further out in the image: beyond the outer zone the still teacher zooms
+    lab = expert_labels(xd, ctx[None])[0]
+    zoom_out = still_idle & (np.sum((lab - xd[0, :, 6:9]) * u, 1) < -1e-7)
+    assert zoom_out.sum() > 10 and act[zoom_out].all()
+    assert not np.array_equal(act[2:], rec[2:])
 
 
 def test_expert_run_reproduces_the_recording_and_starts_like_the_labels(clean_episode):
@@ -286,6 +323,23 @@ def test_training_with_expert_labels_and_resume(synth_file, tmp_path, label, los
     if ema:  # the average is restored on resume
         for k, v in a["ema"].items():
             assert torch.equal(v, b["ema"][k]), k
+
+
+def test_expert_weights_label_changes_only_the_dagger_rows_weights(synth_file, tmp_path):
+    cfg = dict(lr=1e-3, batch_size=4, windows_per_epoch=600, valid_windows=600, rollout_p=1.0, rollout_label="expert",
+               rollout_leash_mm=30.0, segment_len=200, active_weight=20.0, epochs=2)
+    mc = {"input_frame": "camera_cue", "out_axes": "camera"}
+    runs = {}
+    for w in ("recording", "label"):
+        runs[w] = train("gru", synth_file, tmp_path / w, seed=3, cfg=TrainConfig(expert_weights=w, **cfg), model_config=mc)
+        assert math.isfinite(runs[w]["best_valid_loss"])
+    a = torch.load(tmp_path / "recording" / "model.pt", weights_only=False)["train_state"]["history"]
+    b = torch.load(tmp_path / "label" / "model.pt", weights_only=False)["train_state"]["history"]
+    assert a[0]["train_loss"] == b[0]["train_loss"]  # epoch 1 has no DAgger batches: identical
+    assert a[1]["train_loss"] != b[1]["train_loss"]  # epoch 2's DAgger rows are weighted differently
+    code, _, err = run_cli("train", "gru", "--data", synth_file, "--out", tmp_path / "bad", "--expert-weights", "teacher")
+    assert code == 2 and "--expert-weights" in err and len(err.strip().splitlines()) == 1
+    assert not (tmp_path / "bad" / "model.pt").exists()
 
 
 def test_a_vanishing_average_is_the_raw_weights(synth_file, tmp_path):

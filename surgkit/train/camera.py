@@ -112,6 +112,10 @@ class TrainConfig:
         the tools and the camera (keyframe weighting against copycat imitation).
     :param active_weight: GRU loss weight of frames where the teacher acts (``teacher_active``:
         re-aim or zoom); 1 is plain MSE. These few frames are where copying the history fails.
+    :param expert_weights: ``expert`` (DAgger) batches: where ``active_weight`` applies on the
+        free-running rows. ``recording``: the recording's active frames (``teacher_active``), as
+        in the teacher-forced batches; ``label``: the rows where the teacher would act from the
+        model's own camera (:func:`expert_active`), which is what the labels there teach.
     :param loss: ``mse`` (the paper's) or ``euclid``: the mean Euclidean distance per frame,
         the quantity the scores report. Under uncertainty MSE predicts the mean (a 5 % chance of
         a 1 mm zoom step becomes a steady 0.05 mm creep), the distance loss a median-like value.
@@ -147,6 +151,7 @@ class TrainConfig:
     start_p: float = 0.0
     decision_weight: float = 1.0
     active_weight: float = 1.0
+    expert_weights: str = "recording"
     loss: str = "mse"
     ema: float = 0.0
     max_minutes: float = 0.0
@@ -353,13 +358,38 @@ def expert_labels(x: np.ndarray, ctx: np.ndarray, keyhole_m: np.ndarray | None =
     from ..camera import KEYHOLE_M
 
     K = np.asarray(KEYHOLE_M if keyhole_m is None else keyhole_m, float)
+    e1, a, _, _, ins, d = _expert_command(x, ctx, K)
+    return a * e1 + (1.0 - a) * (K + ins * d)
+
+
+def _expert_command(x: np.ndarray, ctx: np.ndarray, K: np.ndarray):
+    """Steps 1-3 of :func:`expert_labels`: (e1, a, implied insertion, implied direction, the
+    teacher's insertion after the tick, its direction after the tick)."""
     e1 = x[..., 6:9]
     e2 = np.concatenate([e1[:, :1], e1[:, :-1]], 1)
     a = ctx[..., 6:7]
     cins, cdir = _implied_command(e1, e2, a, K)
     d = np.where(ctx[..., 4:5] > 0.5, ctx[..., 0:3], cdir)
     ins = _teacher_insertion(cins, d, K, x[..., 0:3], x[..., 3:6], ctx[..., 5:6] > 0.5, ctx[..., 3:4])
-    return a * e1 + (1.0 - a) * (K + ins * d)
+    return e1, a, cins, cdir, ins, d
+
+
+def expert_active(x: np.ndarray, ctx: np.ndarray, keyhole_m: np.ndarray | None = None) -> np.ndarray:
+    """(B, S) bool: rows where the autocamera, carrying on from the ECM history in ``x`` (as in
+    :func:`expert_labels`), would be *active*: its command moves more than 0.3 mm in the tick,
+    or it zooms. This is :func:`surgkit.synth.camera.active_frames` judged at the model's own
+    camera rather than at the recording's (``--expert-weights label``): a DAgger row where the
+    teacher would zoom out from the model's pose is the one that matters, however idle the
+    recording was at that tick. On the teacher's own noise-free history it equals the
+    recording's active frames from the second tick on (tested).
+    """
+    from ..camera import KEYHOLE_M
+    from ..synth.camera import ACTIVE_STEP_M
+
+    K = np.asarray(KEYHOLE_M if keyhole_m is None else keyhole_m, float)
+    _, _, cins, cdir, ins, d = _expert_command(x, ctx, K)
+    move = np.linalg.norm(ins * d - cins * cdir, axis=-1)
+    return (move > ACTIVE_STEP_M) | (np.abs(ins - cins)[..., 0] > 1e-6)
 
 
 def expert_run(e1: np.ndarray, e2: np.ndarray, tools: np.ndarray, ctx: np.ndarray,
@@ -879,6 +909,8 @@ def train(model_name: str, data: str | Path, out: str | Path, *, seed: int = 0, 
         raise SurgkitError(f"must be in [0, 1], got {cfg.start_p!r}", field="--start-p")
     if not 0.0 <= cfg.warp_p <= 1.0:
         raise SurgkitError(f"must be in [0, 1], got {cfg.warp_p!r}", field="--warp-p")
+    if cfg.expert_weights not in ("recording", "label"):
+        raise SurgkitError(f"must be 'recording' or 'label', got {cfg.expert_weights!r}", field="--expert-weights")
     expert = model_name == "gru" and cfg.rollout_label in ("expert", "expert-run") and cfg.rollout_p > 0
     restarts = model_name == "gru" and cfg.restart_p > 0
     warps = model_name == "gru" and cfg.warp_p > 0
@@ -1119,8 +1151,14 @@ def train(model_name: str, data: str | Path, out: str | Path, *, seed: int = 0, 
                                                                           cfg.rollout_kicks)
                     xb_np = self_rollout(model, xb_np, mcfg.window, yb_np, cfg.rollout_leash_mm * 1e-3,
                                          kicks=kb, keyhole_m=keyhole)
-                    step = _expert_step(xb_np, yb_np, gtr.seg_ctx(st_b, seg), mcfg.window, keyhole)
+                    cb = gtr.seg_ctx(st_b, seg)
+                    step = _expert_step(xb_np, yb_np, cb, mcfg.window, keyhole)
                     yb = torch.from_numpy((step / mcfg.out_scale_m).astype(np.float32))
+                    if cfg.expert_weights == "label":  # weight where the teacher acts from the model's pose
+                        w_np = wb.numpy().copy()
+                        act = expert_active(xb_np, cb, keyhole)
+                        w_np[:, mcfg.window:] = np.where(act[:, mcfg.window:], cfg.active_weight, 1.0)
+                        wb = torch.from_numpy(w_np)
                 elif rollout_batch:
                     # DAgger-style: the model's own history, the teacher's recorded ECM as the label
                     clean = xb_np[..., 6:9]
