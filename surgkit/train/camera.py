@@ -337,7 +337,8 @@ def _teacher_insertion(ins: np.ndarray, d: np.ndarray, K: np.ndarray, p1: np.nda
     return np.minimum(np.maximum(ins, np.where(bad, ins_lo, lo)), np.where(bad, ins_hi, hi))
 
 
-def expert_labels(x: np.ndarray, ctx: np.ndarray, keyhole_m: np.ndarray | None = None) -> np.ndarray:
+def expert_labels(x: np.ndarray, ctx: np.ndarray, keyhole_m: np.ndarray | None = None,
+                  with_active: bool = False):
     """What the autocamera would make the recorded ECM do next, from the ECM history in ``x``.
 
     ``x`` (B, S, 9) rows ``[psm1(k), psm2(k), ecm(k-1)]`` whose ECM column may be a
@@ -354,24 +355,25 @@ def expert_labels(x: np.ndarray, ctx: np.ndarray, keyhole_m: np.ndarray | None =
     On the teacher's own noise-free history this reproduces the recording exactly (tested);
     from any other history it says how the teacher would carry on from there, which is a
     label the model can read from its inputs (unlike the gap to a run it cannot see).
+    With ``with_active`` it returns ``(labels, active)``, ``active`` being :func:`expert_active`
+    from the same teacher step (computed once).
     """
     from ..camera import KEYHOLE_M
+    from ..synth.camera import ACTIVE_STEP_M
 
     K = np.asarray(KEYHOLE_M if keyhole_m is None else keyhole_m, float)
-    e1, a, _, _, ins, d = _expert_command(x, ctx, K)
-    return a * e1 + (1.0 - a) * (K + ins * d)
-
-
-def _expert_command(x: np.ndarray, ctx: np.ndarray, K: np.ndarray):
-    """Steps 1-3 of :func:`expert_labels`: (e1, a, implied insertion, implied direction, the
-    teacher's insertion after the tick, its direction after the tick)."""
     e1 = x[..., 6:9]
     e2 = np.concatenate([e1[:, :1], e1[:, :-1]], 1)
     a = ctx[..., 6:7]
     cins, cdir = _implied_command(e1, e2, a, K)
     d = np.where(ctx[..., 4:5] > 0.5, ctx[..., 0:3], cdir)
     ins = _teacher_insertion(cins, d, K, x[..., 0:3], x[..., 3:6], ctx[..., 5:6] > 0.5, ctx[..., 3:4])
-    return e1, a, cins, cdir, ins, d
+    lab = a * e1 + (1.0 - a) * (K + ins * d)
+    if not with_active:
+        return lab
+    # active: the command (keyhole + insertion * direction) moves > 0.3 mm in the tick, or it zooms
+    move = np.linalg.norm(ins * d - cins * cdir, axis=-1)
+    return lab, (move > ACTIVE_STEP_M) | (np.abs(ins - cins)[..., 0] > 1e-6)
 
 
 def expert_active(x: np.ndarray, ctx: np.ndarray, keyhole_m: np.ndarray | None = None) -> np.ndarray:
@@ -383,13 +385,7 @@ def expert_active(x: np.ndarray, ctx: np.ndarray, keyhole_m: np.ndarray | None =
     recording was at that tick. On the teacher's own noise-free history it equals the
     recording's active frames from the second tick on (tested).
     """
-    from ..camera import KEYHOLE_M
-    from ..synth.camera import ACTIVE_STEP_M
-
-    K = np.asarray(KEYHOLE_M if keyhole_m is None else keyhole_m, float)
-    _, _, cins, cdir, ins, d = _expert_command(x, ctx, K)
-    move = np.linalg.norm(ins * d - cins * cdir, axis=-1)
-    return (move > ACTIVE_STEP_M) | (np.abs(ins - cins)[..., 0] > 1e-6)
+    return expert_labels(x, ctx, keyhole_m, with_active=True)[1]
 
 
 def expert_run(e1: np.ndarray, e2: np.ndarray, tools: np.ndarray, ctx: np.ndarray,
@@ -811,12 +807,14 @@ def epoch_lr(cfg: TrainConfig, epoch: int) -> float:
     return float(cfg.lr * (cfg.lr_final / cfg.lr) ** f)
 
 
-def _expert_step(xr: np.ndarray, target: np.ndarray, ctx: np.ndarray, start: int, keyhole: np.ndarray) -> np.ndarray:
+def _expert_step(xr: np.ndarray, target: np.ndarray, ctx: np.ndarray, start: int, keyhole: np.ndarray,
+                 with_active: bool = False):
     """Residual labels (m) for a rolled-out segment: the recorded ECM for the warm-up rows
-    (before ``start``, still teacher-forced), :func:`expert_labels` from there on."""
-    lab = expert_labels(xr, ctx, keyhole)
+    (before ``start``, still teacher-forced), :func:`expert_labels` from there on. With
+    ``with_active`` also the (B, S) :func:`expert_active` mask of the same teacher step."""
+    lab, act = expert_labels(xr, ctx, keyhole, with_active=True) if with_active else (expert_labels(xr, ctx, keyhole), None)
     lab[:, :start] = target[:, :start]
-    return lab - xr[..., 6:9]
+    return (lab - xr[..., 6:9], act) if with_active else lab - xr[..., 6:9]
 
 
 LOSS_UNITS = {"mse": "m2", "euclid": "m"}
@@ -1151,14 +1149,13 @@ def train(model_name: str, data: str | Path, out: str | Path, *, seed: int = 0, 
                                                                           cfg.rollout_kicks)
                     xb_np = self_rollout(model, xb_np, mcfg.window, yb_np, cfg.rollout_leash_mm * 1e-3,
                                          kicks=kb, keyhole_m=keyhole)
-                    cb = gtr.seg_ctx(st_b, seg)
-                    step = _expert_step(xb_np, yb_np, cb, mcfg.window, keyhole)
+                    by_label = cfg.expert_weights == "label"
+                    step = _expert_step(xb_np, yb_np, gtr.seg_ctx(st_b, seg), mcfg.window, keyhole, with_active=by_label)
+                    if by_label:  # weight the free rows where the teacher acts from the model's pose
+                        step, act = step
+                        wb[:, mcfg.window:] = torch.from_numpy(
+                            np.where(act[:, mcfg.window:], cfg.active_weight, 1.0).astype(np.float32))
                     yb = torch.from_numpy((step / mcfg.out_scale_m).astype(np.float32))
-                    if cfg.expert_weights == "label":  # weight where the teacher acts from the model's pose
-                        w_np = wb.numpy().copy()
-                        act = expert_active(xb_np, cb, keyhole)
-                        w_np[:, mcfg.window:] = np.where(act[:, mcfg.window:], cfg.active_weight, 1.0)
-                        wb = torch.from_numpy(w_np)
                 elif rollout_batch:
                     # DAgger-style: the model's own history, the teacher's recorded ECM as the label
                     clean = xb_np[..., 6:9]
