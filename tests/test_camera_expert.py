@@ -562,3 +562,49 @@ def test_cli_start_p_reaches_the_checkpoint_and_is_validated(synth_file, tmp_pat
     assert a["train_state"]["train_config"]["start_p"] == 0.5 and a["config"]["input_frame"] == "camera_cue"
     code, _, err = run_cli("train", "gru", "--data", synth_file, "--out", tmp_path / "bad", "--start-p", "1.5")
     assert code == 2 and "--start-p" in err
+
+
+def test_free_rollout_is_evals_rollout_score(synth_file, tmp_path):
+    """The batched free run that ``--select rollout`` scores equals ``surgkit eval``'s per-tick
+    streaming rollout (a different implementation: the numpy policy) on the same episodes."""
+    from surgkit.eval.camera import evaluate
+    from surgkit.models import registry
+    from surgkit.train import checkpoint as ckpt
+    from surgkit.train.camera import free_rollout_mm, load_episodes
+
+    cfg = TrainConfig(lr=1e-3, batch_size=4, epochs=1, windows_per_epoch=400, valid_windows=200, rollout_p=0.0,
+                      segment_len=200, normalize=True)
+    train("gru", synth_file, tmp_path / "r", seed=2, cfg=cfg, model_config={"input_frame": "camera_cue",
+                                                                          "out_axes": "camera"})
+    res = evaluate(tmp_path / "r", synth_file)  # every episode; rollout over the autocamera ones
+    p = ckpt.load(tmp_path / "r" / "model.pt", expect_model="gru")
+    _, m = registry.build("gru", p["config"])
+    m.load_state_dict(p["state_dict"])
+    eps = [e for e in load_episodes(synth_file) if e.operator == "autocamera"]
+    mm, n = free_rollout_mm(m, eps)
+    assert n == res["rollout"]["n"] == sum(e.n for e in eps)
+    assert mm == pytest.approx(res["rollout"]["mean_mm"], rel=1e-3)  # float32 torch against float32 numpy
+    assert free_rollout_mm(m, []) [1] == 0
+
+
+def test_select_rollout_keeps_the_epoch_with_the_best_free_run(synth_file, tmp_path):
+    cfg = dict(lr=3e-3, batch_size=4, windows_per_epoch=400, valid_windows=200, rollout_p=0.0, segment_len=200,
+               normalize=True, epochs=3)
+    mc = {"input_frame": "camera_cue", "out_axes": "camera"}
+    s = train("gru", synth_file, tmp_path / "sel", seed=4, cfg=TrainConfig(select="rollout", **cfg), model_config=mc)
+    ts = torch.load(tmp_path / "sel" / "model.pt", weights_only=False)["train_state"]
+    ro = [h["valid_rollout_mm"] for h in ts["history"]]
+    assert len(ro) == 3 and all(math.isfinite(v) and v > 0 for v in ro)
+    assert s["best_epoch"] == int(np.argmin(ro)) + 1 and s["best_valid_rollout_mm"] == min(ro)
+    assert s["best_valid_loss"] == ts["history"][s["best_epoch"] - 1]["valid_loss"] and s["select"] == "rollout"
+    assert "valid_rollout_mm" in (tmp_path / "sel" / "loss.csv").read_text().splitlines()[0]
+    # the default keeps selecting on the loss, and its history has no free-run column
+    d = train("gru", synth_file, tmp_path / "loss", seed=4, cfg=TrainConfig(**cfg), model_config=mc)
+    hd = torch.load(tmp_path / "loss" / "model.pt", weights_only=False)["train_state"]["history"]
+    assert "valid_rollout_mm" not in hd[0] and d["best_valid_loss"] == min(h["valid_loss"] for h in hd)
+    # the same seed trains the same weights either way: selection only picks among them
+    assert [h["train_loss"] for h in hd] == [h["train_loss"] for h in ts["history"]]
+    for args, field in ((["gru", "--select", "free"], "--select"), (["dense", "--select", "rollout"], "--select")):
+        code, _, err = run_cli("train", *args, "--data", synth_file, "--out", tmp_path / "bad")
+        assert code == 2 and field in err and len(err.strip().splitlines()) == 1, err
+        assert not (tmp_path / "bad" / "model.pt").exists()

@@ -18,7 +18,8 @@ def _train(model: str, data: Path, split: Optional[str], out: Path, seed: int, l
            rollout_noise_mm: float = 0.0, segment_len: int = 600, loss: str = "mse", ema: float = 0.0,
            out_axes: str | None = None, rollout_kicks: float = 0.0, restart_p: float = 0.0,
            restart_mm: float = 20.0, warp_p: float = 0.0, decision_weight: float = 1.0,
-           start_p: float = 0.0, expert_weights: str = "recording") -> None:
+           start_p: float = 0.0, expert_weights: str = "recording", select: str = "loss",
+           select_episodes: int = 0) -> None:
     import json
 
     from ..train.camera import TrainConfig, train
@@ -34,7 +35,7 @@ def _train(model: str, data: Path, split: Optional[str], out: Path, seed: int, l
                       segment_len=segment_len, loss=loss, ema=ema,
                       rollout_kicks=rollout_kicks, restart_p=restart_p, restart_mm=restart_mm,
                       warp_p=warp_p, decision_weight=decision_weight, start_p=start_p,
-                      expert_weights=expert_weights)
+                      expert_weights=expert_weights, select=select, select_episodes=select_episodes)
     mc = {}
     if model == "gru":
         mc.update({k: v for k, v in (("input_frame", input_frame), ("out_axes", out_axes)) if v is not None})
@@ -72,6 +73,8 @@ def _command(model: str, doc: str):
         decision_weight: float = typer.Option(1.0, "--decision-weight", help="GRU: loss weight of frames where the teacher's zoom starts, stops or reverses (from ecm_cmd_m), where copying the ECM history is wrong; 1 = no special weight (they keep --active-weight or 1)."),
         active_weight: float = typer.Option(1.0, "--active-weight", help="GRU: loss weight of frames where the teacher re-aims or zooms (teacher_active); 1 = plain MSE."),
         expert_weights: str = typer.Option("recording", "--expert-weights", help="GRU, --rollout-label expert: which free-running rows get --active-weight: 'recording' (the recording's active frames) or 'label' (the rows where the autocamera would re-aim or zoom from the model's own camera, which is what those labels teach)."),
+        select: str = typer.Option("loss", "--select", help="GRU: which validation score keeps an epoch (and counts --patience): 'loss' (the validation loss) or 'rollout' (the mean distance in mm of a free run over whole autocamera validation episodes to their recorded ECM: eval's rollout score, on validation episodes; a few seconds per epoch)."),
+        select_episodes: int = typer.Option(0, "--select-episodes", min=0, help="GRU, --select rollout: most autocamera validation episodes run free per epoch (0: all)."),
         loss: str = typer.Option("mse", "--loss", help="'mse' (the paper's) or 'euclid' (mean distance per frame, what the scores report; a median-like fit that does not hedge uncertain zoom steps into a creep)."),
         ema: float = typer.Option(0.0, "--ema", min=0.0, max=0.999999, help="Validate and keep an exponential moving average of the weights with this decay per optimizer step (e.g. 0.999); 0 = the raw weights."),
         max_minutes: float = typer.Option(0.0, "--max-minutes", help="Wall-clock budget: stop (checkpoint kept, resumable) before an epoch that would overrun it; 0 = none."),
@@ -88,7 +91,7 @@ def _command(model: str, doc: str):
                windows_per_epoch, valid_windows, ecm_noise_p, ecm_noise_mm, threads, force, input_frame, rollout_p, max_minutes, active_weight,
                rollout_leash_mm, rollout_label, lr_final, rollout_weight, init_from, tbptt, rollout_noise_mm,
                segment_len, loss, ema, out_axes, rollout_kicks, restart_p, restart_mm, warp_p, decision_weight, start_p,
-               expert_weights)
+               expert_weights, select, select_episodes)
 
     cmd.__doc__ = doc
     return cmd

@@ -333,6 +333,7 @@ def reproduce_summary(data_dir: str | Path = "data", t0_file: str | Path | None 
 
     from ..fileio import write_text_atomic
     from ..train import checkpoint as ckpt
+    from ..train.camera import _best_scores
 
     d = Path(data_dir)
     load = lambda n: json.loads((d / n).read_text())  # noqa: E731
@@ -346,7 +347,9 @@ def reproduce_summary(data_dir: str | Path = "data", t0_file: str | Path | None 
         p = ckpt.load(run_dir / name, expect_model=name.split("_")[0])
         ts = p["train_state"]
         runs[name] = {"epochs": ts["epoch"], "best_epoch": ts["best_epoch"],
-                      "loss": ts["train_config"].get("loss", "mse"), "best_valid_loss": ts["best"],
+                      "loss": ts["train_config"].get("loss", "mse"),
+                      **_best_scores(ts["history"], ts["best_epoch"], ts["best"],
+                                     ts["train_config"].get("select", "loss")),
                       "config": p["config"],
                       "train_config": ts["train_config"],
                       "windows_per_s_median": float(np.median([h["windows_per_s"] for h in ts["history"]])),

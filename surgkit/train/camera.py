@@ -121,6 +121,13 @@ class TrainConfig:
         a 1 mm zoom step becomes a steady 0.05 mm creep), the distance loss a median-like value.
     :param ema: with > 0, validate and keep an exponential moving average of the weights,
         updated after every optimizer step with this decay (Polyak averaging); 0: the raw weights.
+    :param select: GRU: which validation score picks the kept epoch (and drives ``patience``):
+        ``loss`` (the validation loss) or ``rollout`` (the mean distance of a free run over whole
+        autocamera validation episodes to their recorded ECM, :func:`free_rollout_mm`: the
+        ``rollout`` score of ``surgkit eval``, on validation episodes). The loss mixes teacher-forced
+        and leashed 6 s free runs; it does not see the drift a whole minute integrates.
+    :param select_episodes: ``select='rollout'``: most autocamera validation episodes scored
+        (the first in the split's order; 0: all).
     :param max_minutes: stop after the epoch that would overrun this wall-clock budget (0: none).
     :param threads: torch CPU threads.
     """
@@ -154,6 +161,8 @@ class TrainConfig:
     expert_weights: str = "recording"
     loss: str = "mse"
     ema: float = 0.0
+    select: str = "loss"
+    select_episodes: int = 0
     max_minutes: float = 0.0
     threads: int = 1
 
@@ -799,6 +808,54 @@ def self_rollout(model, x: np.ndarray, start: int, target: np.ndarray | None = N
     return x
 
 
+def free_rollout_mm(model, episodes: Sequence[CameraEpisode]) -> tuple[float, int]:
+    """The ``rollout`` score of :func:`surgkit.eval.camera.evaluate`, batched: every episode run
+    free from its first tick (the streaming policy's cold start, primed with ``window`` copies of
+    the first row), its own output becoming its ECM history, the insertion clamped as the ECM's
+    joint limit would; returns (mean distance to the recorded ECM in mm, frames scored).
+
+    Episodes of equal length run as one batch, so a validation set of 36 one-minute episodes
+    costs one 6,000-step loop rather than 36 (the per-tick policy is exact but serial)."""
+    import torch
+
+    from ..camera import ECM_INSERTION_RANGE_M, KEYHOLE_M
+
+    if not episodes:
+        return math.nan, 0
+    K = torch.tensor(np.asarray(KEYHOLE_M, np.float32))
+    ins_hi = float(ECM_INSERTION_RANGE_M[1])
+    scale = model.cfg.out_scale_m
+    w = model.cfg.window
+    was = model.training
+    model.eval()
+    tot, cnt = 0.0, 0
+    by_len: dict[int, list[CameraEpisode]] = {}
+    for ep in episodes:
+        by_len.setdefault(ep.n, []).append(ep)
+    try:
+        with torch.inference_mode():
+            for n, eps in by_len.items():
+                tools = torch.from_numpy(np.stack([np.concatenate([e.psm1, e.psm2], 1) for e in eps]).astype(np.float32))
+                true = np.stack([e.ecm for e in eps])
+                e = torch.from_numpy(true[:, 0].astype(np.float32))
+                out = np.empty((len(eps), n, 3))
+                st = None
+                for t in range(n):
+                    row = torch.cat([tools[:, t], e], -1)[:, None]
+                    raw, st = model.forward_seq_raw(row.expand(-1, w, -1) if st is None else row, st)
+                    e = e + raw[:, -1] * scale if model.cfg.residual else raw[:, -1] * scale
+                    v = e - K
+                    ins = torch.linalg.norm(v, dim=1, keepdim=True)
+                    e = torch.where(ins > ins_hi, K + v * (ins_hi / ins), e)
+                    out[:, t] = e.double().numpy()
+                d = 1000.0 * np.linalg.norm(out - true, axis=-1)
+                tot += float(d.sum())
+                cnt += int(d.size)
+    finally:
+        model.train(was)
+    return tot / cnt, cnt
+
+
 def epoch_lr(cfg: TrainConfig, epoch: int) -> float:
     """Learning rate of ``epoch`` (1-based): constant, or geometric from lr to lr_final over cfg.epochs."""
     if cfg.lr_final <= 0 or cfg.epochs <= 1:
@@ -825,6 +882,14 @@ def _loss_mm(value: float, kind: str) -> float:
     return 1000 * math.sqrt(value * 3) if kind == "mse" else 1000 * value
 
 
+def _best_scores(history: list[dict], best_epoch: int, best: float, select: str) -> dict:
+    """The kept epoch's validation loss (and, with ``--select rollout``, its free-run score)."""
+    if select == "loss":
+        return {"best_valid_loss": best}
+    h = next((h for h in history if h["epoch"] == best_epoch), {})
+    return {"best_valid_loss": h.get("valid_loss"), "best_valid_rollout_mm": best}
+
+
 def _curves(out: Path, history: list[dict], model_name: str, loss: str = "mse") -> None:
     import matplotlib
 
@@ -834,6 +899,8 @@ def _curves(out: Path, history: list[dict], model_name: str, loss: str = "mse") 
     from ..fileio import write_text_atomic, atomic_path
 
     keys = ["epoch", "lr", "train_loss", "valid_loss", "valid_mm", "windows_per_s", "seconds"]
+    if any("valid_rollout_mm" in h for h in history):
+        keys.insert(5, "valid_rollout_mm")
     lines = [",".join(keys)] + [",".join(f"{h[k]:.6g}" if isinstance(h.get(k), float) else str(h.get(k, "")) for k in keys)
                                 for h in history]
     write_text_atomic(out / "loss.csv", "\n".join(lines) + "\n")
@@ -907,6 +974,11 @@ def train(model_name: str, data: str | Path, out: str | Path, *, seed: int = 0, 
         raise SurgkitError(f"must be in [0, 1], got {cfg.start_p!r}", field="--start-p")
     if not 0.0 <= cfg.warp_p <= 1.0:
         raise SurgkitError(f"must be in [0, 1], got {cfg.warp_p!r}", field="--warp-p")
+    if cfg.select not in ("loss", "rollout"):
+        raise SurgkitError(f"must be 'loss' or 'rollout', got {cfg.select!r}", field="--select")
+    if cfg.select == "rollout" and model_name != "gru":
+        raise SurgkitError("--select rollout scores a GRU's free run; the dense network has no ECM history",
+                           field="--select")
     if cfg.expert_weights not in ("recording", "label"):
         raise SurgkitError(f"must be 'recording' or 'label', got {cfg.expert_weights!r}", field="--expert-weights")
     expert = model_name == "gru" and cfg.rollout_label in ("expert", "expert-run") and cfg.rollout_p > 0
@@ -927,6 +999,13 @@ def train(model_name: str, data: str | Path, out: str | Path, *, seed: int = 0, 
         raise SurgkitError(f"{'--restart-p' if restarts else '--warp-p'} needs autocamera episodes in the training "
                            "split", path=data, field="operator")
     keyhole = _keyhole(tr_eps[0]) if need_ctx else None
+    sel_eps = [e for e in va_eps if e.operator == "autocamera"]
+    if cfg.select == "rollout":
+        if not sel_eps:
+            raise SurgkitError("--select rollout needs autocamera episodes in the validation split", path=data,
+                               field="operator")
+        if cfg.select_episodes > 0:
+            sel_eps = sel_eps[:cfg.select_episodes]
 
     rng = np.random.default_rng(seed)
     norm: dict[str, list[float]] = {}
@@ -1070,6 +1149,18 @@ def train(model_name: str, data: str | Path, out: str | Path, *, seed: int = 0, 
         model.train()
         return loss
 
+    def valid_rollout() -> float:
+        """``--select rollout``: the free-run score (mm) of the weights that would be kept."""
+        live_state = None
+        if ema is not None:
+            live_state = copy.deepcopy(model.state_dict())
+            model.load_state_dict(ema)
+        try:
+            return free_rollout_mm(model, sel_eps)[0]
+        finally:
+            if live_state is not None:
+                model.load_state_dict(live_state)
+
     n_target = cfg.windows_per_epoch or n_train_total
     summary_extra = {"train_episodes": list(train_ids), "valid_episodes": list(valid_ids),
                      "train_config": asdict(cfg), "n_train_frames": int(n_train_total),
@@ -1083,7 +1174,9 @@ def train(model_name: str, data: str | Path, out: str | Path, *, seed: int = 0, 
               "history": history, "best": best, "best_epoch": best_epoch, "bad_epochs": bad,
               "best_state": best_state, "train_config": asdict(cfg),
               "ema": None if ema is None else copy.deepcopy(ema)}
-        extra = dict(summary_extra, best_epoch=best_epoch, loss=cfg.loss, best_valid_loss=best, valid_persistence_loss=valid_zero,
+        extra = dict(summary_extra, best_epoch=best_epoch, loss=cfg.loss, select=cfg.select,
+                     **_best_scores(history, best_epoch, best, cfg.select),
+                     valid_persistence_loss=valid_zero,
                      windows_per_s=history[-1]["windows_per_s"] if history else None)
         ckpt.save(model_path, model_name=model_name, config=mcfg, state_dict=best_state, data_file=data,
                   split=split_name, seed=seed, norm=norm or None,
@@ -1204,18 +1297,21 @@ def train(model_name: str, data: str | Path, out: str | Path, *, seed: int = 0, 
             n_windows = n_seg * k_scored
         t_train = time.perf_counter() - t0
         vl = valid_loss()
-        if vl < best:
-            best, best_epoch, bad = vl, epoch, 0
+        vr = valid_rollout() if cfg.select == "rollout" else None
+        score = vl if vr is None else vr
+        if score < best:
+            best, best_epoch, bad = score, epoch, 0
             best_state = copy.deepcopy(ema if ema is not None else model.state_dict())
         else:
             bad += 1
         history.append({"epoch": epoch, "lr": lr_now, "train_loss": tot / max(cnt, 1), "valid_loss": vl,
                         "valid_mm": _loss_mm(vl, cfg.loss), "windows_per_s": n_windows / t_train,
-                        "seconds": time.perf_counter() - t0})
+                        "seconds": time.perf_counter() - t0, **({} if vr is None else {"valid_rollout_mm": vr})})
         unit = LOSS_UNITS[cfg.loss]
         log(f"epoch {epoch} (lr {lr_now:.2g}): train {tot / max(cnt, 1):.3g} {unit}, valid {vl:.3g} {unit} "
             f"({_loss_mm(vl, cfg.loss):.3f} mm {'rms' if cfg.loss == 'mse' else 'mean'}), "
-            f"{n_windows / t_train:,.0f} windows/s"
+            + ("" if vr is None else f"free run {vr:.2f} mm, ")
+            + f"{n_windows / t_train:,.0f} windows/s"
             + (f" (persistence {valid_zero:.3g})" if valid_zero is not None else "") + ("  *" if bad == 0 else ""))
         stopped = bad >= cfg.patience
         save(epoch, t_train)
@@ -1223,6 +1319,7 @@ def train(model_name: str, data: str | Path, out: str | Path, *, seed: int = 0, 
         raise SurgkitError("no epochs ran (the run had already finished; raise --epochs to continue)", path=out,
                            field="--epochs")
     return {"run": str(out), "model": model_name, "epochs": history[-1]["epoch"], "best_epoch": best_epoch,
-            "loss": cfg.loss, "best_valid_loss": best, "early_stopped": bool(stopped), "out_of_time": out_of_time,
+            "loss": cfg.loss, **_best_scores(history, best_epoch, best, cfg.select), "select": cfg.select,
+            "early_stopped": bool(stopped), "out_of_time": out_of_time,
             "windows_per_s": float(np.median([h["windows_per_s"] for h in history])),
             "train_seconds": float(sum(h["seconds"] for h in history)), "split": split_name}
