@@ -100,7 +100,7 @@ def test_gru_camera_out_axes_step_along_the_scope():
                                              ("camera_ins", "world"), ("camera_image", "world"),
                                              ("camera_axes", "camera"), ("camera_image", "camera"),
                                              ("camera_still", "world"), ("camera_still", "camera"),
-                                             ("camera_cue", "camera")])
+                                             ("camera_cue", "camera"), ("camera_anchor", "camera")])
 def test_gru_policies_match_torch_and_are_never_blind(frame, out_axes):
     from surgkit.controllers.learned_camera import GRUPolicy
     from surgkit.models.gru import Config, Model
@@ -310,3 +310,46 @@ def test_camera_cue_frame_is_camera_axes_with_mean_depth_and_the_cue():
         a, st = net.forward_seq_raw(x[:, :29])
         b, _ = net.forward_seq_raw(x[:, 29:], st)
     torch.testing.assert_close(torch.cat([a, b], 1), whole, rtol=0, atol=1e-9)
+
+
+def test_anchor_cue_hand_worked_matches_the_teachers_timer_and_is_carried():
+    from surgkit.controllers.autocamera import AutoCamera
+    from surgkit.models.gru import ANCHOR_M, Config, Model, anchor_cue
+    from surgkit.train.camera import gru_rows
+
+    # tool 2 creeps 0.4 mm per row along x; tool 1 sits at the origin
+    tools = torch.zeros(1, 6, 6, dtype=torch.float64)
+    tools[0, :, 3] = 0.4e-3 * torch.arange(6)
+    cue, a = anchor_cue(tools)
+    # 0, 0.4, 0.8, 1.2 (> 1 mm: the anchor moves to row 3), then 0.4, 0.8 from there
+    np.testing.assert_allclose(cue[0, :, 0].numpy(), [0.0, 0.4, 0.8, 1.2, 0.4, 0.8], atol=1e-9)
+    assert a[0, 0, 3].item() == pytest.approx(1.2e-3) and ANCHOR_M == 1e-3
+    # on a synthetic episode, a reset (cue > 1 mm) is exactly where the autocamera's count restarts:
+    # the teacher is still iff neither tool reset in the last 30 rows (and 30 rows have passed)
+    from surgkit.synth.camera import make_episode
+
+    ep = make_episode("e", "autocamera", 3, 1, 123, 20.0)  # the simulator's tools: reaches and pauses
+    p1, p2 = ep.streams["psm1_tip_m"], ep.streams["psm2_tip_m"]
+    x = torch.tensor(np.concatenate([p1, p2], 1), dtype=torch.float64)[None]
+    reset = (anchor_cue(x)[0][0, :, 0] > 1.0).numpy()
+    t = AutoCamera()
+    t.start(p1[0], p2[0])
+    still = []
+    for k in range(len(p1)):
+        t.tick(*map(float, p1[k]), *map(float, p2[k]))
+        still.append(t._still1 >= t.stationary_ticks and t._still2 >= t.stationary_ticks)
+    since = np.array([k - (np.flatnonzero(reset[:k + 1])[-1] if reset[:k + 1].any() else 0) for k in range(len(p1))])
+    assert np.array_equal(np.array(still), since >= 30) and 0 < np.mean(still) < 1 and reset.any()
+    # the anchors are carried across chunks like camera_cue's means: two chunks equal one pass
+    torch.manual_seed(2)
+    net = Model(Config(input_frame="camera_anchor", out_axes="camera")).eval()
+    with torch.no_grad():
+        net.dense_4.weight.normal_(0, 0.3)
+    xr = torch.tensor(gru_rows(p1, p2, ep.streams["ecm_tip_m"]), dtype=torch.float32)[None, :200]
+    with torch.no_grad():
+        whole, _ = net.forward_seq_raw(xr)
+        a1, st = net.forward_seq_raw(xr[:, :71])
+        b1, _ = net.forward_seq_raw(xr[:, 71:], st)
+    torch.testing.assert_close(torch.cat([a1, b1], 1), whole, rtol=0, atol=1e-6)
+    f = net.features(xr)
+    torch.testing.assert_close(f[..., 8:9], anchor_cue(xr[..., 0:6])[0], rtol=0, atol=0)

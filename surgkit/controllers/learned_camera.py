@@ -30,7 +30,7 @@ import numpy as np
 from ..errors import SurgkitError
 from ..camera import ECM_INSERTION_RANGE_M, KEYHOLE_M
 from ..models.gru import (CAMERA_FRAMES, IMAGE_FX_OVER_W, IMAGE_MIN_DEPTH_M, IMAGE_SCALE, REL_SCALE_M,  # noqa: E501
-                          SPEED_SCALE_M, STEP_SCALE_M, STILL_ALPHA, STILL_SCALE_M)
+                          SPEED_SCALE_M, STEP_SCALE_M, STILL_ALPHA, STILL_SCALE_M, ANCHOR_M)
 
 
 def _obs_xyz(obs: dict, key: str) -> np.ndarray:
@@ -149,7 +149,7 @@ class GRUPolicy:
         self._ins_hi = float(ECM_INSERTION_RANGE_M[1])
         self._prev_e: tuple[float, float, float] | None = None
         self._prev_t: tuple[float, ...] | None = None
-        self._mean_t: list[float] | None = None  # camera_still: the tools' running means
+        self._mean_t: list[float] | None = None  # camera_still/cue: the tools' running means; camera_anchor: anchors
         self._axes_last: tuple | None = None
         self._started = False
         self.last: np.ndarray | None = None
@@ -196,12 +196,17 @@ class GRUPolicy:
                 f[:] = (k * c1[0] / z1c, k * c1[1] / z1c, k * c2[0] / z2c, k * c2[1] / z2c,
                         0.5 * (c1[2] + c2[2]) / REL_SCALE_M, v, d[0] * s, d[1] * s, d[2] * s)
                 return f
-            if self.frame in ("camera_still", "camera_cue"):  # surgkit.models.gru.still_cue, on plain floats
+            if self.frame in ("camera_still", "camera_cue", "camera_anchor"):
+                # surgkit.models.gru.still_cue / anchor_cue, on plain floats (_mean_t: means or anchors)
                 m = self._mean_t if self._mean_t is not None else [x1, y1, z1, x2, y2, z2]
                 t = (x1, y1, z1, x2, y2, z2)
                 dv = [t[i] - m[i] for i in range(6)]
-                cue = max(math.sqrt(dv[0] ** 2 + dv[1] ** 2 + dv[2] ** 2), math.sqrt(dv[3] ** 2 + dv[4] ** 2 + dv[5] ** 2))
-                self._mean_t = [m[i] + STILL_ALPHA * dv[i] for i in range(6)]
+                n1, n2 = math.sqrt(dv[0] ** 2 + dv[1] ** 2 + dv[2] ** 2), math.sqrt(dv[3] ** 2 + dv[4] ** 2 + dv[5] ** 2)
+                cue = max(n1, n2)
+                if self.frame == "camera_anchor":
+                    self._mean_t = list(t[:3] if n1 > ANCHOR_M else m[:3]) + list(t[3:] if n2 > ANCHOR_M else m[3:])
+                else:
+                    self._mean_t = [m[i] + STILL_ALPHA * dv[i] for i in range(6)]
                 c1, c2, d = rot(a), rot(b), rot(d)
                 r, s = 1.0 / REL_SCALE_M, 1.0 / STEP_SCALE_M
                 if self.frame == "camera_still":

@@ -71,7 +71,7 @@ def _from_endoscope_axes(kz: "torch.Tensor", v: "torch.Tensor") -> "torch.Tensor
     return v[..., 0:1] * xa + v[..., 1:2] * ya + v[..., 2:3] * z
 
 
-CAMERA_FRAMES = ("camera_axes", "camera_ins", "camera_image", "camera_still", "camera_cue")
+CAMERA_FRAMES = ("camera_axes", "camera_ins", "camera_image", "camera_still", "camera_cue", "camera_anchor")
 FRAMES = ("absolute", "camera") + CAMERA_FRAMES
 
 
@@ -114,6 +114,9 @@ SPEED_SCALE_M = 1e-3  # camera_image frame: the faster tool's displacement per t
 # the larger of the two tools' distances from their means, in mm
 STILL_ALPHA = 0.1
 STILL_SCALE_M = 1e-3
+# camera_anchor frame: each tool's anchor, where it last came to rest; it moves to the tool when the
+# tool gets farther than this from it (the published autocamera's stationarity test, ~1 mm)
+ANCHOR_M = 1e-3
 
 
 def still_cue(tools: torch.Tensor, mean: torch.Tensor | None = None) -> tuple[torch.Tensor, torch.Tensor]:
@@ -133,6 +136,29 @@ def still_cue(tools: torch.Tensor, mean: torch.Tensor | None = None) -> tuple[to
         out.append(torch.maximum(torch.linalg.norm(d[..., 0:3], dim=-1), torch.linalg.norm(d[..., 3:6], dim=-1)))
         m = m + STILL_ALPHA * d
     return torch.stack(out, 1) / STILL_SCALE_M, m  # (B, T, 1)
+
+
+def anchor_cue(tools: torch.Tensor, anchor: torch.Tensor | None = None) -> tuple[torch.Tensor, torch.Tensor]:
+    """Stillness cue of the ``camera_anchor`` frame for tool rows (B, T, 6), and the last anchors.
+
+    ``c(t) = max_i |p_i(t) - a_i(t-1)|``, where anchor ``a_i`` jumps to ``p_i(t)`` when tool i gets
+    farther than ANCHOR_M from it and stays put otherwise, starting from ``anchor`` (B, 1, 6) or the
+    first row. This is the distance the autocamera's stationarity test measures: a tool is still
+    while it stays within 1 mm of where it came to rest, so a reset shows as a cue above 1 (mm)
+    and "still for 0.3 s" as 30 rows without one. Counting those rows is left to the GRU: the cue
+    carries no timer, so the zoom's gate still needs the history the dense network lacks.
+    Returns (B, T, 1) in units of STILL_SCALE_M and the anchors after the last row (B, 1, 6).
+    """
+    a = tools[:, :1] if anchor is None else anchor
+    out = []
+    for t in range(tools.shape[1]):
+        p = tools[:, t:t + 1]
+        d1 = torch.linalg.norm(p[..., 0:3] - a[..., 0:3], dim=-1, keepdim=True)
+        d2 = torch.linalg.norm(p[..., 3:6] - a[..., 3:6], dim=-1, keepdim=True)
+        out.append(torch.maximum(d1, d2)[..., 0])
+        a = torch.cat([torch.where(d1 > ANCHOR_M, p[..., 0:3], a[..., 0:3]),
+                       torch.where(d2 > ANCHOR_M, p[..., 3:6], a[..., 3:6])], -1)
+    return torch.stack(out, 1) / STILL_SCALE_M, a  # (B, T, 1)
 
 
 class Model(nn.Module):
@@ -202,16 +228,17 @@ class Model(nn.Module):
             v2 = torch.linalg.norm(x[..., 3:6] - prev[..., 3:6], dim=-1, keepdim=True)
             speed = torch.maximum(v1, v2) / SPEED_SCALE_M
             return torch.cat([img[0], img[1], zmid, speed, rot(de) / STEP_SCALE_M], -1), x[:, -1:]
-        elif self.cfg.input_frame in ("camera_still", "camera_cue"):
+        elif self.cfg.input_frame in ("camera_still", "camera_cue", "camera_anchor"):
             rot, _ = _endoscope_axes(e - self._keyhole)
             m0 = None if x_prev is None or x_prev.shape[-1] < 15 else x_prev[..., 9:15]
-            cue, m = still_cue(x[..., 0:6], m0)
+            # the carried state after the last raw row: the running means, or the anchors
+            cue, m = (anchor_cue if self.cfg.input_frame == "camera_anchor" else still_cue)(x[..., 0:6], m0)
             c1, c2 = rot(r1) / REL_SCALE_M, rot(r2) / REL_SCALE_M
             if self.cfg.input_frame == "camera_still":
                 # camera_axes with the ECM's step along the scope (the zoom's echo, which a net that
                 # copies its history follows) replaced by the stillness cue (the zoom's real gate)
                 f = torch.cat([c1, c2, rot(de)[..., :2] / STEP_SCALE_M, cue], -1)
-            else:
+            else:  # camera_cue, and camera_anchor with the anchor cue in the same slot
                 # camera_axes with the tools' depth difference folded into their mean depth, which
                 # frees the slot for the stillness cue: the ECM's full step (the servo's state, which
                 # the one-step score needs) and the cue (the zoom's gate) side by side
