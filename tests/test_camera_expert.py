@@ -103,6 +103,37 @@ def test_expert_active_judges_the_models_own_camera(clean_episode):
     assert not np.array_equal(act[2:], rec[2:])
 
 
+def test_expert_zoom_rows_are_the_zoom_decisions_not_the_reaims(clean_episode):
+    """``--expert-weights zoom``: on the teacher's own history, the rows where it zooms plus the
+    rows whose history still shows the zoom (the servo's tail); never a pure re-aim. From a camera
+    whose history creeps along the scope while the teacher holds, the creeping rows are marked."""
+    from surgkit.train.camera import ZOOM_HISTORY_M
+
+    ep = _camera_episode(clean_episode)
+    ctx = expert_context(ep)
+    K = np.asarray(KEYHOLE_M)
+    x = gru_rows(ep.psm1, ep.psm2, ep.ecm)[None]
+    lab, zm = expert_labels(x, ctx[None], with_active="zoom")
+    _, act = expert_labels(x, ctx[None], with_active=True)
+    np.testing.assert_array_equal(lab, expert_labels(x, ctx[None]))  # the labels do not change
+    zm, act = zm[0], act[0]
+    cmd = ep.streams["ecm_cmd_m"]
+    ins_cmd = np.linalg.norm(cmd - K, axis=1)
+    zoom_tick = np.r_[False, np.abs(np.diff(ins_cmd)) > 1e-6]  # the recording's own zoom ticks
+    hist = np.r_[False, np.abs(np.diff(np.linalg.norm(ep.ecm - K, axis=1))) > ZOOM_HISTORY_M]
+    want = zoom_tick | np.r_[False, hist[:-1]]  # row k reads ecm(k - 1): the history lags a row
+    assert zoom_tick.sum() > 10 and np.array_equal(zm[2:], want[2:])
+    reaim_only = act & ~want
+    assert reaim_only[2:].sum() > 10 and not zm[reaim_only].any()  # re-aims are not zoom rows
+    # a history creeping 0.1 mm per tick along the scope on still, idle rows: marked as zoom rows
+    u = (ep.ecm - K) / np.linalg.norm(ep.ecm - K, axis=1, keepdims=True)
+    still_idle = (ctx[:, 5] > 0.5) & ~want & ~act
+    creep = ep.ecm + 1e-4 * np.cumsum(still_idle)[:, None] * u
+    _, zc = expert_labels(gru_rows(ep.psm1, ep.psm2, creep)[None], ctx[None], with_active="zoom")
+    crept = np.r_[False, still_idle[:-1]] & np.r_[False, False, still_idle[:-2]]
+    assert crept.sum() > 20 and zc[0][crept].all() and not zm[crept].all()
+
+
 def test_expert_run_reproduces_the_recording_and_starts_like_the_labels(clean_episode):
     ep = _camera_episode(clean_episode)
     ctx = expert_context(ep)
@@ -330,13 +361,15 @@ def test_expert_weights_label_changes_only_the_dagger_rows_weights(synth_file, t
                rollout_leash_mm=30.0, segment_len=200, active_weight=20.0, epochs=2)
     mc = {"input_frame": "camera_cue", "out_axes": "camera"}
     runs = {}
-    for w in ("recording", "label"):
+    for w in ("recording", "label", "zoom"):
         runs[w] = train("gru", synth_file, tmp_path / w, seed=3, cfg=TrainConfig(expert_weights=w, **cfg), model_config=mc)
         assert math.isfinite(runs[w]["best_valid_loss"])
     a = torch.load(tmp_path / "recording" / "model.pt", weights_only=False)["train_state"]["history"]
     b = torch.load(tmp_path / "label" / "model.pt", weights_only=False)["train_state"]["history"]
     assert a[0]["train_loss"] == b[0]["train_loss"]  # epoch 1 has no DAgger batches: identical
     assert a[1]["train_loss"] != b[1]["train_loss"]  # epoch 2's DAgger rows are weighted differently
+    c = torch.load(tmp_path / "zoom" / "model.pt", weights_only=False)["train_state"]["history"]
+    assert a[0]["train_loss"] == c[0]["train_loss"] and c[1]["train_loss"] not in (a[1]["train_loss"], b[1]["train_loss"])
     code, _, err = run_cli("train", "gru", "--data", synth_file, "--out", tmp_path / "bad", "--expert-weights", "teacher")
     assert code == 2 and "--expert-weights" in err and len(err.strip().splitlines()) == 1
     assert not (tmp_path / "bad" / "model.pt").exists()

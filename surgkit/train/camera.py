@@ -115,7 +115,9 @@ class TrainConfig:
     :param expert_weights: ``expert`` (DAgger) batches: where ``active_weight`` applies on the
         free-running rows. ``recording``: the recording's active frames (``teacher_active``), as
         in the teacher-forced batches; ``label``: the rows where the teacher would act from the
-        model's own camera (:func:`expert_active`), which is what the labels there teach.
+        model's own camera (:func:`expert_active`), which is what the labels there teach;
+        ``zoom``: only the zoom decisions, the rows where the teacher zooms from the model's camera
+        or the model's own history is zooming (:func:`expert_labels`), not the re-aims.
     :param loss: ``mse`` (the paper's) or ``euclid``: the mean Euclidean distance per frame,
         the quantity the scores report. Under uncertainty MSE predicts the mean (a 5 % chance of
         a 1 mm zoom step becomes a steady 0.05 mm creep), the distance loss a median-like value.
@@ -346,8 +348,13 @@ def _teacher_insertion(ins: np.ndarray, d: np.ndarray, K: np.ndarray, p1: np.nda
     return np.minimum(np.maximum(ins, np.where(bad, ins_lo, lo)), np.where(bad, ins_hi, hi))
 
 
+# --expert-weights zoom: an ECM history whose insertion moved more than this in a tick is zooming
+# (the teacher's zoom is 1 mm per tick; a free run's hedged creep is ~0.1)
+ZOOM_HISTORY_M = 0.05e-3
+
+
 def expert_labels(x: np.ndarray, ctx: np.ndarray, keyhole_m: np.ndarray | None = None,
-                  with_active: bool = False):
+                  with_active: bool | str = False):
     """What the autocamera would make the recorded ECM do next, from the ECM history in ``x``.
 
     ``x`` (B, S, 9) rows ``[psm1(k), psm2(k), ecm(k-1)]`` whose ECM column may be a
@@ -365,7 +372,10 @@ def expert_labels(x: np.ndarray, ctx: np.ndarray, keyhole_m: np.ndarray | None =
     from any other history it says how the teacher would carry on from there, which is a
     label the model can read from its inputs (unlike the gap to a run it cannot see).
     With ``with_active`` it returns ``(labels, active)``, ``active`` being :func:`expert_active`
-    from the same teacher step (computed once).
+    from the same teacher step (computed once). With ``with_active="zoom"`` the mask is the zoom
+    decisions instead: the rows where the teacher zooms from this camera, and the rows whose ECM
+    history itself zooms (insertion changing by more than ZOOM_HISTORY_M in the last tick), where
+    the label says whether a zoom the model has started should go on.
     """
     from ..camera import KEYHOLE_M
     from ..synth.camera import ACTIVE_STEP_M
@@ -380,9 +390,13 @@ def expert_labels(x: np.ndarray, ctx: np.ndarray, keyhole_m: np.ndarray | None =
     lab = a * e1 + (1.0 - a) * (K + ins * d)
     if not with_active:
         return lab
+    zooms = np.abs(ins - cins)[..., 0] > 1e-6
+    if with_active == "zoom":
+        hist = np.abs(np.linalg.norm(e1 - K, axis=-1) - np.linalg.norm(e2 - K, axis=-1)) > ZOOM_HISTORY_M
+        return lab, zooms | hist
     # active: the command (keyhole + insertion * direction) moves > 0.3 mm in the tick, or it zooms
     move = np.linalg.norm(ins * d - cins * cdir, axis=-1)
-    return lab, (move > ACTIVE_STEP_M) | (np.abs(ins - cins)[..., 0] > 1e-6)
+    return lab, (move > ACTIVE_STEP_M) | zooms
 
 
 def expert_active(x: np.ndarray, ctx: np.ndarray, keyhole_m: np.ndarray | None = None) -> np.ndarray:
@@ -865,11 +879,12 @@ def epoch_lr(cfg: TrainConfig, epoch: int) -> float:
 
 
 def _expert_step(xr: np.ndarray, target: np.ndarray, ctx: np.ndarray, start: int, keyhole: np.ndarray,
-                 with_active: bool = False):
+                 with_active: bool | str = False):
     """Residual labels (m) for a rolled-out segment: the recorded ECM for the warm-up rows
     (before ``start``, still teacher-forced), :func:`expert_labels` from there on. With
     ``with_active`` also the (B, S) :func:`expert_active` mask of the same teacher step."""
-    lab, act = expert_labels(xr, ctx, keyhole, with_active=True) if with_active else (expert_labels(xr, ctx, keyhole), None)
+    lab, act = (expert_labels(xr, ctx, keyhole, with_active=with_active) if with_active
+                else (expert_labels(xr, ctx, keyhole), None))
     lab[:, :start] = target[:, :start]
     return (lab - xr[..., 6:9], act) if with_active else lab - xr[..., 6:9]
 
@@ -979,8 +994,9 @@ def train(model_name: str, data: str | Path, out: str | Path, *, seed: int = 0, 
     if cfg.select == "rollout" and model_name != "gru":
         raise SurgkitError("--select rollout scores a GRU's free run; the dense network has no ECM history",
                            field="--select")
-    if cfg.expert_weights not in ("recording", "label"):
-        raise SurgkitError(f"must be 'recording' or 'label', got {cfg.expert_weights!r}", field="--expert-weights")
+    if cfg.expert_weights not in ("recording", "label", "zoom"):
+        raise SurgkitError(f"must be 'recording', 'label' or 'zoom', got {cfg.expert_weights!r}",
+                           field="--expert-weights")
     expert = model_name == "gru" and cfg.rollout_label in ("expert", "expert-run") and cfg.rollout_p > 0
     restarts = model_name == "gru" and cfg.restart_p > 0
     warps = model_name == "gru" and cfg.warp_p > 0
@@ -1242,9 +1258,10 @@ def train(model_name: str, data: str | Path, out: str | Path, *, seed: int = 0, 
                                                                           cfg.rollout_kicks)
                     xb_np = self_rollout(model, xb_np, mcfg.window, yb_np, cfg.rollout_leash_mm * 1e-3,
                                          kicks=kb, keyhole_m=keyhole)
-                    by_label = cfg.expert_weights == "label"
-                    step = _expert_step(xb_np, yb_np, gtr.seg_ctx(st_b, seg), mcfg.window, keyhole, with_active=by_label)
-                    if by_label:  # weight the free rows where the teacher acts from the model's pose
+                    by_label = cfg.expert_weights in ("label", "zoom")
+                    step = _expert_step(xb_np, yb_np, gtr.seg_ctx(st_b, seg), mcfg.window, keyhole,
+                                        with_active="zoom" if cfg.expert_weights == "zoom" else by_label)
+                    if by_label:  # weight the free rows where the teacher acts (or zooms) from the model's pose
                         step, act = step
                         wb[:, mcfg.window:] = torch.from_numpy(
                             np.where(act[:, mcfg.window:], cfg.active_weight, 1.0).astype(np.float32))
