@@ -641,3 +641,27 @@ def test_select_rollout_keeps_the_epoch_with_the_best_free_run(synth_file, tmp_p
         code, _, err = run_cli("train", *args, "--data", synth_file, "--out", tmp_path / "bad")
         assert code == 2 and field in err and len(err.strip().splitlines()) == 1, err
         assert not (tmp_path / "bad" / "model.pt").exists()
+
+
+def test_anchor_segments_start_from_the_episodes_anchors(clean_episode):
+    """camera_anchor: a training segment cut from mid-episode begins with the anchors the whole
+    episode has there (what the streaming policy, started at tick 0, sees), so its stillness cue
+    equals the full pass's on every row; the other frames keep their cold start."""
+    from surgkit.models.gru import Config, Model
+    from surgkit.train.camera import GRUData
+
+    ep = _camera_episode(clean_episode)
+    data = GRUData([ep], pad=49)
+    net = Model(Config(input_frame="camera_anchor", out_axes="camera"))
+    assert data.start_state(Model(Config(input_frame="camera_cue", out_axes="camera")), np.array([0])) is None
+    starts = np.array([49 + 300, 49 + 1200])
+    x, _ = data.segments(starts, 400)
+    st = data.start_state(net, starts)
+    full = torch.from_numpy(data.rows[None].astype(np.float32))
+    with torch.no_grad():
+        want = net.features(full)[0, :, 8]
+        got = net._features(torch.from_numpy(x.astype(np.float32)), st[2])[0][..., 8]
+        cold = net.features(torch.from_numpy(x.astype(np.float32)))[..., 8]
+    for j, s0 in enumerate(starts):
+        torch.testing.assert_close(got[j], want[s0:s0 + 400], rtol=0, atol=1e-5)
+    assert not torch.allclose(cold, got, atol=1e-3)  # a cold start would put the anchors elsewhere

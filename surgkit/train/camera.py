@@ -544,7 +544,8 @@ def loss_sum(err_m, kind: str = "mse") -> tuple[float, int]:
 def free_run_chunks(model, opt, x: np.ndarray, ctx: np.ndarray, start: int, chunk: int,
                     keyhole: np.ndarray, target: np.ndarray | None = None, leash_m: float = 0.0,
                     weight: float = 1.0, train: bool = True, noise_m: float = 0.0,
-                    rng: np.random.Generator | None = None, loss_kind: str = "mse") -> tuple[float, int]:
+                    rng: np.random.Generator | None = None, loss_kind: str = "mse",
+                    state0: tuple | None = None) -> tuple[float, int]:
     """Closed-loop training on one batch of segments (``--rollout-label expert-run``).
 
     Rows before ``start`` warm the state up on the recorded history. From there the
@@ -568,7 +569,7 @@ def free_run_chunks(model, opt, x: np.ndarray, ctx: np.ndarray, start: int, chun
     scale = model.cfg.out_scale_m
     xt = torch.from_numpy(x.astype(np.float32))
     with torch.no_grad():
-        _, st = model.forward_seq_raw(xt[:, :start - 1])
+        _, st = model.forward_seq_raw(xt[:, :start - 1], state0)
     # row k0 = start - 1 is fed the recorded ecm(k0 - 1); from its output on, the model's
     # outputs are its history. e_in, e_in2: the ECM fed to the chunk's first row and the one before.
     k0 = start - 1
@@ -617,6 +618,23 @@ def free_run_chunks(model, opt, x: np.ndarray, ctx: np.ndarray, start: int, chun
                 st = (st[0], st[1], zl)
     model.train(was)
     return tot, cnt
+
+
+def anchor_track(tools: np.ndarray) -> np.ndarray:
+    """(N, 6) tool rows -> (N, 6) the ``camera_anchor`` frame's anchors *before* each row
+    (:func:`surgkit.models.gru.anchor_cue`'s recurrence from the first row, on plain floats)."""
+    from ..models.gru import ANCHOR_M
+
+    out = np.empty_like(tools, dtype=np.float64)
+    a = [float(v) for v in tools[0]]
+    lim = ANCHOR_M * ANCHOR_M
+    for k, row in enumerate(tools.tolist()):
+        out[k] = a
+        if (row[0] - a[0]) ** 2 + (row[1] - a[1]) ** 2 + (row[2] - a[2]) ** 2 > lim:
+            a[0:3] = row[0:3]
+        if (row[3] - a[3]) ** 2 + (row[4] - a[4]) ** 2 + (row[5] - a[5]) ** 2 > lim:
+            a[3:6] = row[3:6]
+    return out
 
 
 class GRUData:
@@ -682,6 +700,27 @@ class GRUData:
         idx = starts[:, None] + np.arange(seg_len)[None, :]
         return self.rows[idx], self.target[idx]
 
+    def start_state(self, model, starts: np.ndarray):
+        """The state a segment from ``starts`` should begin in, for input frames whose features
+        carry a long memory of the tools (``camera_anchor``: each tool's rest anchor, which can
+        stay put for the whole of a pause); None (a cold start, as before) for the others.
+
+        A segment fed from its own first row would put the anchors there, up to 1 mm from where
+        the teacher's are, and its stillness resets would then fall at other ticks than the
+        teacher's for as long as the tools rest; the streaming policy, started at the episode's
+        first tick, sees the true ones. The anchors are those of the whole episode up to the row
+        before the start (:func:`anchor_track`); the previous-row slot is the start row itself,
+        so the ECM's first step still reads zero as in a cold start."""
+        if getattr(model.cfg, "input_frame", None) != "camera_anchor":
+            return None
+        import torch
+
+        if getattr(self, "_anchor", None) is None:
+            self._anchor = np.concatenate([anchor_track(self.rows[s0:s0 + n, :6])
+                                           for s0, n in zip(self.ep_start, self.ep_len)])
+        zl = np.concatenate([self.rows[starts], self._anchor[starts]], -1)[:, None]
+        return (None, None, torch.from_numpy(zl.astype(np.float32)))
+
     def seg_ctx(self, starts: np.ndarray, seg_len: int) -> np.ndarray:
         return self.ctx[starts[:, None] + np.arange(seg_len)[None, :]]
 
@@ -727,6 +766,11 @@ def teacher_warps(data: "GRUData", starts: np.ndarray, seg: int, keyhole_m: np.n
 
 
 # ---------------------------------------------------------------- training
+
+def _rows_of(state: tuple | None, sl) -> tuple | None:
+    """The rows ``sl`` of a start state (:meth:`GRUData.start_state`), or None for a cold start."""
+    return None if state is None else (None, None, state[2][sl])
+
 
 def _batches(n: int, bs: int):
     for i in range(0, n, bs):
@@ -781,7 +825,7 @@ def zoom_kicks(rng: np.random.Generator, b: int, s: int, start: int, mean_kicks:
 
 def self_rollout(model, x: np.ndarray, start: int, target: np.ndarray | None = None,
                  leash_m: float = 0.005, kicks: np.ndarray | None = None,
-                 keyhole_m: np.ndarray | None = None) -> np.ndarray:
+                 keyhole_m: np.ndarray | None = None, state0: tuple | None = None) -> np.ndarray:
     """Rows (B, S, 9) whose ECM column from row ``start`` on is the model's own previous output.
 
     Rows before ``start`` keep the recorded history (they warm the state up); from
@@ -800,7 +844,7 @@ def self_rollout(model, x: np.ndarray, start: int, target: np.ndarray | None = N
     model.eval()
     with torch.no_grad():
         xt = torch.from_numpy(x.astype(np.float32))
-        raw, st = model.forward_seq_raw(xt[:, :start])
+        raw, st = model.forward_seq_raw(xt[:, :start], state0)
         prev = x[:, start - 1, 6:9] + raw[:, -1].double().numpy() * model.cfg.out_scale_m
         if kicks is not None:
             from ..camera import KEYHOLE_M
@@ -1100,7 +1144,9 @@ def train(model_name: str, data: str | Path, out: str | Path, *, seed: int = 0, 
     else:
         n_vseg = max(1, math.ceil((cfg.valid_windows or len(gva.ends)) / k_scored))
         n_vseg = min(n_vseg, max(1, math.ceil(len(gva.ends) / k_scored)))
-        xv_np, yv_np = gva.segments(np.sort(gva.sample_starts(vrng, n_vseg, seg)), seg)
+        v_starts = np.sort(gva.sample_starts(vrng, n_vseg, seg))
+        xv_np, yv_np = gva.segments(v_starts, seg)
+        sv0 = gva.start_state(model, v_starts)  # camera_anchor: the episode's anchors at each start
         xv = torch.from_numpy(xv_np.astype(np.float32))
         yv = torch.from_numpy(((yv_np - xv_np[..., 6:9]) / mcfg.out_scale_m).astype(np.float32))
         if expert:  # free-running validation: autocamera segments only (the expert is the autocamera)
@@ -1108,6 +1154,7 @@ def train(model_name: str, data: str | Path, out: str | Path, *, seed: int = 0, 
             vst = np.sort(gva.sample_starts(vrng, n_auto, seg, only_auto=True))
             xva_r, yva_r = gva.segments(vst, seg)
             cva_r = gva.seg_ctx(vst, seg)
+            sva0 = gva.start_state(model, vst)
 
     # the loss of "no change" (persistence) on the same validation targets, for scale
     valid_zero = None
@@ -1136,7 +1183,7 @@ def train(model_name: str, data: str | Path, out: str | Path, *, seed: int = 0, 
                 if model_name == "dense":
                     err = model(xv[sl]) - yv[sl]  # metres
                 else:
-                    raw, _ = model.forward_seq_raw(xv[sl])
+                    raw, _ = model.forward_seq_raw(xv[sl], _rows_of(sv0, sl))
                     err = (raw - yv[sl])[:, scored] * mcfg.out_scale_m
                 t_, c_ = loss_sum(err, cfg.loss)
                 tot += t_
@@ -1147,18 +1194,20 @@ def train(model_name: str, data: str | Path, out: str | Path, *, seed: int = 0, 
                 t_, c_ = free_run_chunks(model, None, xva_r, cva_r, mcfg.window, cfg.tbptt, keyhole, yva_r,
                                          cfg.rollout_leash_mm * 1e-3, train=False,
                                          noise_m=cfg.rollout_noise_mm * 1e-3, rng=np.random.default_rng(seed + 11),
-                                         loss_kind=cfg.loss)
+                                         loss_kind=cfg.loss, state0=sva0)
                 model.train()
                 return (1 - cfg.rollout_p) * loss + cfg.rollout_p * t_ / max(c_, 1)
             if expert:
-                xr = self_rollout(model, xva_r, mcfg.window, yva_r, cfg.rollout_leash_mm * 1e-3)
+                xr = self_rollout(model, xva_r, mcfg.window, yva_r, cfg.rollout_leash_mm * 1e-3, state0=sva0)
                 step = _expert_step(xr, yva_r, cva_r, mcfg.window, keyhole)
+                s_r = sva0
             else:
-                xr = self_rollout(model, xv_np, mcfg.window, yv_np, cfg.rollout_leash_mm * 1e-3)
+                xr = self_rollout(model, xv_np, mcfg.window, yv_np, cfg.rollout_leash_mm * 1e-3, state0=sv0)
+                s_r = sv0
                 clean = xv_np[..., 6:9]
                 step = yv_np - clean + cfg.rollout_gain * (clean - xr[..., 6:9])
             with torch.inference_mode():
-                raw, _ = model.forward_seq_raw(torch.from_numpy(xr.astype(np.float32)))
+                raw, _ = model.forward_seq_raw(torch.from_numpy(xr.astype(np.float32)), s_r)
             err = (raw.double().numpy() - step / mcfg.out_scale_m)[:, scored] * mcfg.out_scale_m
             t_, c_ = loss_sum(err, cfg.loss)
             loss = (1 - cfg.rollout_p) * loss + cfg.rollout_p * t_ / c_
@@ -1245,11 +1294,13 @@ def train(model_name: str, data: str | Path, out: str | Path, *, seed: int = 0, 
                 if rollout_batch and expert:  # the expert is the autocamera: its episodes only
                     st_b = gtr.sample_starts(rng, len(st_b), seg, only_auto=True, start_p=cfg.start_p)
                 xb_np, yb_np = gtr.segments(st_b, seg)
+                s0 = gtr.start_state(model, st_b)  # camera_anchor: the episode's anchors at each start
                 wb = torch.from_numpy(gtr.weight[st_b[:, None] + np.arange(seg)[None, :]])
                 if rollout_batch and run_mode:
                     t_, c_ = free_run_chunks(model, opt, xb_np, gtr.seg_ctx(st_b, seg), mcfg.window, cfg.tbptt,
                                              keyhole, yb_np, cfg.rollout_leash_mm * 1e-3, weight=cfg.rollout_weight,
-                                             noise_m=cfg.rollout_noise_mm * 1e-3, rng=rng, loss_kind=cfg.loss)
+                                             noise_m=cfg.rollout_noise_mm * 1e-3, rng=rng, loss_kind=cfg.loss,
+                                             state0=s0)
                     tot += t_
                     cnt += c_
                     continue
@@ -1257,7 +1308,7 @@ def train(model_name: str, data: str | Path, out: str | Path, *, seed: int = 0, 
                     kb = None if cfg.rollout_kicks <= 0 else zoom_kicks(rng, len(st_b), seg, mcfg.window,
                                                                           cfg.rollout_kicks)
                     xb_np = self_rollout(model, xb_np, mcfg.window, yb_np, cfg.rollout_leash_mm * 1e-3,
-                                         kicks=kb, keyhole_m=keyhole)
+                                         kicks=kb, keyhole_m=keyhole, state0=s0)
                     by_label = cfg.expert_weights in ("label", "zoom")
                     step = _expert_step(xb_np, yb_np, gtr.seg_ctx(st_b, seg), mcfg.window, keyhole,
                                         with_active="zoom" if cfg.expert_weights == "zoom" else by_label)
@@ -1269,7 +1320,7 @@ def train(model_name: str, data: str | Path, out: str | Path, *, seed: int = 0, 
                 elif rollout_batch:
                     # DAgger-style: the model's own history, the teacher's recorded ECM as the label
                     clean = xb_np[..., 6:9]
-                    xb_np = self_rollout(model, xb_np, mcfg.window, yb_np, cfg.rollout_leash_mm * 1e-3)
+                    xb_np = self_rollout(model, xb_np, mcfg.window, yb_np, cfg.rollout_leash_mm * 1e-3, state0=s0)
                     # label: the teacher's own step plus closing a fraction of the gap to its run
                     step = yb_np - clean + cfg.rollout_gain * (clean - xb_np[..., 6:9])
                     yb = torch.from_numpy((step / mcfg.out_scale_m).astype(np.float32))
@@ -1288,13 +1339,17 @@ def train(model_name: str, data: str | Path, out: str | Path, *, seed: int = 0, 
                             xb_np, yb_np, wn = xb_np.copy(), yb_np.copy(), wb.numpy().copy()
                             xb_np[wp], yb_np[wp], wn[wp] = xw, yw, ww
                             wb = torch.from_numpy(wn.astype(np.float32))
+                            if s0 is not None:  # warped tools: anchors from their own first row
+                                zl = s0[2].clone()
+                                zl[wp, 0] = torch.from_numpy(np.concatenate([xw[:, 0], xw[:, 0, :6]], -1).astype(np.float32))
+                                s0 = (None, None, zl)
                     # residual target from the clean history (minus the jitter): see _perturb_ecm
                     yb = torch.from_numpy(((yb_np - xb_np[..., 6:9]) / mcfg.out_scale_m).astype(np.float32))
                     xb_np, jitter = _perturb_ecm(xb_np, rng, cfg)
                     if cfg.ecm_noise_p > 0:
                         yb -= torch.from_numpy((jitter / mcfg.out_scale_m).astype(np.float32))
                 xb = torch.from_numpy(xb_np.astype(np.float32))
-                st = None
+                st = s0
                 for c0 in range(0, seg, cfg.tbptt):  # truncated BPTT, state carried over
                     c1 = min(seg, c0 + cfg.tbptt)
                     raw, st = model.forward_seq_raw(xb[:, c0:c1], st)
