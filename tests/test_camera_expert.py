@@ -665,3 +665,39 @@ def test_anchor_segments_start_from_the_episodes_anchors(clean_episode):
     for j, s0 in enumerate(starts):
         torch.testing.assert_close(got[j], want[s0:s0 + 400], rtol=0, atol=1e-5)
     assert not torch.allclose(cold, got, atol=1e-3)  # a cold start would put the anchors elsewhere
+
+
+def test_tools_frame_err_hand_worked():
+    """A camera 20 mm in along -z from the keyhole, the tools' midpoint 150 mm from it: a lateral
+    tip error is magnified 7.5x (the image-centre shift at the tools), a zoom error is kept, the
+    lever never shrinks an error and is capped."""
+    from surgkit.train.camera import TOOLS_LEVER_MAX, tools_frame_err
+
+    K = np.array([0.0, 0.0, 0.0])
+    ecm = torch.tensor([[0.0, 0.0, -0.02]])
+    tools = torch.tensor([[0.01, 0.0, -0.15, -0.01, 0.0, -0.15]])
+    lever = math.hypot(0.0, 0.15) / 0.02
+    lat = tools_frame_err(torch.tensor([[0.3, 0.0, 0.0]]), ecm, tools, K)
+    torch.testing.assert_close(lat, torch.tensor([[0.3 * lever, 0.0, 0.0]]))
+    ax = tools_frame_err(torch.tensor([[0.0, 0.0, 1.0]]), ecm, tools, K)
+    torch.testing.assert_close(ax, torch.tensor([[0.0, 0.0, 1.0]]))
+    far = tools_frame_err(torch.tensor([[0.0, 0.5, 0.0]]), torch.tensor([[0.0, 0.0, -0.2]]), tools, K)
+    torch.testing.assert_close(far, torch.tensor([[0.0, 0.5, 0.0]]))  # tools nearer than the tip: 1x
+    deep = tools_frame_err(torch.tensor([[0.1, 0.0, 0.0]]), torch.tensor([[0.0, 0.0, -0.001]]), tools, K)
+    torch.testing.assert_close(deep, torch.tensor([[0.1 * TOOLS_LEVER_MAX, 0.0, 0.0]]))
+
+
+def test_loss_frame_tools_trains_and_is_validated(synth_file, tmp_path):
+    cfg = dict(lr=1e-3, batch_size=4, windows_per_epoch=400, valid_windows=300, rollout_p=1.0,
+               rollout_label="expert-run", rollout_leash_mm=30.0, segment_len=200, rollout_weight=0.1, epochs=2)
+    mc = {"input_frame": "camera_cue", "out_axes": "camera"}
+    a = train("gru", synth_file, tmp_path / "tip", seed=3, cfg=TrainConfig(**cfg), model_config=mc)
+    b = train("gru", synth_file, tmp_path / "tools", seed=3, cfg=TrainConfig(loss_frame="tools", **cfg), model_config=mc)
+    ha = torch.load(tmp_path / "tip" / "model.pt", weights_only=False)["train_state"]
+    hb = torch.load(tmp_path / "tools" / "model.pt", weights_only=False)["train_state"]
+    assert hb["train_config"]["loss_frame"] == "tools" and math.isfinite(b["best_valid_loss"])
+    # the first step sees the same data and weights: the losses differ only through the gradients
+    assert ha["history"][0]["train_loss"] != hb["history"][0]["train_loss"]
+    code, _, err = run_cli("train", "gru", "--data", synth_file, "--out", tmp_path / "bad", "--loss-frame", "image")
+    assert code == 2 and "--loss-frame" in err and len(err.strip().splitlines()) == 1
+    assert not (tmp_path / "bad" / "model.pt").exists()

@@ -19,7 +19,7 @@ def _train(model: str, data: Path, split: Optional[str], out: Path, seed: int, l
            out_axes: str | None = None, rollout_kicks: float = 0.0, restart_p: float = 0.0,
            restart_mm: float = 20.0, warp_p: float = 0.0, decision_weight: float = 1.0,
            start_p: float = 0.0, expert_weights: str = "recording", select: str = "loss",
-           select_episodes: int = 0) -> None:
+           select_episodes: int = 0, loss_frame: str = "tip") -> None:
     import json
 
     from ..train.camera import TrainConfig, train
@@ -35,7 +35,8 @@ def _train(model: str, data: Path, split: Optional[str], out: Path, seed: int, l
                       segment_len=segment_len, loss=loss, ema=ema,
                       rollout_kicks=rollout_kicks, restart_p=restart_p, restart_mm=restart_mm,
                       warp_p=warp_p, decision_weight=decision_weight, start_p=start_p,
-                      expert_weights=expert_weights, select=select, select_episodes=select_episodes)
+                      expert_weights=expert_weights, select=select, select_episodes=select_episodes,
+                      loss_frame=loss_frame)
     mc = {}
     if model == "gru":
         mc.update({k: v for k, v in (("input_frame", input_frame), ("out_axes", out_axes)) if v is not None})
@@ -75,6 +76,7 @@ def _command(model: str, doc: str):
         expert_weights: str = typer.Option("recording", "--expert-weights", help="GRU, --rollout-label expert: which free-running rows get --active-weight: 'recording' (the recording's active frames) or 'label' (the rows where the autocamera would re-aim or zoom from the model's own camera, which is what those labels teach) or 'zoom' (only the zoom decisions: rows where the autocamera would zoom from the model's camera, or where the model's own history is zooming)."),
         select: str = typer.Option("loss", "--select", help="GRU: which validation score keeps an epoch (and counts --patience): 'loss' (the validation loss) or 'rollout' (the mean distance in mm of a free run over whole autocamera validation episodes to their recorded ECM: eval's rollout score, on validation episodes; a few seconds per epoch)."),
         select_episodes: int = typer.Option(0, "--select-episodes", min=0, help="GRU, --select rollout: most autocamera validation episodes run free per epoch (0: all)."),
+        loss_frame: str = typer.Option("tip", "--loss-frame", help="GRU: where the training loss judges an error: 'tip' (at the ECM tip, as the scores do) or 'tools' (its lateral part magnified by insertion-to-tools lever arm, up to 10x: how far the image centre moves where the tools are, which is what the autocamera's zone test reads). Reported losses stay in tip units."),
         loss: str = typer.Option("mse", "--loss", help="'mse' (the paper's) or 'euclid' (mean distance per frame, what the scores report; a median-like fit that does not hedge uncertain zoom steps into a creep)."),
         ema: float = typer.Option(0.0, "--ema", min=0.0, max=0.999999, help="Validate and keep an exponential moving average of the weights with this decay per optimizer step (e.g. 0.999); 0 = the raw weights."),
         max_minutes: float = typer.Option(0.0, "--max-minutes", help="Wall-clock budget: stop (checkpoint kept, resumable) before an epoch that would overrun it; 0 = none."),
@@ -91,7 +93,7 @@ def _command(model: str, doc: str):
                windows_per_epoch, valid_windows, ecm_noise_p, ecm_noise_mm, threads, force, input_frame, rollout_p, max_minutes, active_weight,
                rollout_leash_mm, rollout_label, lr_final, rollout_weight, init_from, tbptt, rollout_noise_mm,
                segment_len, loss, ema, out_axes, rollout_kicks, restart_p, restart_mm, warp_p, decision_weight, start_p,
-               expert_weights, select, select_episodes)
+               expert_weights, select, select_episodes, loss_frame)
 
     cmd.__doc__ = doc
     return cmd

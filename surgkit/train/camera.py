@@ -130,6 +130,10 @@ class TrainConfig:
         and leashed 6 s free runs; it does not see the drift a whole minute integrates.
     :param select_episodes: ``select='rollout'``: most autocamera validation episodes scored
         (the first in the split's order; 0: all).
+    :param loss_frame: GRU: where the training loss judges an error: ``tip`` (at the ECM tip, as
+        the scores do) or ``tools`` (its lateral part magnified by the lever arm to the tools,
+        :func:`tools_frame_err`: how far the image centre moves, which is what the zone test reads).
+        The reported and validation losses stay in tip units.
     :param max_minutes: stop after the epoch that would overrun this wall-clock budget (0: none).
     :param threads: torch CPU threads.
     """
@@ -165,6 +169,7 @@ class TrainConfig:
     ema: float = 0.0
     select: str = "loss"
     select_episodes: int = 0
+    loss_frame: str = "tip"
     max_minutes: float = 0.0
     threads: int = 1
 
@@ -532,6 +537,31 @@ def frame_loss(err, kind: str = "mse", weight=None):
     return torch.sum(weight * per) / torch.sum(weight)
 
 
+# --loss-frame tools: the most a lateral error is magnified (a camera 10 mm in, tools 150 mm out: 15x)
+TOOLS_LEVER_MAX = 10.0
+
+
+def tools_frame_err(err, ecm_m, tools_m, keyhole_m: np.ndarray, cap: float = TOOLS_LEVER_MAX):
+    """``--loss-frame tools``: an ECM tip error (..., 3) re-expressed as the error the zone test
+    sees, where the tools are. The part along the scope (zoom) is kept; the lateral part turns
+    the camera axis by lateral / insertion, which moves the view at the tools' depth by
+    lateral x L / insertion (L: keyhole to the tools' midpoint), so it is scaled by L / insertion,
+    within [1, ``cap``]. At 20 mm insertion with the tools 150 mm from the keyhole, a 0.3 mm tip
+    error is a 2 mm shift of the image centre: enough to move a tool across the inner zone's edge
+    (the autocamera zooms on that edge), yet a loss in tip millimetres barely sees it.
+    ``ecm_m`` (..., 3) the camera tip the error is judged at, ``tools_m`` (..., 6), torch tensors."""
+    import torch
+
+    K = torch.as_tensor(np.asarray(keyhole_m, np.float32), dtype=err.dtype)
+    v = ecm_m - K
+    ins = torch.linalg.norm(v, dim=-1, keepdim=True).clamp_min(1e-6)
+    u = v / ins
+    mid = 0.5 * (tools_m[..., 0:3] + tools_m[..., 3:6])
+    lever = (torch.linalg.norm(mid - K, dim=-1, keepdim=True) / ins).clamp(1.0, cap)
+    ax = (err * u).sum(-1, keepdim=True) * u
+    return ax + lever * (err - ax)
+
+
 def loss_sum(err_m, kind: str = "mse") -> tuple[float, int]:
     """(sum, count) of the reported loss of errors in metres (..., 3): squared coordinates
     (m^2, per coordinate) for ``mse``, distances (m, per frame) for ``euclid``."""
@@ -545,7 +575,7 @@ def free_run_chunks(model, opt, x: np.ndarray, ctx: np.ndarray, start: int, chun
                     keyhole: np.ndarray, target: np.ndarray | None = None, leash_m: float = 0.0,
                     weight: float = 1.0, train: bool = True, noise_m: float = 0.0,
                     rng: np.random.Generator | None = None, loss_kind: str = "mse",
-                    state0: tuple | None = None) -> tuple[float, int]:
+                    state0: tuple | None = None, loss_frame: str = "tip") -> tuple[float, int]:
     """Closed-loop training on one batch of segments (``--rollout-label expert-run``).
 
     Rows before ``start`` warm the state up on the recorded history. From there the
@@ -595,8 +625,9 @@ def free_run_chunks(model, opt, x: np.ndarray, ctx: np.ndarray, start: int, chun
                 e = e + raw[:, 0] * scale
                 outs.append(e)
             pred = torch.stack(outs, 1)
-            err = (pred - torch.from_numpy(tgt.astype(np.float32))) / scale
-            loss = frame_loss(err, loss_kind)
+            tgt_t = torch.from_numpy(tgt.astype(np.float32))
+            err = (pred - tgt_t) / scale
+            loss = frame_loss(err if loss_frame == "tip" else tools_frame_err(err, tgt_t, tools, keyhole), loss_kind)
             if train:
                 opt.zero_grad(set_to_none=True)
                 (weight * loss).backward()
@@ -1033,6 +1064,8 @@ def train(model_name: str, data: str | Path, out: str | Path, *, seed: int = 0, 
         raise SurgkitError(f"must be in [0, 1], got {cfg.start_p!r}", field="--start-p")
     if not 0.0 <= cfg.warp_p <= 1.0:
         raise SurgkitError(f"must be in [0, 1], got {cfg.warp_p!r}", field="--warp-p")
+    if cfg.loss_frame not in ("tip", "tools"):
+        raise SurgkitError(f"must be 'tip' or 'tools', got {cfg.loss_frame!r}", field="--loss-frame")
     if cfg.select not in ("loss", "rollout"):
         raise SurgkitError(f"must be 'loss' or 'rollout', got {cfg.select!r}", field="--select")
     if cfg.select == "rollout" and model_name != "gru":
@@ -1069,6 +1102,9 @@ def train(model_name: str, data: str | Path, out: str | Path, *, seed: int = 0, 
 
     rng = np.random.default_rng(seed)
     norm: dict[str, list[float]] = {}
+    from ..camera import KEYHOLE_M
+
+    keyhole_loss = keyhole if keyhole is not None else np.asarray(KEYHOLE_M, float)
 
     if model_name == "dense":
         def frames(eps):
@@ -1300,7 +1336,7 @@ def train(model_name: str, data: str | Path, out: str | Path, *, seed: int = 0, 
                     t_, c_ = free_run_chunks(model, opt, xb_np, gtr.seg_ctx(st_b, seg), mcfg.window, cfg.tbptt,
                                              keyhole, yb_np, cfg.rollout_leash_mm * 1e-3, weight=cfg.rollout_weight,
                                              noise_m=cfg.rollout_noise_mm * 1e-3, rng=rng, loss_kind=cfg.loss,
-                                             state0=s0)
+                                             state0=s0, loss_frame=cfg.loss_frame)
                     tot += t_
                     cnt += c_
                     continue
@@ -1359,7 +1395,11 @@ def train(model_name: str, data: str | Path, out: str | Path, *, seed: int = 0, 
                         continue
                     err = (raw - yb[:, c0:c1])[:, m]
                     w = wb[:, c0:c1][:, m] if cfg.active_weight != 1.0 or cfg.decision_weight != 1.0 else None
-                    loss = frame_loss(err, cfg.loss, w)  # on the scored steps, frame-weighted
+                    if cfg.loss_frame == "tools":  # judged at the camera the row reads (its ECM column)
+                        xm = xb[:, c0:c1][:, m]
+                        loss = frame_loss(tools_frame_err(err, xm[..., 6:9], xm[..., 0:6], keyhole_loss), cfg.loss, w)
+                    else:
+                        loss = frame_loss(err, cfg.loss, w)  # on the scored steps, frame-weighted
                     opt.zero_grad(set_to_none=True)
                     loss.backward()
                     opt.step()
