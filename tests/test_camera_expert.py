@@ -701,3 +701,14 @@ def test_loss_frame_tools_trains_and_is_validated(synth_file, tmp_path):
     code, _, err = run_cli("train", "gru", "--data", synth_file, "--out", tmp_path / "bad", "--loss-frame", "image")
     assert code == 2 and "--loss-frame" in err and len(err.strip().splitlines()) == 1
     assert not (tmp_path / "bad" / "model.pt").exists()
+
+
+def test_best_scores_report_the_kept_epochs_loss_under_either_selection():
+    from surgkit.train.camera import best_scores
+
+    hist = [{"epoch": 1, "valid_loss": 3.0, "valid_rollout_mm": 9.0},
+            {"epoch": 2, "valid_loss": 1.0, "valid_rollout_mm": 7.0},
+            {"epoch": 3, "valid_loss": 2.0, "valid_rollout_mm": 6.0}]
+    assert best_scores(hist, 2, 1.0, "loss") == {"best_valid_loss": 1.0}
+    # kept by the free run: epoch 3, whose loss (2.0) is not the best loss
+    assert best_scores(hist, 3, 6.0, "rollout") == {"best_valid_loss": 2.0, "best_valid_rollout_mm": 6.0}

@@ -333,7 +333,7 @@ def reproduce_summary(data_dir: str | Path = "data", t0_file: str | Path | None 
 
     from ..fileio import write_text_atomic
     from ..train import checkpoint as ckpt
-    from ..train.camera import _best_scores
+    from ..train.camera import best_scores
 
     d = Path(data_dir)
     load = lambda n: json.loads((d / n).read_text())  # noqa: E731
@@ -348,7 +348,7 @@ def reproduce_summary(data_dir: str | Path = "data", t0_file: str | Path | None 
         ts = p["train_state"]
         runs[name] = {"epochs": ts["epoch"], "best_epoch": ts["best_epoch"],
                       "loss": ts["train_config"].get("loss", "mse"),
-                      **_best_scores(ts["history"], ts["best_epoch"], ts["best"],
+                      **best_scores(ts["history"], ts["best_epoch"], ts["best"],
                                      ts["train_config"].get("select", "loss")),
                       "config": p["config"],
                       "train_config": ts["train_config"],

@@ -972,7 +972,7 @@ def _loss_mm(value: float, kind: str) -> float:
     return 1000 * math.sqrt(value * 3) if kind == "mse" else 1000 * value
 
 
-def _best_scores(history: list[dict], best_epoch: int, best: float, select: str) -> dict:
+def best_scores(history: list[dict], best_epoch: int, best: float, select: str) -> dict:
     """The kept epoch's validation loss (and, with ``--select rollout``, its free-run score)."""
     if select == "loss":
         return {"best_valid_loss": best}
@@ -1276,7 +1276,7 @@ def train(model_name: str, data: str | Path, out: str | Path, *, seed: int = 0, 
               "best_state": best_state, "train_config": asdict(cfg),
               "ema": None if ema is None else copy.deepcopy(ema)}
         extra = dict(summary_extra, best_epoch=best_epoch, loss=cfg.loss, select=cfg.select,
-                     **_best_scores(history, best_epoch, best, cfg.select),
+                     **best_scores(history, best_epoch, best, cfg.select),
                      valid_persistence_loss=valid_zero,
                      windows_per_s=history[-1]["windows_per_s"] if history else None)
         ckpt.save(model_path, model_name=model_name, config=mcfg, state_dict=best_state, data_file=data,
@@ -1431,7 +1431,7 @@ def train(model_name: str, data: str | Path, out: str | Path, *, seed: int = 0, 
         raise SurgkitError("no epochs ran (the run had already finished; raise --epochs to continue)", path=out,
                            field="--epochs")
     return {"run": str(out), "model": model_name, "epochs": history[-1]["epoch"], "best_epoch": best_epoch,
-            "loss": cfg.loss, **_best_scores(history, best_epoch, best, cfg.select), "select": cfg.select,
+            "loss": cfg.loss, **best_scores(history, best_epoch, best, cfg.select), "select": cfg.select,
             "early_stopped": bool(stopped), "out_of_time": out_of_time,
             "windows_per_s": float(np.median([h["windows_per_s"] for h in history])),
             "train_seconds": float(sum(h["seconds"] for h in history)), "split": split_name}
