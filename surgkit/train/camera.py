@@ -1015,6 +1015,7 @@ def train(model_name: str, data: str | Path, out: str | Path, *, seed: int = 0, 
     """Train ``dense`` or ``gru`` on ``data``; write ``<out>/model.pt`` and loss curves; return a summary."""
     import torch
 
+    from ..camera import KEYHOLE_M
     from ..models import registry
     from . import checkpoint as ckpt
 
@@ -1100,11 +1101,10 @@ def train(model_name: str, data: str | Path, out: str | Path, *, seed: int = 0, 
         if cfg.select_episodes > 0:
             sel_eps = sel_eps[:cfg.select_episodes]
 
+    keyhole_loss = keyhole if keyhole is not None else np.asarray(KEYHOLE_M, float)  # --loss-frame tools
+
     rng = np.random.default_rng(seed)
     norm: dict[str, list[float]] = {}
-    from ..camera import KEYHOLE_M
-
-    keyhole_loss = keyhole if keyhole is not None else np.asarray(KEYHOLE_M, float)
 
     if model_name == "dense":
         def frames(eps):
@@ -1198,18 +1198,23 @@ def train(model_name: str, data: str | Path, out: str | Path, *, seed: int = 0, 
         t_, c_ = loss_sum(yv[:, torch.from_numpy(scored)].double() * mcfg.out_scale_m, cfg.loss)
         valid_zero = t_ / c_
 
+    def judged(score):
+        """``score()`` of the weights that would be kept: the average with ``--ema`` (swapped in,
+        then the live weights put back), else the live weights."""
+        if ema is None:
+            return score()
+        live_state = copy.deepcopy(model.state_dict())
+        model.load_state_dict(ema)
+        try:
+            return score()
+        finally:
+            model.load_state_dict(live_state)
+
     def valid_loss() -> float:
         """Validation loss (MSE in m^2, or mean distance in m with ``--loss euclid``) of the averaged
         weights with ``--ema``; for a GRU trained with rollouts, the same mix of teacher-forced and
         free-running (DAgger-labelled) segments that training optimises, so selection agrees with it."""
-        if ema is None:
-            return _valid_loss()
-        live_state = copy.deepcopy(model.state_dict())
-        model.load_state_dict(ema)
-        try:
-            return _valid_loss()
-        finally:
-            model.load_state_dict(live_state)
+        return judged(_valid_loss)
 
     def _valid_loss() -> float:
         model.eval()
@@ -1252,15 +1257,7 @@ def train(model_name: str, data: str | Path, out: str | Path, *, seed: int = 0, 
 
     def valid_rollout() -> float:
         """``--select rollout``: the free-run score (mm) of the weights that would be kept."""
-        live_state = None
-        if ema is not None:
-            live_state = copy.deepcopy(model.state_dict())
-            model.load_state_dict(ema)
-        try:
-            return free_rollout_mm(model, sel_eps)[0]
-        finally:
-            if live_state is not None:
-                model.load_state_dict(live_state)
+        return judged(lambda: free_rollout_mm(model, sel_eps)[0])
 
     n_target = cfg.windows_per_epoch or n_train_total
     summary_extra = {"train_episodes": list(train_ids), "valid_episodes": list(valid_ids),
@@ -1345,10 +1342,9 @@ def train(model_name: str, data: str | Path, out: str | Path, *, seed: int = 0, 
                                                                           cfg.rollout_kicks)
                     xb_np = self_rollout(model, xb_np, mcfg.window, yb_np, cfg.rollout_leash_mm * 1e-3,
                                          kicks=kb, keyhole_m=keyhole, state0=s0)
-                    by_label = cfg.expert_weights in ("label", "zoom")
-                    step = _expert_step(xb_np, yb_np, gtr.seg_ctx(st_b, seg), mcfg.window, keyhole,
-                                        with_active="zoom" if cfg.expert_weights == "zoom" else by_label)
-                    if by_label:  # weight the free rows where the teacher acts (or zooms) from the model's pose
+                    mask = {"recording": False, "label": True, "zoom": "zoom"}[cfg.expert_weights]
+                    step = _expert_step(xb_np, yb_np, gtr.seg_ctx(st_b, seg), mcfg.window, keyhole, with_active=mask)
+                    if mask:  # weight the free rows where the teacher acts (or zooms) from the model's pose
                         step, act = step
                         wb[:, mcfg.window:] = torch.from_numpy(
                             np.where(act[:, mcfg.window:], cfg.active_weight, 1.0).astype(np.float32))
