@@ -100,7 +100,8 @@ def test_gru_camera_out_axes_step_along_the_scope():
                                              ("camera_ins", "world"), ("camera_image", "world"),
                                              ("camera_axes", "camera"), ("camera_image", "camera"),
                                              ("camera_still", "world"), ("camera_still", "camera"),
-                                             ("camera_cue", "camera"), ("camera_anchor", "camera")])
+                                             ("camera_cue", "camera"), ("camera_anchor", "camera"),
+                                             ("camera_zone", "camera")])
 def test_gru_policies_match_torch_and_are_never_blind(frame, out_axes):
     from surgkit.controllers.learned_camera import GRUPolicy
     from surgkit.models.gru import Config, Model
@@ -309,6 +310,52 @@ def test_camera_cue_frame_is_camera_axes_with_mean_depth_and_the_cue():
         whole, _ = net.forward_seq_raw(x)
         a, st = net.forward_seq_raw(x[:, :29])
         b, _ = net.forward_seq_raw(x[:, 29:], st)
+    torch.testing.assert_close(torch.cat([a, b], 1), whole, rtol=0, atol=1e-9)
+
+
+def test_camera_zone_frame_reads_the_autocameras_own_zone_measure():
+    """On a noise-free autocamera run through the servo, the zone slot is the teacher's radial fraction
+    at its own command (the servo inverted exactly), so the gate decisions agree on every still tick
+    without a re-aim; the other slots are the midpoint and insertion as camera_ins gives them, the
+    ECM's step and camera_cue's stillness cue; the means are carried across chunks."""
+    import math
+
+    from surgkit.controllers.autocamera import make, radial_fraction_fast, teacher_trace
+    from surgkit.models.gru import SERVO_A, ZONE_SCALE, Config, Model, still_cue
+    from surgkit.synth.camera import ecm_response, initial_ecm, simulate_tools
+    from surgkit.train.camera import gru_rows
+
+    tm = simulate_tools(np.random.default_rng(4), 1500)
+    p1, p2 = tm.meas1, tm.meas2
+    teacher = make()
+    tr = teacher_trace(teacher, p1, p2, initial_ecm(p1[0], p2[0], 0.1))
+    cmd = tr["cmd"]
+    assert SERVO_A == pytest.approx(math.exp(-0.5))  # the simulator's 20 ms servo at 100 Hz
+    ecm = ecm_response(cmd, np.random.default_rng(0), tau_s=0.02, noise_m=0.0, rate_hz=100.0)
+    x = torch.tensor(gru_rows(p1, p2, ecm), dtype=torch.float64)[None]
+    net = Model(Config(input_frame="camera_zone", out_axes="camera")).double()
+    f = net.features(x)[0].numpy()
+    k = teacher.k
+    # row t (t >= 2) holds ecm(t-1) and ecm(t-2): the implied command is cmd(t-1); the teacher's tick t
+    # measures the zone from insertion(t-1) along its aim after tick t's re-aim (the same when none)
+    ok = [t for t in range(2, len(cmd)) if tr["still"][t] and not tr["reaim"][t]]
+    assert len(ok) > 50
+    for t in ok:
+        c = cmd[t - 1]
+        u = (c - k) / np.linalg.norm(c - k)
+        r = max(radial_fraction_fast(*p1[t], *c, *u, teacher._fxw), radial_fraction_fast(*p2[t], *c, *u, teacher._fxw))
+        assert f[t, 4] * ZONE_SCALE == pytest.approx(min(r, 1.0), abs=1e-6)  # the keyhole buffer is float32
+        gate = lambda v: 1 if v < teacher.inner else (-1 if v > teacher.outer else 0)  # noqa: E731
+        assert gate(f[t, 4] * ZONE_SCALE) == gate(r)
+    ins = Model(Config(input_frame="camera_ins")).double().features(x)[0].numpy()
+    np.testing.assert_allclose(f[:, [0, 1, 2, 3]], ins[:, [0, 1, 2, 5]], rtol=0, atol=1e-12)
+    np.testing.assert_allclose(f[:, 5:8], ins[:, 6:9], rtol=0, atol=1e-12)
+    np.testing.assert_allclose(f[:, 8:9], still_cue(x[..., 0:6])[0][0].numpy(), rtol=0, atol=1e-12)
+    with torch.no_grad():
+        net.dense_4.weight.normal_(0, 0.3)
+        whole, _ = net.forward_seq_raw(x[:, :90])
+        a, st = net.forward_seq_raw(x[:, :41])
+        b, _ = net.forward_seq_raw(x[:, 41:90], st)
     torch.testing.assert_close(torch.cat([a, b], 1), whole, rtol=0, atol=1e-9)
 
 

@@ -30,7 +30,8 @@ import numpy as np
 from ..errors import SurgkitError
 from ..camera import ECM_INSERTION_RANGE_M, KEYHOLE_M
 from ..models.gru import (CAMERA_FRAMES, IMAGE_FX_OVER_W, IMAGE_MIN_DEPTH_M, IMAGE_SCALE, REL_SCALE_M,  # noqa: E501
-                          SPEED_SCALE_M, STEP_SCALE_M, STILL_ALPHA, STILL_SCALE_M, ANCHOR_M)
+                          SPEED_SCALE_M, STEP_SCALE_M, STILL_ALPHA, STILL_SCALE_M, ANCHOR_M, SERVO_A, ZONE_MAX,
+                          ZONE_SCALE)
 
 
 def _obs_xyz(obs: dict, key: str) -> np.ndarray:
@@ -196,7 +197,7 @@ class GRUPolicy:
                 f[:] = (k * c1[0] / z1c, k * c1[1] / z1c, k * c2[0] / z2c, k * c2[1] / z2c,
                         0.5 * (c1[2] + c2[2]) / REL_SCALE_M, v, d[0] * s, d[1] * s, d[2] * s)
                 return f
-            if self.frame in ("camera_still", "camera_cue", "camera_anchor"):
+            if self.frame in ("camera_still", "camera_cue", "camera_anchor", "camera_zone"):
                 # surgkit.models.gru.still_cue / anchor_cue, on plain floats (_mean_t: means or anchors)
                 m = self._mean_t if self._mean_t is not None else [x1, y1, z1, x2, y2, z2]
                 t = (x1, y1, z1, x2, y2, z2)
@@ -207,6 +208,14 @@ class GRUPolicy:
                     self._mean_t = list(t[:3] if n1 > ANCHOR_M else m[:3]) + list(t[3:] if n2 > ANCHOR_M else m[3:])
                 else:
                     self._mean_t = [m[i] + STILL_ALPHA * dv[i] for i in range(6)]
+                if self.frame == "camera_zone":
+                    m3 = rot((0.5 * (a[0] + b[0]), 0.5 * (a[1] + b[1]), 0.5 * (a[2] + b[2])))
+                    d, r, s = rot(d), 1.0 / REL_SCALE_M, 1.0 / STEP_SCALE_M
+                    zone = self._zone(x1, y1, z1, x2, y2, z2, (ex - SERVO_A * px) / (1.0 - SERVO_A),
+                                      (ey - SERVO_A * py) / (1.0 - SERVO_A), (ez - SERVO_A * pz) / (1.0 - SERVO_A))
+                    f[:] = (m3[0] * r, m3[1] * r, m3[2] * r, nz * r, zone, d[0] * s, d[1] * s, d[2] * s,
+                            cue / STILL_SCALE_M)
+                    return f
                 c1, c2, d = rot(a), rot(b), rot(d)
                 r, s = 1.0 / REL_SCALE_M, 1.0 / STEP_SCALE_M
                 if self.frame == "camera_still":
@@ -227,6 +236,24 @@ class GRUPolicy:
         r, s = 1.0 / REL_SCALE_M, 1.0 / STEP_SCALE_M
         f[:] = (a[0] * r, a[1] * r, a[2] * r, b[0] * r, b[1] * r, b[2] * r, d[0] * s, d[1] * s, d[2] * s)
         return f
+
+    def _zone(self, x1, y1, z1, x2, y2, z2, cx, cy, cz) -> float:
+        """``surgkit.models.gru.zone_measure`` on plain floats: the farther tool's radial fraction from a
+        camera at c looking from the keyhole, in units of ZONE_SCALE, capped at ZONE_MAX."""
+        ux, uy, uz = cx - self._kx, cy - self._ky, cz - self._kz
+        n = math.sqrt(ux * ux + uy * uy + uz * uz) or 1e-9
+        ux, uy, uz = ux / n, uy / n, uz / n
+        r = 0.0
+        for px, py, pz in ((x1, y1, z1), (x2, y2, z2)):
+            vx, vy, vz = px - cx, py - cy, pz - cz
+            z = vx * ux + vy * uy + vz * uz
+            if z > IMAGE_MIN_DEPTH_M:
+                lx, ly, lz = vx - z * ux, vy - z * uy, vz - z * uz
+                ri = min(IMAGE_FX_OVER_W * math.sqrt(lx * lx + ly * ly + lz * lz) / z, ZONE_MAX)
+            else:
+                ri = ZONE_MAX
+            r = max(r, ri)
+        return r / ZONE_SCALE
 
     def _axes(self, ex: float, ey: float, ez: float):
         """Insertion and the endoscope's axes (x, y, z world unit vectors) at ECM tip ``e``

@@ -71,7 +71,8 @@ def _from_endoscope_axes(kz: "torch.Tensor", v: "torch.Tensor") -> "torch.Tensor
     return v[..., 0:1] * xa + v[..., 1:2] * ya + v[..., 2:3] * z
 
 
-CAMERA_FRAMES = ("camera_axes", "camera_ins", "camera_image", "camera_still", "camera_cue", "camera_anchor")
+CAMERA_FRAMES = ("camera_axes", "camera_ins", "camera_image", "camera_still", "camera_cue", "camera_anchor",
+                 "camera_zone")
 FRAMES = ("absolute", "camera") + CAMERA_FRAMES
 
 
@@ -117,6 +118,15 @@ STILL_SCALE_M = 1e-3
 # camera_anchor frame: each tool's anchor, where it last came to rest; it moves to the tool when the
 # tool gets farther than this from it (the published autocamera's stationarity test, ~1 mm)
 ANCHOR_M = 1e-3
+# camera_zone frame: the autocamera's zone measure (the farther tool's radial fraction, px / image
+# width) in units of its inner zone (0.1), capped so a tool behind the camera stays finite, and taken
+# at the camera pose the ECM history implies was commanded: the recorded tip lags the command through
+# the ECM servo e(k) = a e(k-1) + (1 - a) c(k), a = exp(-dt / tau) with the simulator's tau = 20 ms at
+# 100 Hz (docs/CAMERA_SIM.md), and a zoom at 1 mm per tick leaves the tip 1.5 mm behind, a 1.5 % shift
+# of the zone test at 10 cm
+ZONE_SCALE = 0.1
+ZONE_MAX = 1.0
+SERVO_A = float(np.exp(-1.0 / (0.02 * 100.0)))
 
 
 def still_cue(tools: torch.Tensor, mean: torch.Tensor | None = None) -> tuple[torch.Tensor, torch.Tensor]:
@@ -159,6 +169,24 @@ def anchor_cue(tools: torch.Tensor, anchor: torch.Tensor | None = None) -> tuple
         a = torch.cat([torch.where(d1 > ANCHOR_M, p[..., 0:3], a[..., 0:3]),
                        torch.where(d2 > ANCHOR_M, p[..., 3:6], a[..., 3:6])], -1)
     return torch.stack(out, 1) / STILL_SCALE_M, a  # (B, T, 1)
+
+
+def zone_measure(p1: torch.Tensor, p2: torch.Tensor, cam: torch.Tensor, keyhole: torch.Tensor) -> torch.Tensor:
+    """The autocamera's zone measure for a camera at ``cam`` looking from ``keyhole`` through it:
+    the larger of the two tools' radial fractions (``radial_fraction_fast``: lateral offset over
+    depth, times fx / width), in units of ZONE_SCALE and capped at ZONE_MAX / ZONE_SCALE (a tool
+    at or behind the camera plane reads the cap). Shapes (..., 3) -> (..., 1)."""
+    u = cam - keyhole
+    u = u / torch.linalg.norm(u, dim=-1, keepdim=True).clamp_min(1e-9)
+    r = None
+    for p in (p1, p2):
+        v = p - cam
+        z = (v * u).sum(-1, keepdim=True)
+        lat = torch.linalg.norm(v - z * u, dim=-1, keepdim=True)
+        ri = torch.where(z > IMAGE_MIN_DEPTH_M, IMAGE_FX_OVER_W * lat / z.clamp_min(IMAGE_MIN_DEPTH_M),
+                         torch.full_like(z, ZONE_MAX)).clamp_max(ZONE_MAX)
+        r = ri if r is None else torch.maximum(r, ri)
+    return r / ZONE_SCALE
 
 
 class Model(nn.Module):
@@ -228,6 +256,17 @@ class Model(nn.Module):
             v2 = torch.linalg.norm(x[..., 3:6] - prev[..., 3:6], dim=-1, keepdim=True)
             speed = torch.maximum(v1, v2) / SPEED_SCALE_M
             return torch.cat([img[0], img[1], zmid, speed, rot(de) / STEP_SCALE_M], -1), x[:, -1:]
+        elif self.cfg.input_frame == "camera_zone":
+            # exactly what the autocamera's rule reads, nine numbers: the tools' midpoint (its aim),
+            # the insertion (the lever arm of a re-aim and the insertion clamp), the zone measure
+            # (its zoom gate, per tool depth: camera_cue's mean depth flips 4 % of the gate decisions),
+            # the ECM's step (the servo's state) and the stillness cue (its timers)
+            rot, ins = _endoscope_axes(e - self._keyhole)
+            cue, m = still_cue(x[..., 0:6], None if x_prev is None or x_prev.shape[-1] < 15 else x_prev[..., 9:15])
+            zone = zone_measure(x[..., 0:3], x[..., 3:6], (e - SERVO_A * prev[..., 6:9]) / (1.0 - SERVO_A),
+                                self._keyhole)
+            f = torch.cat([rot(0.5 * (r1 + r2)) / REL_SCALE_M, ins / REL_SCALE_M, zone, rot(de) / STEP_SCALE_M, cue], -1)
+            return f, torch.cat([x[:, -1:], m], -1)
         elif self.cfg.input_frame in ("camera_still", "camera_cue", "camera_anchor"):
             rot, _ = _endoscope_axes(e - self._keyhole)
             m0 = None if x_prev is None or x_prev.shape[-1] < 15 else x_prev[..., 9:15]
