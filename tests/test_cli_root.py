@@ -1,6 +1,8 @@
 import subprocess
 import sys
 
+import pytest
+
 from conftest import run_cli
 
 from surgkit import __version__
@@ -31,3 +33,19 @@ def test_unknown_command_and_metric_exit_2():
     assert code == 2
     code, _, err = run_cli("eval", "--metric", "nope", "--checkpoint", "x", "--data", "y")
     assert code == 2 and "unknown metric" in err and "\n" == err[-1] and err.count("\n") == 1
+
+
+@pytest.mark.parametrize("args,needle", [
+    (["train", "gru", "--data", "x.h5", "--out", "OUT", "--start-p", "1.5"], "'--start-p'"),
+    (["train", "gru", "--data", "x.h5", "--out", "OUT", "--select-episodes", "-1"], "'--select-episodes'"),
+    (["train", "gru", "--data", "x.h5", "--out", "OUT", "--no-such-flag"], "--no-such-flag"),
+    (["train", "gru", "--out", "OUT"], "'--data'"),
+    (["no-such-command"], "no-such-command"),
+])
+def test_usage_errors_are_one_line_with_exit_2_and_write_nothing(tmp_path, args, needle):
+    out = tmp_path / "run"
+    code, stdout, stderr = run_cli(*[str(out) if a == "OUT" else a for a in args])
+    assert code == 2 and stdout == ""
+    lines = stderr.strip().splitlines()
+    assert len(lines) == 1 and lines[0].startswith("error: surgkit") and needle in lines[0], stderr
+    assert not out.exists()

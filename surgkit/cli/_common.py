@@ -34,8 +34,11 @@ def run_cli(app: typer.Typer, argv: Sequence[str]) -> None:
         sys.exit(1)
     except Exception as e:
         # Usage errors from click (typer vendors it, so match by shape, not by import).
-        if hasattr(e, "show") and hasattr(e, "exit_code"):
-            e.show()
+        # One line, like every other user error: which command, which option, what is wrong.
+        if hasattr(e, "format_message") and hasattr(e, "exit_code"):
+            ctx = getattr(e, "ctx", None)
+            where = getattr(ctx, "command_path", None) or "surgkit"
+            print(f"error: {where}: {e.format_message()} (see '{where} --help')", file=sys.stderr)
             sys.exit(int(e.exit_code) or 2)
         raise
 
