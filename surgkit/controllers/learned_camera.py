@@ -31,7 +31,7 @@ from ..errors import SurgkitError
 from ..camera import ECM_INSERTION_RANGE_M, KEYHOLE_M
 from ..models.gru import (CAMERA_FRAMES, IMAGE_FX_OVER_W, IMAGE_MIN_DEPTH_M, IMAGE_SCALE, REL_SCALE_M,  # noqa: E501
                           SPEED_SCALE_M, STEP_SCALE_M, STILL_ALPHA, STILL_SCALE_M, ANCHOR_M, SERVO_A, ZONE_MAX,
-                          ZONE_SCALE)
+                          ZONE_SCALE, COLD_CUE_M)
 
 
 def _obs_xyz(obs: dict, key: str) -> np.ndarray:
@@ -334,7 +334,18 @@ class GRUPolicy:
         ex, ey, ez = float(ecm_prev[0]), float(ecm_prev[1]), float(ecm_prev[2])
         if self.mode == "streaming":
             f = self._features(x1, y1, z1, x2, y2, z2, ex, ey, ez)
-            for _ in range(self.cfg.window if not self._started else 1):  # prime with the first row
+            if not self._started:  # prime with the first row
+                if self.frame == "camera_zone":  # its priming copies read as moving (models.gru.padding_rows)
+                    cue = f[8]
+                    f[8] = COLD_CUE_M / STILL_SCALE_M
+                    for _ in range(self.cfg.window - 1):
+                        self._advance(f)
+                    f[8] = cue
+                    self._advance(f)
+                else:
+                    for _ in range(self.cfg.window):
+                        self._advance(f)
+            else:
                 self._advance(f)
             raw = self._head(self._h1)
         else:

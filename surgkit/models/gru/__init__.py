@@ -125,6 +125,11 @@ ANCHOR_M = 1e-3
 # 100 Hz (docs/CAMERA_SIM.md), and a zoom at 1 mm per tick leaves the tip 1.5 mm behind, a 1.5 % shift
 # of the zone test at 10 cm
 ZONE_SCALE = 0.1
+# camera_zone frame at a cold start: the policies prime the GRU with copies of the first row, which
+# in the stillness slot would read as tools still for the whole window, while the autocamera counts
+# its 0.3 s from the first tick ("as if each tool had just come to rest there"). The copies before
+# the first real row therefore read this cue, above the 1 mm stationarity test: moving, then still.
+COLD_CUE_M = 2e-3
 ZONE_MAX = 1.0
 SERVO_A = float(np.exp(-1.0 / (0.02 * 100.0)))
 
@@ -169,6 +174,16 @@ def anchor_cue(tools: torch.Tensor, anchor: torch.Tensor | None = None) -> tuple
         a = torch.cat([torch.where(d1 > ANCHOR_M, p[..., 0:3], a[..., 0:3]),
                        torch.where(d2 > ANCHOR_M, p[..., 3:6], a[..., 3:6])], -1)
     return torch.stack(out, 1) / STILL_SCALE_M, a  # (B, T, 1)
+
+
+def padding_rows(x: torch.Tensor) -> torch.Tensor:
+    """(B, T, 1) bool: the rows of a sequence's start that are copies of its first row *and* are
+    followed by another copy, i.e. the priming a policy puts before the first real row (49 copies
+    at a cold start). Recorded rows never repeat exactly (the sensors' noise), so a sequence cut
+    from a recording has none."""
+    same = (x == x[:, :1]).all(-1, keepdim=True)
+    lead = torch.cumprod(same.to(torch.int8), 1).bool()  # the leading run of copies
+    return torch.cat([lead[:, 1:], torch.zeros_like(lead[:, :1])], 1)
 
 
 def zone_measure(p1: torch.Tensor, p2: torch.Tensor, cam: torch.Tensor, keyhole: torch.Tensor) -> torch.Tensor:
@@ -263,6 +278,8 @@ class Model(nn.Module):
             # the ECM's step (the servo's state) and the stillness cue (its timers)
             rot, ins = _endoscope_axes(e - self._keyhole)
             cue, m = still_cue(x[..., 0:6], None if x_prev is None or x_prev.shape[-1] < 15 else x_prev[..., 9:15])
+            if x_prev is None:
+                cue = torch.where(padding_rows(x), torch.full_like(cue, COLD_CUE_M / STILL_SCALE_M), cue)
             zone = zone_measure(x[..., 0:3], x[..., 3:6], (e - SERVO_A * prev[..., 6:9]) / (1.0 - SERVO_A),
                                 self._keyhole)
             f = torch.cat([rot(0.5 * (r1 + r2)) / REL_SCALE_M, ins / REL_SCALE_M, zone, rot(de) / STEP_SCALE_M, cue], -1)
