@@ -359,6 +359,33 @@ def test_camera_zone_frame_reads_the_autocameras_own_zone_measure():
     torch.testing.assert_close(torch.cat([a, b], 1), whole, rtol=0, atol=1e-9)
 
 
+def test_camera_zone_cold_start_primes_as_moving_then_still():
+    """A policy's cold start primes the GRU with 49 copies of the first row. In camera_zone's stillness
+    slot those copies read COLD_CUE_M (moving), and the first real row reads 0 (the tools have just come
+    to rest, as the autocamera's timers assume); rows cut from a recording, and any chunk that carries
+    state, are untouched."""
+    from surgkit.models.gru import COLD_CUE_M, STILL_SCALE_M, Config, Model, padding_rows, still_cue
+    from surgkit.train.camera import gru_rows
+
+    ep = stand_in_episodes(1, 120, seed=2)[0]
+    rows = torch.tensor(gru_rows(ep.streams["psm1_tip_m"], ep.streams["psm2_tip_m"], ep.streams["ecm_tip_m"]),
+                        dtype=torch.float64)[None]
+    padded = torch.cat([rows[:, :1].expand(-1, 49, -1), rows], 1)
+    pad = padding_rows(padded)[0, :, 0]
+    assert pad[:49].all() and not pad[49:].any()
+    assert not padding_rows(rows).any()
+    net = Model(Config(input_frame="camera_zone", out_axes="camera")).double()
+    f = net.features(padded)[0, :, 8]
+    assert torch.all(f[:49] == COLD_CUE_M / STILL_SCALE_M) and float(f[49]) == 0.0
+    # the real rows' features do not depend on the priming before them, apart from the cue's mean
+    torch.testing.assert_close(net.features(padded)[0, 49:, :8], net.features(rows)[0, :, :8], rtol=0, atol=1e-12)
+    # a continuation chunk made of copies (a frozen recording) is not re-read as a cold start
+    _, carried = net._features(rows)
+    frozen = rows[:, -1:].expand(-1, 10, -1)
+    torch.testing.assert_close(net._features(frozen, carried)[0][..., 8:9], still_cue(frozen[..., 0:6], carried[..., 9:15])[0],
+                               rtol=0, atol=1e-12)
+
+
 def test_anchor_cue_hand_worked_matches_the_teachers_timer_and_is_carried():
     from surgkit.controllers.autocamera import AutoCamera
     from surgkit.models.gru import ANCHOR_M, Config, Model, anchor_cue
