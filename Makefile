@@ -68,6 +68,7 @@ reproduce-closed-loop: venv
 CAM_BENCH := data/camera_bench.h5
 CAM_SEED1 := data/camera_bench_seed1.h5
 CAM_RUNS := checkpoints/reproduce-camera
+CAM_SEEDS := 0 1
 reproduce-camera: venv
 	mkdir -p data $(CAM_RUNS)
 	date +%s > data/.reproduce_camera_t0
@@ -75,20 +76,31 @@ reproduce-camera: venv
 	$(SURGKIT) synth camera -o $(CAM_SEED1) --minutes 30 --seed 1 --force > data/reproduce_camera_synth_seed1.json
 	$(SURGKIT) train dense --data $(CAM_BENCH) --out $(CAM_RUNS)/dense --seed 0 --lr 1e-3 --batch-size 256 \
 		--normalize --epochs 4 --windows-per-epoch 250000 --valid-windows 50000 --max-minutes 4 --force
-	# GRU stage 1: teacher forcing + one-step expert (DAgger) labels, lr decayed 1e-3 -> 5e-5, the camera_cue
-	# frame (endoscope axes + a stillness cue), the step in endoscope axes, mean-distance loss, averaged weights
-	# (9-17 min; the epoch count ends it, the 15-minute cap only on a slower machine)
-	$(SURGKIT) train gru --data $(CAM_BENCH) --out $(CAM_RUNS)/gru_stage1 --seed 0 --lr 1e-3 --lr-final 5e-5 \
-		--batch-size 16 --normalize --input-frame camera_cue --out-axes camera --loss euclid --ema 0.999 \
-		--rollout-label expert --rollout-p 0.5 --rollout-leash-mm 30 --active-weight 20 --epochs 24 \
-		--windows-per-epoch 250000 --valid-windows 30000 --patience 30 --max-minutes 15 --force
-	# GRU stage 2: a gentle closed-loop fine-tune against the autocamera's own runs, MSE, lr 1e-4 -> 1e-5 over
-	# 36 epochs (~20 min; the 24-minute cap only on a slower machine)
-	$(SURGKIT) train gru --data $(CAM_BENCH) --out $(CAM_RUNS)/gru --init-from $(CAM_RUNS)/gru_stage1 --seed 0 \
-		--lr 1e-4 --lr-final 1e-5 --batch-size 16 --normalize --rollout-label expert-run --rollout-p 0.5 \
-		--rollout-weight 0.02 --rollout-noise-mm 0.02 --tbptt 100 --rollout-leash-mm 30 --active-weight 20 \
-		--ema 0.999 --epochs 36 --windows-per-epoch 250000 --valid-windows 30000 --patience 30 \
-		--max-minutes 24 --force
+	# GRU stage 1, at seeds 0 and 1 side by side (one core each; logs in $(CAM_RUNS)/*.log): teacher forcing +
+	# one-step expert (DAgger) labels, lr decayed 1e-3 -> 5e-5, the camera_zone frame (what the autocamera reads:
+	# midpoint, insertion, zone measure, ECM step, stillness cue), the step in endoscope axes, mean-distance loss,
+	# averaged weights, 10 % of segments from an episode's cold start (8-10 min; the 15-minute cap only on a slower machine)
+	rm -rf $(CAM_RUNS)/gru_stage1
+	pids=; for s in $(CAM_SEEDS); do \
+	  $(SURGKIT) train gru --data $(CAM_BENCH) --out $(CAM_RUNS)/gru_stage1_seed$$s --seed $$s --lr 1e-3 --lr-final 5e-5 \
+	    --batch-size 16 --normalize --input-frame camera_zone --out-axes camera --loss euclid --ema 0.999 \
+	    --rollout-label expert --rollout-p 0.5 --rollout-leash-mm 30 --active-weight 20 --start-p 0.1 --epochs 24 \
+	    --windows-per-epoch 250000 --valid-windows 30000 --patience 30 --max-minutes 15 --force \
+	    > $(CAM_RUNS)/gru_stage1_seed$$s.log 2>&1 & pids="$$pids $$!"; \
+	done; for p in $$pids; do wait $$p || { tail -n 3 $(CAM_RUNS)/gru_stage1_seed*.log; exit 1; }; done
+	# GRU stage 2 for each seed: a gentle closed-loop fine-tune against the autocamera's own runs, MSE,
+	# lr 1e-4 -> 1e-5 over 36 epochs (~20 min; the 24-minute cap only on a slower machine)
+	pids=; for s in $(CAM_SEEDS); do \
+	  $(SURGKIT) train gru --data $(CAM_BENCH) --out $(CAM_RUNS)/gru_seed$$s --init-from $(CAM_RUNS)/gru_stage1_seed$$s \
+	    --seed $$s --lr 1e-4 --lr-final 1e-5 --batch-size 16 --normalize --rollout-label expert-run --rollout-p 0.5 \
+	    --rollout-weight 0.02 --rollout-noise-mm 0.02 --tbptt 100 --rollout-leash-mm 30 --active-weight 20 \
+	    --start-p 0.1 --ema 0.999 --epochs 36 --windows-per-epoch 250000 --valid-windows 30000 --patience 30 \
+	    --max-minutes 24 --force > $(CAM_RUNS)/gru_seed$$s.log 2>&1 & pids="$$pids $$!"; \
+	done; for p in $$pids; do wait $$p || { tail -n 3 $(CAM_RUNS)/gru_seed*.log; exit 1; }; done
+	# keep the seed whose free run over the validation split's autocamera episodes stays closest to the
+	# recording (validation data only; the test episodes and the seed-1 file are not looked at)
+	$(SURGKIT) train pick $(foreach s,$(CAM_SEEDS),$(CAM_RUNS)/gru_seed$(s)) --data $(CAM_BENCH) --out $(CAM_RUNS)/gru \
+		--json-out data/reproduce_camera_pick.json --force
 	$(SURGKIT) eval --metric euclid --checkpoint $(CAM_RUNS)/dense --data $(CAM_BENCH) --split test \
 		--json-out data/reproduce_camera_dense_test.json --force
 	$(SURGKIT) eval --metric euclid --checkpoint $(CAM_RUNS)/dense --data $(CAM_SEED1) \

@@ -712,3 +712,46 @@ def test_best_scores_report_the_kept_epochs_loss_under_either_selection():
     assert best_scores(hist, 2, 1.0, "loss") == {"best_valid_loss": 1.0}
     # kept by the free run: epoch 3, whose loss (2.0) is not the best loss
     assert best_scores(hist, 3, 6.0, "rollout") == {"best_valid_loss": 2.0, "best_valid_rollout_mm": 6.0}
+
+
+def test_pick_keeps_the_run_with_the_best_validation_free_run(synth_file, tmp_path):
+    """`surgkit train pick` scores every run's free run on its own validation autocamera episodes, keeps the
+    lowest (recomputed here), copies that run with pick.json beside it, and refuses what it cannot compare."""
+    import json
+    from pathlib import Path
+
+    from surgkit.train import checkpoint as ckpt
+    from surgkit.train.camera import free_rollout_mm, load_episodes
+
+    cfg = dict(lr=3e-3, batch_size=4, windows_per_epoch=300, valid_windows=200, rollout_p=0.0, segment_len=200,
+               normalize=True, epochs=1)
+    mc = {"input_frame": "camera_zone", "out_axes": "camera"}
+    runs = [tmp_path / f"s{s}" for s in (0, 1)]
+    for s, r in zip((0, 1), runs):
+        train("gru", synth_file, r, seed=s, cfg=TrainConfig(**cfg), model_config=mc)
+    out, js = tmp_path / "best", tmp_path / "pick.json"
+    code, stdout, err = run_cli("train", "pick", *runs, "--data", synth_file, "--out", out, "--json-out", js)
+    assert code == 0, err
+    rec = json.loads(stdout)
+    assert json.loads(js.read_text()) == rec == json.loads((out / "pick.json").read_text())
+    payload = ckpt.load(runs[0])
+    eps = [e for e in load_episodes(synth_file, payload["extra"]["valid_episodes"]) if e.operator == "autocamera"]
+    mine = {}
+    for r in runs:
+        _, m = ckpt.build_model(ckpt.load(r))
+        mine[str(r)] = free_rollout_mm(m, eps)[0]
+    assert rec["valid_rollout_mm"] == pytest.approx(mine, rel=1e-9) and rec["episodes"] == len(eps) > 0
+    assert rec["picked"] == min(mine, key=mine.get) and rec["n"] == sum(e.n for e in eps)
+    assert (out / "model.pt").read_bytes() == (Path(rec["picked"]) / "model.pt").read_bytes()
+    # an existing output needs --force; a run trained on other validation episodes cannot be compared
+    code, _, err = run_cli("train", "pick", *runs, "--data", synth_file, "--out", out)
+    assert code == 2 and "--force" in err and len(err.strip().splitlines()) == 1
+    other = tmp_path / "other"
+    p = ckpt.load(runs[1])
+    p["extra"]["valid_episodes"] = p["extra"]["valid_episodes"][:-1]
+    other.mkdir()
+    torch.save({k: v for k, v in p.items() if k != "path"}, other / "model.pt")
+    code, _, err = run_cli("train", "pick", runs[0], other, "--data", synth_file, "--out", tmp_path / "x")
+    assert code == 2 and "valid_episodes" in err and not (tmp_path / "x").exists()
+    code, _, err = run_cli("train", "pick", runs[0], tmp_path / "nothing", "--data", synth_file, "--out", tmp_path / "x")
+    assert code == 2 and "nothing" in err and not (tmp_path / "x").exists()

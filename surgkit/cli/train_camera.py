@@ -101,3 +101,30 @@ def _command(model: str, doc: str):
 
 app.command("dense")(_command("dense", "Train seed 000's dense camera network (tools at t -> ECM at t)."))
 app.command("gru")(_command("gru", "Train seed 000's GRU camera network (50x9 history -> ECM at t, residual)."))
+
+
+@app.command("pick")
+def pick(
+    runs: List[Path] = typer.Argument(..., help="GRU run directories (from 'surgkit train gru') that share a validation split."),
+    data: Path = typer.Option(..., "--data", "-d", help="The HDF5 file the runs were trained on (their validation episodes are read from it)."),
+    out: Path = typer.Option(..., "--out", "-o", help="Folder to copy the kept run to (with pick.json, every run's score)."),
+    json_out: Optional[Path] = typer.Option(None, "--json-out", help="Also write the scores and the pick as JSON here."),
+    force: bool = typer.Option(False, "--force", help="Replace an existing --out folder or --json-out file."),
+) -> None:
+    """Keep the GRU run whose free run over the validation episodes stays closest to the recording.
+
+    Each run drives the camera from its own outputs over every autocamera episode of its validation split
+    (eval's rollout score, on validation data), and the lowest mean distance wins. Prints the scores as JSON.
+    """
+    import json
+
+    from ..fileio import check_output, write_text_atomic
+    from ..train.camera import pick_by_free_run
+
+    if json_out is not None:
+        check_output(json_out, force)
+    rec = pick_by_free_run(runs, data, out, force=force)
+    text = json.dumps(rec, indent=2)
+    if json_out is not None:
+        write_text_atomic(json_out, text + "\n", force=force)
+    typer.echo(text)

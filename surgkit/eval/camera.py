@@ -342,8 +342,9 @@ def reproduce_summary(data_dir: str | Path = "data", t0_file: str | Path | None 
     lat = load("reproduce_camera_latency.json")
     runs = {}
     run_dir = Path("checkpoints/reproduce-camera")
-    stage1 = ["gru_stage1"] if (run_dir / "gru_stage1" / "model.pt").exists() else []  # two-stage GRU recipe
-    for name in ["dense", *stage1, "gru"]:
+    # dense, the GRU's stages and seeds (gru_stage1[_seedS], gru_seedS; whatever the recipe left), the kept gru
+    extra = sorted(q.name for q in run_dir.glob("gru_*") if (q / "model.pt").exists())
+    for name in ["dense", *extra, "gru"]:
         p = ckpt.load(run_dir / name, expect_model=name.split("_")[0])
         ts = p["train_state"]
         runs[name] = {"epochs": ts["epoch"], "best_epoch": ts["best_epoch"],
@@ -386,6 +387,8 @@ def reproduce_summary(data_dir: str | Path = "data", t0_file: str | Path | None 
         "files": {k: str(d / f"reproduce_camera_{k}.json") for k in ("gru_test", "gru_seed1", "dense_test",
                                                                       "dense_seed1", "latency")},
     }
+    if (d / "reproduce_camera_pick.json").exists():  # which seed's GRU was kept, by its validation free run
+        rep["gru_pick"] = load("reproduce_camera_pick.json")
     if t0_file is not None and Path(t0_file).exists():
         rep["wall_s"] = round(time.time() - float(Path(t0_file).read_text().strip()), 1)
     write_text_atomic(out, json.dumps(rep, indent=2, default=float) + "\n")

@@ -46,6 +46,7 @@ from __future__ import annotations
 
 import copy
 import functools
+import json
 import math
 import time
 from dataclasses import asdict, dataclass, field
@@ -1431,3 +1432,75 @@ def train(model_name: str, data: str | Path, out: str | Path, *, seed: int = 0, 
             "early_stopped": bool(stopped), "out_of_time": out_of_time,
             "windows_per_s": float(np.median([h["windows_per_s"] for h in history])),
             "train_seconds": float(sum(h["seconds"] for h in history)), "split": split_name}
+
+
+def pick_by_free_run(runs: Sequence[str | Path], data: str | Path, out: str | Path, *,
+                     force: bool = False) -> dict[str, Any]:
+    """Keep the GRU run whose free run over its validation episodes stays closest to the recording.
+
+    Every run is scored by :func:`free_rollout_mm` on the autocamera episodes of the validation split
+    stored in its checkpoint (``extra.valid_episodes``), read from ``data``. The runs must share those
+    episodes, so the scores compare like with like, and only validation data is looked at: this is
+    model selection, as early stopping is. The winner's run directory is copied to ``out`` (a
+    temporary folder renamed into place; an existing ``out`` only with ``force``), with ``pick.json``
+    beside its checkpoint recording every score. Returns that record.
+    """
+    import os
+    import shutil
+    import tempfile
+
+    import torch
+
+    from ..fileio import check_output
+    from . import checkpoint as ckpt
+
+    if not runs:
+        raise SurgkitError("no runs to pick from", field="RUNS")
+    out = Path(out)
+    check_output(out, force)
+    srcs = [Path(r) for r in runs]
+    if any(s.resolve() == out.resolve() for s in srcs):
+        raise SurgkitError("the output folder is one of the runs", path=out, field="--out")
+    payloads = [ckpt.load(s, expect_model="gru") for s in srcs]
+    valid = None
+    for s, p in zip(srcs, payloads):
+        ids = (p.get("extra") or {}).get("valid_episodes")
+        if not ids:
+            raise SurgkitError("checkpoint records no validation episodes", path=ckpt.resolve(s), field="extra.valid_episodes")
+        if valid is None:
+            valid = list(ids)
+        elif list(ids) != valid:
+            raise SurgkitError(f"validation episodes differ from {srcs[0]}'s, so the scores would not compare",
+                               path=ckpt.resolve(s), field="extra.valid_episodes")
+    eps = [e for e in load_episodes(data, valid) if e.operator == "autocamera"]
+    if not eps:
+        raise SurgkitError("the validation split has no autocamera episodes to run free", path=data, field="operator")
+    threads = torch.get_num_threads()
+    torch.set_num_threads(1)
+    try:
+        scores: dict[str, float] = {}
+        n = 0
+        for s, p in zip(srcs, payloads):
+            _, model = ckpt.build_model(p)
+            scores[str(s)], n = free_rollout_mm(model, eps)
+    finally:
+        torch.set_num_threads(threads)
+    best = min(scores, key=lambda k: scores[k])
+    record = {"picked": best, "valid_rollout_mm": scores, "episodes": len(eps), "n": n, "data": str(data),
+              "rule": "lowest mean free-run distance to the recording (mm) over the validation autocamera episodes"}
+    tmp = Path(tempfile.mkdtemp(prefix=f".{out.name}.", suffix=".tmp", dir=out.parent))
+    try:
+        shutil.copytree(best, tmp, dirs_exist_ok=True)
+        (tmp / "pick.json").write_text(json.dumps(record, indent=2) + "\n")
+        if out.exists():
+            old = out.with_name(f".{out.name}.old")
+            shutil.rmtree(old, ignore_errors=True)
+            os.replace(out, old)
+            os.replace(tmp, out)
+            shutil.rmtree(old, ignore_errors=True)
+        else:
+            os.replace(tmp, out)
+    except BaseException:
+        shutil.rmtree(tmp, ignore_errors=True)
+        raise
+    return record
