@@ -125,13 +125,13 @@ ANCHOR_M = 1e-3
 # 100 Hz (docs/CAMERA_SIM.md), and a zoom at 1 mm per tick leaves the tip 1.5 mm behind, a 1.5 % shift
 # of the zone test at 10 cm
 ZONE_SCALE = 0.1
+ZONE_MAX = 1.0
+SERVO_A = float(np.exp(-1.0 / (0.02 * 100.0)))
 # camera_zone frame at a cold start: the policies prime the GRU with copies of the first row, which
 # in the stillness slot would read as tools still for the whole window, while the autocamera counts
 # its 0.3 s from the first tick ("as if each tool had just come to rest there"). The copies before
 # the first real row therefore read this cue, above the 1 mm stationarity test: moving, then still.
 COLD_CUE_M = 2e-3
-ZONE_MAX = 1.0
-SERVO_A = float(np.exp(-1.0 / (0.02 * 100.0)))
 
 
 def still_cue(tools: torch.Tensor, mean: torch.Tensor | None = None) -> tuple[torch.Tensor, torch.Tensor]:
