@@ -253,6 +253,8 @@ class Model(nn.Module):
         prev = torch.cat([x[:, :1] if x_prev is None else x_prev[..., :9], x[:, :-1]], 1)
         e = x[..., 6:9]
         r1, r2, de = x[..., 0:3] - e, x[..., 3:6] - e, e - prev[..., 6:9]
+        # the stillness cues' carried state (running means or anchors) after the previous chunk
+        m0 = None if x_prev is None or x_prev.shape[-1] < 15 else x_prev[..., 9:15]
         if self.cfg.input_frame == "camera_axes":
             rot, _ = _endoscope_axes(e - self._keyhole)
             r1, r2, de = rot(r1), rot(r2), rot(de)
@@ -277,7 +279,7 @@ class Model(nn.Module):
             # (its zoom gate, per tool depth: camera_cue's mean depth flips 4 % of the gate decisions),
             # the ECM's step (the servo's state) and the stillness cue (its timers)
             rot, ins = _endoscope_axes(e - self._keyhole)
-            cue, m = still_cue(x[..., 0:6], None if x_prev is None or x_prev.shape[-1] < 15 else x_prev[..., 9:15])
+            cue, m = still_cue(x[..., 0:6], m0)
             if x_prev is None:
                 cue = torch.where(padding_rows(x), torch.full_like(cue, COLD_CUE_M / STILL_SCALE_M), cue)
             zone = zone_measure(x[..., 0:3], x[..., 3:6], (e - SERVO_A * prev[..., 6:9]) / (1.0 - SERVO_A),
@@ -286,7 +288,6 @@ class Model(nn.Module):
             return f, torch.cat([x[:, -1:], m], -1)
         elif self.cfg.input_frame in ("camera_still", "camera_cue", "camera_anchor"):
             rot, _ = _endoscope_axes(e - self._keyhole)
-            m0 = None if x_prev is None or x_prev.shape[-1] < 15 else x_prev[..., 9:15]
             # the carried state after the last raw row: the running means, or the anchors
             cue, m = (anchor_cue if self.cfg.input_frame == "camera_anchor" else still_cue)(x[..., 0:6], m0)
             c1, c2 = rot(r1) / REL_SCALE_M, rot(r2) / REL_SCALE_M
