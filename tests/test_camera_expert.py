@@ -755,3 +755,14 @@ def test_pick_keeps_the_run_with_the_best_validation_free_run(synth_file, tmp_pa
     assert code == 2 and "valid_episodes" in err and not (tmp_path / "x").exists()
     code, _, err = run_cli("train", "pick", runs[0], tmp_path / "nothing", "--data", synth_file, "--out", tmp_path / "x")
     assert code == 2 and "nothing" in err and not (tmp_path / "x").exists()
+    # the same episode ids in a file with other content (a regenerated set): refused by the digest
+    import shutil
+
+    import h5py
+    changed = tmp_path / "changed.h5"
+    shutil.copy(synth_file, changed)
+    with h5py.File(changed, "a") as h:
+        h.attrs["note"] = "x" * 4096
+    code, _, err = run_cli("train", "pick", *runs, "--data", changed, "--out", tmp_path / "x")
+    assert code == 2 and "data.digest" in err and "changed.h5" in err and len(err.strip().splitlines()) == 1
+    assert not (tmp_path / "x").exists()

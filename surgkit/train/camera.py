@@ -1472,6 +1472,18 @@ def pick_by_free_run(runs: Sequence[str | Path], data: str | Path, out: str | Pa
         elif list(ids) != valid:
             raise SurgkitError(f"validation episodes differ from {srcs[0]}'s, so the scores would not compare",
                                path=ckpt.resolve(s), field="extra.valid_episodes")
+    # the episode ids alone would not catch a file regenerated with other content under the same ids
+    # (another --seed, another simulator version): the runs' validation data must be this very file
+    try:
+        digest = ckpt.file_digest(data)
+    except OSError:
+        raise SurgkitError("cannot read the data file", path=data, field="--data") from None
+    for s, p in zip(srcs, payloads):
+        want = (p.get("data") or {}).get("digest")
+        if want and want != digest:
+            raise SurgkitError(f"this file's digest {digest} is not the {want} that {s} trained on, so its "
+                               "validation episodes are not the ones the run was held out on",
+                               path=data, field="data.digest")
     eps = [e for e in load_episodes(data, valid) if e.operator == "autocamera"]
     if not eps:
         raise SurgkitError("the validation split has no autocamera episodes to run free", path=data, field="operator")
