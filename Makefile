@@ -79,13 +79,16 @@ reproduce-camera: venv
 	# GRU stage 1, at seeds 0 and 1 side by side (one core each; logs in $(CAM_RUNS)/*.log): teacher forcing +
 	# one-step expert (DAgger) labels, lr decayed 1e-3 -> 5e-5, the camera_zone frame (what the autocamera reads:
 	# midpoint, insertion, zone measure, ECM step, stillness cue), the step in endoscope axes, mean-distance loss,
-	# averaged weights, 10 % of segments from an episode's cold start (8-10 min; the 15-minute cap only on a slower machine)
+	# averaged weights, 10 % of segments from an episode's cold start; the kept epoch is the one whose free run over
+	# the validation split's autocamera episodes stays closest to the recording (--select rollout: the validation
+	# loss is teacher-forced and kept seed 0's epoch 8, which drifts 17.5 mm, where epoch 23 drifts 11.8)
+	# (9-10 min; the 15-minute cap only on a slower machine)
 	rm -rf $(CAM_RUNS)/gru_stage1
 	pids=; for s in $(CAM_SEEDS); do \
 	  $(SURGKIT) train gru --data $(CAM_BENCH) --out $(CAM_RUNS)/gru_stage1_seed$$s --seed $$s --lr 1e-3 --lr-final 5e-5 \
 	    --batch-size 16 --normalize --input-frame camera_zone --out-axes camera --loss euclid --ema 0.999 \
 	    --rollout-label expert --rollout-p 0.5 --rollout-leash-mm 30 --active-weight 20 --start-p 0.1 --epochs 24 \
-	    --windows-per-epoch 250000 --valid-windows 30000 --patience 30 --max-minutes 15 --force \
+	    --windows-per-epoch 250000 --valid-windows 30000 --select rollout --patience 30 --max-minutes 15 --force \
 	    > $(CAM_RUNS)/gru_stage1_seed$$s.log 2>&1 & pids="$$pids $$!"; \
 	done; for p in $$pids; do wait $$p || { tail -n 3 $(CAM_RUNS)/gru_stage1_seed*.log; exit 1; }; done
 	# GRU stage 2 for each seed: a gentle closed-loop fine-tune against the autocamera's own runs, MSE,
