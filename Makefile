@@ -92,13 +92,14 @@ reproduce-camera: venv
 	    > $(CAM_RUNS)/gru_stage1_seed$$s.log 2>&1 & pids="$$pids $$!"; \
 	done; for p in $$pids; do wait $$p || { tail -n 3 $(CAM_RUNS)/gru_stage1_seed*.log; exit 1; }; done
 	# GRU stage 2 for each seed: a gentle closed-loop fine-tune against the autocamera's own runs, MSE,
-	# lr 1e-4 -> 1e-5 over 36 epochs (~20 min; the 24-minute cap only on a slower machine)
+	# lr 1e-4 -> 1e-5 over 36 epochs, kept by the validation free run as in stage 1 (at seed 3 the loss kept
+	# epoch 15, 5.61 mm, where epoch 36 runs free at 4.84) (~24 min; the 28-minute cap only on a slower machine)
 	pids=; for s in $(CAM_SEEDS); do \
 	  $(SURGKIT) train gru --data $(CAM_BENCH) --out $(CAM_RUNS)/gru_seed$$s --init-from $(CAM_RUNS)/gru_stage1_seed$$s \
 	    --seed $$s --lr 1e-4 --lr-final 1e-5 --batch-size 16 --normalize --rollout-label expert-run --rollout-p 0.5 \
 	    --rollout-weight 0.02 --rollout-noise-mm 0.02 --tbptt 100 --rollout-leash-mm 30 --active-weight 20 \
-	    --start-p 0.1 --ema 0.999 --epochs 36 --windows-per-epoch 250000 --valid-windows 30000 --patience 30 \
-	    --max-minutes 24 --force > $(CAM_RUNS)/gru_seed$$s.log 2>&1 & pids="$$pids $$!"; \
+	    --start-p 0.1 --ema 0.999 --epochs 36 --windows-per-epoch 250000 --valid-windows 30000 --select rollout \
+	    --patience 30 --max-minutes 28 --force > $(CAM_RUNS)/gru_seed$$s.log 2>&1 & pids="$$pids $$!"; \
 	done; for p in $$pids; do wait $$p || { tail -n 3 $(CAM_RUNS)/gru_seed*.log; exit 1; }; done
 	# keep the seed whose free run over the validation split's autocamera episodes stays closest to the
 	# recording (validation data only; the test episodes and the seed-1 file are not looked at)
