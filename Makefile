@@ -53,13 +53,13 @@ bench-video: venv
 ## reproduce-gestures (docs/GESTURES.md): GRACE LOUO on real GRACE (users 1,3,6) + JIGSAWS Suturing + synthetic, closed loop grace vs scan; < 45 min
 .PHONY: reproduce-gestures
 reproduce-gestures: venv
-	$(PY) -m surgkit.eval.gesture_reproduce --realdata $(REALDATA) --work data/reproduce_gestures --out data/reproduce_gestures.json
+	$(PY) -m surgkit.systems.gestures.reproduce --realdata $(REALDATA) --work data/reproduce_gestures --out data/reproduce_gestures.json
 
 ## reproduce-closed-loop (docs/SIM.md): static/autocamera/scan/dense/gru(/grace) in headless MuJoCo on
 ## synthetic test episodes, the real GRACE trials and the real dVRK PSM2 bag; uses checkpoints/reproduce-camera; < 45 min
 .PHONY: reproduce-closed-loop
 reproduce-closed-loop: venv
-	nice -n 10 $(PY) -m surgkit.sim.reproduce --realdata $(REALDATA) --checkpoints checkpoints/reproduce-camera \
+	nice -n 10 $(PY) -m surgkit.systems.camera.reproduce_closed_loop --realdata $(REALDATA) --checkpoints checkpoints/reproduce-camera \
 	    --work data/closed_loop --out data/reproduce_closed_loop.json
 
 ## reproduce-camera: seed 000 end to end: >=1M-frame camera set, dense + GRU, euclid scores on the
@@ -115,4 +115,4 @@ reproduce-camera: venv
 		--json-out data/reproduce_camera_gru_seed1.json --force
 	$(SURGKIT) bench latency --checkpoint-dense $(CAM_RUNS)/dense --checkpoint-gru $(CAM_RUNS)/gru \
 		--data $(CAM_BENCH) --json-out data/reproduce_camera_latency.json --force
-	$(PY) -m surgkit.eval.camera summary data data/.reproduce_camera_t0 data/reproduce_camera.json
+	$(PY) -m surgkit.systems.camera.eval summary data data/.reproduce_camera_t0 data/reproduce_camera.json

@@ -1,7 +1,7 @@
 """``make demo``: the main pipeline on small synthetic data, end to end.
 
-Each system contributes one step function ``step(out: Path, ckpt: Path, seed: int) -> dict``
-(a short summary); :data:`STEPS` lists them in order as ``"module:function"``.
+Each system contributes step functions ``step(out: Path, ckpt: Path, seed: int) -> dict``
+(a short summary), listed in its ``System.demo``; :func:`steps` lists them in order as ``"module:function"``.
 The demo prints a short report and writes ``<out>/demo_report.json``.
 """
 from __future__ import annotations
@@ -13,13 +13,14 @@ import sys
 import time
 from pathlib import Path
 
-# (title, "module:function")
-STEPS: list[tuple[str, str]] = [
-    ("foundation: synthetic sample -> HDF5 -> data info/validate", "surgkit.data.sample:demo_step"),
-    ("camera (seed 000): synth 10 min -> train dense + GRU briefly -> euclid scores", "surgkit.eval.camera:demo_step"),
-    ("gestures (GRACE): synth suturing -> per-arm LSTMs, one LOUO fold -> online macro F1", "surgkit.eval.gesture:demo_step"),
-    ("closed loop (MuJoCo): static/autocamera/scan (+dense/gru demo checkpoints) on 8 s of synthetic motion", "surgkit.sim.demo:demo_step"),
-]
+FOUNDATION = ("foundation: synthetic sample -> HDF5 -> data info/validate", "surgkit.data.sample:demo_step")
+
+
+def steps() -> list[tuple[str, str]]:
+    """(title, "module:function"): the foundation step, then each registered system's steps."""
+    from surgkit.models import registry
+
+    return [FOUNDATION] + [s for system in registry.systems() for s in system.demo]
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -34,10 +35,11 @@ def main(argv: list[str] | None = None) -> int:
     only = {int(s) for s in args.only.split(",")} if args.only else None
     report = {"steps": []}
     t_all = time.time()
-    for i, (title, ref) in enumerate(STEPS, 1):
+    all_steps = steps()
+    for i, (title, ref) in enumerate(all_steps, 1):
         if only and i not in only:
             continue
-        print(f"[{i}/{len(STEPS)}] {title}", file=sys.stderr, flush=True)
+        print(f"[{i}/{len(all_steps)}] {title}", file=sys.stderr, flush=True)
         mod, fn = ref.split(":")
         t0 = time.time()
         summary = getattr(importlib.import_module(mod), fn)(args.out, args.checkpoints, args.seed)

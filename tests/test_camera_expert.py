@@ -7,11 +7,11 @@ import pytest
 import torch
 
 from conftest import run_cli
-from surgkit.camera import KEYHOLE_M
-from surgkit.controllers.autocamera import AutoCamera, teacher_trace
+from surgkit.core.geometry import KEYHOLE_M
+from surgkit.systems.camera.policies.autocamera import AutoCamera, teacher_trace
 from surgkit.data.format import write_file
-from surgkit.synth.camera import make_episode
-from surgkit.train.camera import (CTX_COLS, EUCLID_SMOOTH, CameraEpisode, TrainConfig, epoch_lr, expert_context,
+from surgkit.systems.camera.synth import make_episode
+from surgkit.systems.camera.train import (CTX_COLS, EUCLID_SMOOTH, CameraEpisode, TrainConfig, epoch_lr, expert_context,
                                   expert_active, expert_labels, expert_run, frame_loss, free_run_chunks, gru_rows, loss_sum, self_rollout,
                                   teacher_restarts, train, zoom_kicks)
 
@@ -67,7 +67,7 @@ def test_expert_labels_reproduce_the_recording_exactly(clean_episode):
 
 
 def test_expert_active_is_the_recordings_active_frames_on_its_own_history(clean_episode):
-    from surgkit.synth.camera import active_frames
+    from surgkit.systems.camera.synth import active_frames
 
     ep = _camera_episode(clean_episode)
     ctx = expert_context(ep)
@@ -82,7 +82,7 @@ def test_expert_active_is_the_recordings_active_frames_on_its_own_history(clean_
 def test_expert_active_judges_the_models_own_camera(clean_episode):
     """A camera pushed 2 cm deeper than the recording, with the tools still: the teacher would zoom
     out from there (active) on rows where the recording itself holds (idle)."""
-    from surgkit.synth.camera import active_frames
+    from surgkit.systems.camera.synth import active_frames
 
     ep = _camera_episode(clean_episode)
     ctx = expert_context(ep)
@@ -107,7 +107,7 @@ def test_expert_zoom_rows_are_the_zoom_decisions_not_the_reaims(clean_episode):
     """``--expert-weights zoom``: on the teacher's own history, the rows where it zooms plus the
     rows whose history still shows the zoom (the servo's tail); never a pure re-aim. From a camera
     whose history creeps along the scope while the teacher holds, the creeping rows are marked."""
-    from surgkit.train.camera import ZOOM_HISTORY_M
+    from surgkit.systems.camera.train import ZOOM_HISTORY_M
 
     ep = _camera_episode(clean_episode)
     ctx = expert_context(ep)
@@ -178,7 +178,7 @@ def test_free_run_chunks_bookkeeping_with_a_persistence_net(clean_episode):
 
 def test_zoom_kicks_push_a_resting_camera_along_the_scope(clean_episode):
     from surgkit.models import registry
-    from surgkit.train.camera import KICK_SPEED_MM, KICK_TICKS
+    from surgkit.systems.camera.train import KICK_SPEED_MM, KICK_TICKS
 
     k = zoom_kicks(np.random.default_rng(0), 64, 300, 50, 2.0)
     assert not k[:, :50].any()
@@ -217,7 +217,7 @@ def test_teacher_restarts_from_the_recorded_depth_reproduce_the_recording(clean_
     np.testing.assert_allclose(y2, y, atol=1e-9)
     np.testing.assert_allclose(x2, x, atol=1e-9)
     # the re-derived active frames are the recording's (teacher_active), weighted 20
-    from surgkit.synth.camera import active_frames
+    from surgkit.systems.camera.synth import active_frames
 
     ins = np.linalg.norm(ep.streams["ecm_cmd_m"] - K, axis=1)
     act = active_frames(ep.streams["ecm_cmd_m"], ins) > 0
@@ -251,7 +251,7 @@ def test_teacher_restarts_move_the_camera_along_the_scope_and_keep_the_rows_cons
 
 
 def test_expert_refuses_a_different_teacher(clean_episode):
-    from surgkit.errors import SurgkitError
+    from surgkit.core.errors import SurgkitError
 
     ep = _camera_episode(clean_episode)
     ep.streams["ecm_cmd_m"] = ep.streams["ecm_cmd_m"] + 1e-4
@@ -282,7 +282,7 @@ def _steady(ins, tools_off_axis_m, still=True, L=0.2, a=0.6):
 def test_expert_zoom_hand_worked(off_axis_mm, still, expect_mm):
     ins = 0.10  # camera 0.10 m short of the aim point (distance clamp [0.05, 0.20] is inactive)
     x, ctx, K, u, e, a = _steady(ins, off_axis_mm * 1e-3, still)
-    from surgkit.camera import DEFAULT_CAMERA
+    from surgkit.core.geometry import DEFAULT_CAMERA
 
     # the tools' radial fraction seen from 0.1 m (fx / width = 0.65 for 60 deg, 640 x 480): 0.0065, 0.39, 0.19
     r = DEFAULT_CAMERA.fx / DEFAULT_CAMERA.width_px * off_axis_mm * 1e-3 / 0.10
@@ -311,7 +311,7 @@ def test_epoch_lr_schedule():
 
 @pytest.fixture(scope="module")
 def synth_file(tmp_path_factory):
-    from surgkit.synth.camera import generate
+    from surgkit.systems.camera.synth import generate
 
     p = tmp_path_factory.mktemp("synth") / "cam.h5"
     generate(p, minutes=1.5, seed=5, episode_seconds=10.0)
@@ -466,7 +466,7 @@ def test_cli_teacher_restarts_train_and_reach_the_checkpoint(synth_file, tmp_pat
     with pytest.raises(Exception, match="restart"):
         train("gru", synth_file, tmp_path / "bad2", cfg=TrainConfig(restart_p=0.5, restart_mm=-1.0, epochs=1))
     # the eval's rollout breaks the free run's zoom down by the teacher's gates on a synth file
-    from surgkit.eval.camera import GATE_STATES, evaluate
+    from surgkit.systems.camera.eval import GATE_STATES, evaluate
 
     res = evaluate(tmp_path / "r", synth_file, rollout_episodes=1, log=lambda m: None)
     zg = res["rollout"]["zoom_gates"]
@@ -475,8 +475,8 @@ def test_cli_teacher_restarts_train_and_reach_the_checkpoint(synth_file, tmp_pat
 
 
 def test_teacher_warps_play_the_tools_twice_as_fast_under_the_teacher(clean_episode):
-    from surgkit.synth.camera import active_frames
-    from surgkit.train.camera import GRUData, teacher_warps
+    from surgkit.systems.camera.synth import active_frames
+    from surgkit.systems.camera.train import GRUData, teacher_warps
 
     ep = _camera_episode(clean_episode)
     g = GRUData([ep], 49, 20.0, expert=True)
@@ -509,7 +509,7 @@ def test_teacher_warps_play_the_tools_twice_as_fast_under_the_teacher(clean_epis
 
 
 def test_decision_frames_hand_worked_and_weighted(clean_episode):
-    from surgkit.train.camera import GRUData, decision_frames, frame_weights
+    from surgkit.systems.camera.train import GRUData, decision_frames, frame_weights
 
     mm = 1e-3
     # hold, zoom in 3 ticks, hold, clamp nudge of 0.2 mm (not a zoom), zoom out 2 ticks, hold
@@ -533,7 +533,7 @@ def test_decision_frames_hand_worked_and_weighted(clean_episode):
 
 
 def test_zoom_gate_steps_on_the_teachers_own_run_and_a_frozen_camera(clean_episode):
-    from surgkit.eval.camera import GATE_STATES, _gate_summary, zoom_gate_steps
+    from surgkit.systems.camera.eval import GATE_STATES, _gate_summary, zoom_gate_steps
 
     ep = _camera_episode(clean_episode)
     g = zoom_gate_steps(ep, ep.ecm)  # the teacher's own (noise-free) run: model step == teacher step
@@ -558,7 +558,7 @@ def test_zoom_gate_steps_on_the_teachers_own_run_and_a_frozen_camera(clean_episo
 
 
 def test_start_p_moves_segments_to_episode_starts_and_is_inert_at_zero():
-    from surgkit.train.camera import CameraEpisode, GRUData
+    from surgkit.systems.camera.train import CameraEpisode, GRUData
 
     rng = np.random.default_rng(0)
     eps = [CameraEpisode(id=f"e{i}", psm1=rng.normal(size=(n, 3)), psm2=rng.normal(size=(n, 3)),
@@ -600,10 +600,10 @@ def test_cli_start_p_reaches_the_checkpoint_and_is_validated(synth_file, tmp_pat
 def test_free_rollout_is_evals_rollout_score(synth_file, tmp_path):
     """The batched free run that ``--select rollout`` scores equals ``surgkit eval``'s per-tick
     streaming rollout (a different implementation: the numpy policy) on the same episodes."""
-    from surgkit.eval.camera import evaluate
+    from surgkit.systems.camera.eval import evaluate
     from surgkit.models import registry
-    from surgkit.train import checkpoint as ckpt
-    from surgkit.train.camera import free_rollout_mm, load_episodes
+    from surgkit.models import checkpoint as ckpt
+    from surgkit.systems.camera.train import free_rollout_mm, load_episodes
 
     cfg = TrainConfig(lr=1e-3, batch_size=4, epochs=1, windows_per_epoch=400, valid_windows=200, rollout_p=0.0,
                       segment_len=200, normalize=True)
@@ -647,8 +647,8 @@ def test_anchor_segments_start_from_the_episodes_anchors(clean_episode):
     """camera_anchor: a training segment cut from mid-episode begins with the anchors the whole
     episode has there (what the streaming policy, started at tick 0, sees), so its stillness cue
     equals the full pass's on every row; the other frames keep their cold start."""
-    from surgkit.models.gru import Config, Model
-    from surgkit.train.camera import GRUData
+    from surgkit.systems.camera.models.gru import Config, Model
+    from surgkit.systems.camera.train import GRUData
 
     ep = _camera_episode(clean_episode)
     data = GRUData([ep], pad=49)
@@ -671,7 +671,7 @@ def test_tools_frame_err_hand_worked():
     """A camera 20 mm in along -z from the keyhole, the tools' midpoint 150 mm from it: a lateral
     tip error is magnified 7.5x (the image-centre shift at the tools), a zoom error is kept, the
     lever never shrinks an error and is capped."""
-    from surgkit.train.camera import TOOLS_LEVER_MAX, tools_frame_err
+    from surgkit.systems.camera.train import TOOLS_LEVER_MAX, tools_frame_err
 
     K = np.array([0.0, 0.0, 0.0])
     ecm = torch.tensor([[0.0, 0.0, -0.02]])
@@ -704,7 +704,7 @@ def test_loss_frame_tools_trains_and_is_validated(synth_file, tmp_path):
 
 
 def test_best_scores_report_the_kept_epochs_loss_under_either_selection():
-    from surgkit.train.camera import best_scores
+    from surgkit.systems.camera.train import best_scores
 
     hist = [{"epoch": 1, "valid_loss": 3.0, "valid_rollout_mm": 9.0},
             {"epoch": 2, "valid_loss": 1.0, "valid_rollout_mm": 7.0},
@@ -720,8 +720,8 @@ def test_pick_keeps_the_run_with_the_best_validation_free_run(synth_file, tmp_pa
     import json
     from pathlib import Path
 
-    from surgkit.train import checkpoint as ckpt
-    from surgkit.train.camera import free_rollout_mm, load_episodes
+    from surgkit.models import checkpoint as ckpt
+    from surgkit.systems.camera.train import free_rollout_mm, load_episodes
 
     cfg = dict(lr=3e-3, batch_size=4, windows_per_epoch=300, valid_windows=200, rollout_p=0.0, segment_len=200,
                normalize=True, epochs=1)

@@ -1,6 +1,6 @@
 import numpy as np
 
-from surgkit.camera import DEFAULT_CAMERA, KEYHOLE_M, ecm_pose_towards, look_rotation, rodrigues_between
+from surgkit.core.geometry import DEFAULT_CAMERA, KEYHOLE_M, ecm_pose_towards, look_rotation, rodrigues_between
 
 
 def test_rodrigues_maps_c_onto_g_and_is_a_rotation():

@@ -6,7 +6,7 @@ import pytest
 import torch
 
 from conftest import run_cli
-from surgkit.camera import KEYHOLE_M
+from surgkit.core.geometry import KEYHOLE_M
 from surgkit.data.format import Episode, write_file
 
 
@@ -64,12 +64,12 @@ def test_parameter_counts_match_the_paper():
 
 
 def test_unknown_model_is_a_clear_error():
-    from surgkit.errors import SurgkitError
+    from surgkit.core.errors import SurgkitError
     from surgkit.models import registry
 
     with pytest.raises(SurgkitError, match="unknown model"):
         registry.get("nope")
-    from surgkit.train.camera import train
+    from surgkit.systems.camera.train import train
 
     with pytest.raises(SurgkitError, match="unknown camera model"):
         train("nope", "x.h5", "y")
@@ -79,8 +79,8 @@ def test_unknown_model_is_a_clear_error():
 
 def test_gru_camera_out_axes_step_along_the_scope():
     """A head that outputs (0, 0, 1) in the endoscope's axes moves the tip 1 mm along keyhole -> tip."""
-    from surgkit.camera import KEYHOLE_M
-    from surgkit.models.gru import Config, Model
+    from surgkit.core.geometry import KEYHOLE_M
+    from surgkit.systems.camera.models.gru import Config, Model
 
     m = Model(Config(input_frame="camera_axes", out_axes="camera")).eval()
     with torch.no_grad():
@@ -103,9 +103,9 @@ def test_gru_camera_out_axes_step_along_the_scope():
                                              ("camera_cue", "camera"), ("camera_anchor", "camera"),
                                              ("camera_zone", "camera")])
 def test_gru_policies_match_torch_and_are_never_blind(frame, out_axes):
-    from surgkit.controllers.learned_camera import GRUPolicy
-    from surgkit.models.gru import Config, Model
-    from surgkit.train.camera import gru_rows
+    from surgkit.systems.camera.policies.learned import GRUPolicy
+    from surgkit.systems.camera.models.gru import Config, Model
+    from surgkit.systems.camera.train import gru_rows
 
     torch.manual_seed(0)
     m = Model(Config(input_frame=frame, out_axes=out_axes)).eval()
@@ -154,7 +154,7 @@ def test_tiny_train_eval_beats_trivial_baselines(trained, camfile, tmp_path):
                           "--split", "test", "--json-out", tmp_path / "d.json")
     assert code == 0, se
     d = json.loads((tmp_path / "d.json").read_text())
-    from surgkit.train.camera import load_episodes
+    from surgkit.systems.camera.train import load_episodes
 
     tr = load_episodes(camfile, [f"ep{e:02d}" for e in range(5)])
     te = load_episodes(camfile, ["ep07"])[0]
@@ -192,7 +192,7 @@ def test_tiny_train_eval_beats_trivial_baselines(trained, camfile, tmp_path):
 
 
 def test_resume_continues_exactly(camfile, tmp_path):
-    from surgkit.train.camera import TrainConfig, train
+    from surgkit.systems.camera.train import TrainConfig, train
 
     for name, mc in (("gru", {"input_frame": "camera_axes"}), ("dense", {})):
         cfg = dict(lr=1e-3, batch_size=4 if name == "gru" else 64, windows_per_epoch=400 if name == "gru" else 0,
@@ -237,7 +237,7 @@ def test_bad_inputs_are_one_line_errors(camfile, tmp_path, trained):
 
 
 def test_policies_from_the_registry_and_latency_bench(trained, tmp_path):
-    from surgkit.policy import make_controller
+    from surgkit.models.registry import make_controller
 
     pol = make_controller("gru", checkpoint=trained["gru"], mode="windowed", camera=None)
     pol.reset()
@@ -259,7 +259,7 @@ def test_policies_from_the_registry_and_latency_bench(trained, tmp_path):
 
 
 def test_still_cue_hand_worked_and_carried_across_chunks():
-    from surgkit.models.gru import STILL_ALPHA, Config, Model, still_cue
+    from surgkit.systems.camera.models.gru import STILL_ALPHA, Config, Model, still_cue
 
     # tool 1 still at the origin, tool 2 steps 1 mm along x at row 1, then stays
     tools = torch.zeros(1, 4, 6, dtype=torch.float64)
@@ -275,7 +275,7 @@ def test_still_cue_hand_worked_and_carried_across_chunks():
     with torch.no_grad():
         net.dense_4.weight.normal_(0, 0.3)
     ep = stand_in_episodes(1, 90, seed=4)[0]
-    from surgkit.train.camera import gru_rows
+    from surgkit.systems.camera.train import gru_rows
 
     x = torch.tensor(gru_rows(ep.streams["psm1_tip_m"], ep.streams["psm2_tip_m"], ep.streams["ecm_tip_m"]),
                      dtype=torch.float32)[None]
@@ -290,8 +290,8 @@ def test_still_cue_hand_worked_and_carried_across_chunks():
 
 
 def test_camera_cue_frame_is_camera_axes_with_mean_depth_and_the_cue():
-    from surgkit.models.gru import Config, Model, still_cue
-    from surgkit.train.camera import gru_rows
+    from surgkit.systems.camera.models.gru import Config, Model, still_cue
+    from surgkit.systems.camera.train import gru_rows
 
     ep = stand_in_episodes(1, 80, seed=5)[0]
     x = torch.tensor(gru_rows(ep.streams["psm1_tip_m"], ep.streams["psm2_tip_m"], ep.streams["ecm_tip_m"]),
@@ -320,10 +320,10 @@ def test_camera_zone_frame_reads_the_autocameras_own_zone_measure():
     ECM's step and camera_cue's stillness cue; the means are carried across chunks."""
     import math
 
-    from surgkit.controllers.autocamera import make, radial_fraction_fast, teacher_trace
-    from surgkit.models.gru import SERVO_A, ZONE_SCALE, Config, Model, still_cue
-    from surgkit.synth.camera import ecm_response, initial_ecm, simulate_tools
-    from surgkit.train.camera import gru_rows
+    from surgkit.systems.camera.policies.autocamera import make, radial_fraction_fast, teacher_trace
+    from surgkit.systems.camera.models.gru import SERVO_A, ZONE_SCALE, Config, Model, still_cue
+    from surgkit.systems.camera.synth import ecm_response, initial_ecm, simulate_tools
+    from surgkit.systems.camera.train import gru_rows
 
     tm = simulate_tools(np.random.default_rng(4), 1500)
     p1, p2 = tm.meas1, tm.meas2
@@ -364,8 +364,8 @@ def test_camera_zone_cold_start_primes_as_moving_then_still():
     slot those copies read COLD_CUE_M (moving), and the first real row reads 0 (the tools have just come
     to rest, as the autocamera's timers assume); rows cut from a recording, and any chunk that carries
     state, are untouched."""
-    from surgkit.models.gru import COLD_CUE_M, STILL_SCALE_M, Config, Model, padding_rows, still_cue
-    from surgkit.train.camera import gru_rows
+    from surgkit.systems.camera.models.gru import COLD_CUE_M, STILL_SCALE_M, Config, Model, padding_rows, still_cue
+    from surgkit.systems.camera.train import gru_rows
 
     ep = stand_in_episodes(1, 120, seed=2)[0]
     rows = torch.tensor(gru_rows(ep.streams["psm1_tip_m"], ep.streams["psm2_tip_m"], ep.streams["ecm_tip_m"]),
@@ -387,9 +387,9 @@ def test_camera_zone_cold_start_primes_as_moving_then_still():
 
 
 def test_anchor_cue_hand_worked_matches_the_teachers_timer_and_is_carried():
-    from surgkit.controllers.autocamera import AutoCamera
-    from surgkit.models.gru import ANCHOR_M, Config, Model, anchor_cue
-    from surgkit.train.camera import gru_rows
+    from surgkit.systems.camera.policies.autocamera import AutoCamera
+    from surgkit.systems.camera.models.gru import ANCHOR_M, Config, Model, anchor_cue
+    from surgkit.systems.camera.train import gru_rows
 
     # tool 2 creeps 0.4 mm per row along x; tool 1 sits at the origin
     tools = torch.zeros(1, 6, 6, dtype=torch.float64)
@@ -400,7 +400,7 @@ def test_anchor_cue_hand_worked_matches_the_teachers_timer_and_is_carried():
     assert a[0, 0, 3].item() == pytest.approx(1.2e-3) and ANCHOR_M == 1e-3
     # on a synthetic episode, a reset (cue > 1 mm) is exactly where the autocamera's count restarts:
     # the teacher is still iff neither tool reset in the last 30 rows (and 30 rows have passed)
-    from surgkit.synth.camera import make_episode
+    from surgkit.systems.camera.synth import make_episode
 
     ep = make_episode("e", "autocamera", 3, 1, 123, 20.0)  # the simulator's tools: reaches and pauses
     p1, p2 = ep.streams["psm1_tip_m"], ep.streams["psm2_tip_m"]

@@ -11,7 +11,7 @@ from surgkit.data import Annotations, Episode, ImageStream, SurgFile, write_file
 from surgkit.data.info import info
 from surgkit.data.splits import make_splits, parse_ratios
 from surgkit.data.validate import validate_file
-from surgkit.errors import SurgkitError
+from surgkit.core.errors import SurgkitError
 
 N = 40
 

@@ -6,7 +6,7 @@ import pytest
 
 from surgkit.data import Annotations, Episode, ImageStream, SurgFile, open_file, write_file
 from surgkit.data.dataset import WindowDataset
-from surgkit.errors import SurgkitError
+from surgkit.core.errors import SurgkitError
 
 
 def _episode(eid="ep0", n=20, user="1"):

@@ -4,9 +4,9 @@ import pytest
 from scipy.spatial.transform import Rotation
 
 from surgkit.data import streams as S
-from surgkit.errors import SurgkitError
-from surgkit.features import gesture as G
-from surgkit.synth import suturing
+from surgkit.core.errors import SurgkitError
+from surgkit.systems.gestures import features as G
+from surgkit.systems.gestures import synth as suturing
 
 
 @pytest.fixture(scope="module")

@@ -3,8 +3,8 @@ import numpy as np
 import pytest
 from conftest import run_cli
 
-from surgkit.controllers.grace import GraceCamera, project_on_line, zoom_tip
-from surgkit.policy import make_controller
+from surgkit.systems.gestures.policies import GraceCamera, project_on_line, zoom_tip
+from surgkit.models.registry import make_controller
 
 K = np.array([0.0, -0.04, 0.17])
 

@@ -6,7 +6,7 @@ import pytest
 from conftest import run_cli
 
 from surgkit.data.format import open_file
-from surgkit.synth import suturing
+from surgkit.systems.gestures import synth as suturing
 
 FAST = ["--epochs", "4", "--batch-size", "64", "--stride", "2", "--es-patience", "50"]
 

@@ -7,7 +7,7 @@ from conftest import run_cli
 
 from surgkit.data import open_file
 from surgkit.data.readers.csvmap import load_map
-from surgkit.errors import SurgkitError
+from surgkit.core.errors import SurgkitError
 
 MAP = """
 [time]

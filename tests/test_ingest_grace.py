@@ -7,7 +7,7 @@ from conftest import run_cli
 
 from surgkit.data import open_file
 from surgkit.data.readers.grace import KINEMATIC_COLUMNS, LABELLED_COLUMNS, RAW_COLUMNS, read_grace
-from surgkit.errors import SurgkitError
+from surgkit.core.errors import SurgkitError
 
 
 def write_grace(path, n=40, *, ts0=1000, seed=0, sx=None, dx=None):

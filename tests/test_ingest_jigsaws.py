@@ -9,7 +9,7 @@ from scipy.spatial.transform import Rotation
 
 from surgkit.data import open_file
 from surgkit.data.readers.jigsaws import orthonormalise, rotmat_to_quat
-from surgkit.errors import SurgkitError
+from surgkit.core.errors import SurgkitError
 
 
 def kinematics(n, seed=0, noise=1e-4):

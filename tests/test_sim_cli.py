@@ -86,7 +86,8 @@ def test_missing_data_file_and_learned_controller_without_checkpoint(tmp_path, d
     out = tmp_path / "o.json"
     code, _, err = run_cli("sim", "camera", "-c", "static", "--data", tmp_path / "nope.h5", "--json-out", out)
     assert code == 2 and "nope.h5" in _err_line(err)
-    from surgkit.policy import CONTROLLERS
+    from surgkit.models.registry import controllers
+    CONTROLLERS = controllers()
 
     if "dense" in CONTROLLERS:
         code, _, err = run_cli("sim", "camera", "-c", "dense", "--data", data, "--json-out", out)

@@ -2,7 +2,7 @@
 import numpy as np
 import pytest
 
-from surgkit.errors import SurgkitError
+from surgkit.core.errors import SurgkitError
 from surgkit.sim.ecm import DEFAULT_LINKS, EcmKinematics, load_ecm, read_saw_json, tip_to_camera
 
 

@@ -2,11 +2,11 @@
 import numpy as np
 import pytest
 
-from surgkit import camera as camera_mod
-from surgkit.camera import KEYHOLE_M, unit
-from surgkit.controllers.static import StaticController
+from surgkit.core import geometry as camera_mod
+from surgkit.core.geometry import KEYHOLE_M, unit
+from surgkit.systems.camera.policies.static import StaticController
 from surgkit.data.format import Episode, open_file, write_file
-from surgkit.errors import SurgkitError
+from surgkit.core.errors import SurgkitError
 from surgkit.sim.config import SceneConfig
 from surgkit.sim.loop import CameraSim, figures, run_episode
 from surgkit.sim.replay import CART_TO_SCENE_R, ToolMotion, load_motion

@@ -2,7 +2,7 @@
 import numpy as np
 import pytest
 
-from surgkit.camera import CameraModel
+from surgkit.core.geometry import CameraModel
 from surgkit.sim.metrics import (combine, episode_figures, longest_run, mean_squared_jerk, path_length,
                                  tool_offset_px, tools_in_view)
 

@@ -10,7 +10,7 @@ from surgkit.sim.metrics import tools_in_view
 @pytest.fixture(autouse=True, scope="module")
 def _needs_headless_gl():
     """Skip (with the reason) on machines without an EGL/OSMesa OpenGL; the metrics never need it."""
-    from surgkit.errors import SurgkitError
+    from surgkit.core.errors import SurgkitError
     from surgkit.sim.video import make_renderer
 
     try:
@@ -71,7 +71,7 @@ def test_in_view_matches_segmentation(scope, p1, p2, target, dist):
 def test_video_and_still(tmp_path):
     import cv2
 
-    from surgkit.controllers.static import StaticController
+    from surgkit.systems.camera.policies.static import StaticController
     from surgkit.sim.loop import run_episode
     from surgkit.sim.replay import ToolMotion
     from surgkit.sim.video import VideoRecorder

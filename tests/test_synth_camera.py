@@ -5,14 +5,14 @@ import numpy as np
 import pytest
 from conftest import run_cli
 
-from surgkit.camera import (CAMERA_DISTANCE_RANGE_M, DEFAULT_CAMERA, ECM_INSERTION_RANGE_M, KEYHOLE_M,
+from surgkit.core.geometry import (CAMERA_DISTANCE_RANGE_M, DEFAULT_CAMERA, ECM_INSERTION_RANGE_M, KEYHOLE_M,
                             look_rotation)
-from surgkit.controllers.autocamera import MIN_VIEW_INSERTION_M, AutoCamera, radial_fraction_fast
-from surgkit.controllers.joystick import JoystickOperator
+from surgkit.systems.camera.policies.autocamera import MIN_VIEW_INSERTION_M, AutoCamera, radial_fraction_fast
+from surgkit.systems.camera.policies.joystick import JoystickOperator
 from surgkit.data.format import SurgFile
-from surgkit.errors import SurgkitError
-from surgkit.policy import make_controller
-from surgkit.synth import camera as sc
+from surgkit.core.errors import SurgkitError
+from surgkit.models.registry import make_controller
+from surgkit.systems.camera import synth as sc
 
 RATE = 100.0
 

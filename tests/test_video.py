@@ -9,7 +9,7 @@ from conftest import run_cli
 
 from surgkit.data import Episode, write_file
 from surgkit.data.readers.video import align_frames, alignment_summary, frame_times, jigsaws_video_files
-from surgkit.errors import SurgkitError
+from surgkit.core.errors import SurgkitError
 
 cv2 = pytest.importorskip("cv2")
 

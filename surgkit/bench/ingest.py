@@ -19,7 +19,7 @@ from typing import Any, Callable, Sequence
 
 import numpy as np
 
-from ..errors import SurgkitError
+from surgkit.core.errors import SurgkitError
 
 GOAL_RATIO = 1.5
 # A typical model input: per arm tip, orientation, velocities and jaw (2 x 14 = 28 columns).
@@ -90,8 +90,8 @@ def window_reads(path: Path, episodes: Sequence[str], streams: Sequence[str], n_
                  repeats: int, seed: int) -> dict[str, Any]:
     """Time the same random windows read three ways: numpy in memory, SurgFile/h5py slices,
     and :class:`WindowDataset` (fresh each repeat, so its per-episode cache fill is included)."""
-    from ..data.dataset import WindowDataset, concat_streams
-    from ..data.format import SurgFile
+    from surgkit.data.dataset import WindowDataset, concat_streams
+    from surgkit.data.format import SurgFile
 
     probe = WindowDataset(path, episodes, streams, window=window)
     if len(probe) == 0:
@@ -167,7 +167,7 @@ def run(data_dir: str | Path, *, repeats: int = 5, windows: int = 2000, window: 
     :param profile: profile one ingest (None: only when the ingest misses the 1.5x goal).
     :param ingest_fn: the ingest function ``fn(root, out, force=True, ...)`` (default: the JIGSAWS reader).
     """
-    from ..data.readers import jigsaws
+    from surgkit.data.readers import jigsaws
 
     if repeats < 1 or windows < 1 or window < 1:
         raise SurgkitError("--repeats, --windows and --window must be >= 1", field="--repeats")
@@ -196,7 +196,7 @@ def run(data_dir: str | Path, *, repeats: int = 5, windows: int = 2000, window: 
             out.unlink(missing_ok=True)
             ingest_t.append(_time(lambda: ingest_fn(root, out, **kw)))
         ratio = statistics.median(ingest_t) / statistics.median(bare_t)
-        from ..data.format import SurgFile
+        from surgkit.data.format import SurgFile
 
         with SurgFile(out) as f:
             eids = f.episode_ids()

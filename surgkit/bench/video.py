@@ -21,9 +21,9 @@ from typing import Any
 
 import numpy as np
 
-from ..data.format import Episode, write_file
-from ..data.readers.video import _cv2, add_video, probe_video
-from ..errors import SurgkitError
+from surgkit.data.format import Episode, write_file
+from surgkit.data.readers.video import _cv2, add_video, probe_video
+from surgkit.core.errors import SurgkitError
 
 TIME_V = "/usr/bin/time"
 
@@ -108,7 +108,7 @@ def bench_video(video: str | Path, *, clip_frac: float = 0.1, size: str | None =
         base = kinematics_file(tmp / "base.h5", n_bare, info.fps)
         h5 = tmp / "inproc.h5"
         shutil.copy2(base, h5)
-        from ..data.readers.video import parse_size
+        from surgkit.data.readers.video import parse_size
 
         t0 = time.perf_counter()
         s = add_video(h5, "ep", [video], size_wh=parse_size(size), warn=None)

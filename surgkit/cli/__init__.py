@@ -5,19 +5,17 @@ so ``surgkit --help`` stays fast.
 """
 from __future__ import annotations
 
+import importlib
 import sys
 
 import typer
 
-from .. import __version__
-from ._common import run_cli
-from .bench import app as bench_app
-from .data import app as data_app
-from .eval import register as register_eval
-from .ingest import app as ingest_app
-from .sim import app as sim_app
-from .synth import app as synth_app
-from .train import app as train_app
+from surgkit import __version__
+from surgkit.cli import (bench_ingest, bench_video, data_cmds, data_preview, ingest_dvrk, ingest_tables,
+                         ingest_video)
+from surgkit.cli._common import run_cli
+from surgkit.cli.eval import register as register_eval
+from surgkit.models import registry
 
 app = typer.Typer(
     name="surgkit",
@@ -43,13 +41,46 @@ def _root(
     """Surgical-robot learning toolkit."""
 
 
-app.add_typer(ingest_app, name="ingest", help="Read recordings (GRACE, JIGSAWS, dVRK bags/CSV, images, video) into surgkit HDF5.")
-app.add_typer(data_app, name="data", help="Inspect, validate, split and merge surgkit HDF5 files.")
-app.add_typer(synth_app, name="synth", help="Generate synthetic datasets that stand in for the papers' data.")
-app.add_typer(train_app, name="train", help="Train a model from a surgkit HDF5 file.")
-register_eval(app)
-app.add_typer(sim_app, name="sim", help="Closed-loop checks in headless MuJoCo.")
-app.add_typer(bench_app, name="bench", help="Benchmarks that print ratios against an in-process baseline.")
+GROUPS: dict[str, tuple[typer.Typer, str]] = {
+    name: (typer.Typer(no_args_is_help=True), help_) for name, help_ in (
+        ("ingest", "Read recordings (GRACE, JIGSAWS, dVRK bags/CSV, images, video) into surgkit HDF5."),
+        ("data", "Inspect, validate, split and merge surgkit HDF5 files."),
+        ("synth", "Generate synthetic datasets that stand in for the papers' data."),
+        ("train", "Train a model from a surgkit HDF5 file."),
+        ("sim", "Closed-loop checks in headless MuJoCo."),
+        ("bench", "Benchmarks that print ratios against an in-process baseline."),
+    )
+}
+
+
+def _mount() -> None:
+    """The shared layers' commands, then each registered system's (found by import string)."""
+    g = {name: grp for name, (grp, _) in GROUPS.items()}
+    g["ingest"].command("grace")(ingest_tables.grace_cmd)
+    g["ingest"].command("jigsaws")(ingest_tables.jigsaws_cmd)
+    g["ingest"].command("csv")(ingest_tables.csv_cmd)
+    g["ingest"].command("dvrk-bag")(ingest_dvrk.dvrk_bag)
+    g["ingest"].command("dvrk-csv")(ingest_dvrk.dvrk_csv)
+    g["ingest"].command("images")(ingest_dvrk.images)
+    g["ingest"].command("video")(ingest_video.ingest_video)
+    g["data"].command("info")(data_cmds.info_cmd)
+    g["data"].command("validate")(data_cmds.validate_cmd)
+    g["data"].command("split")(data_cmds.split_cmd)
+    g["data"].command("merge")(data_cmds.merge_cmd)
+    g["data"].command("preview")(data_preview.data_preview)
+    g["bench"].command("ingest")(bench_ingest.ingest_cmd)
+    g["bench"].command("video")(bench_video.bench_video_cmd)
+    for system in registry.systems():
+        if system.cli:
+            importlib.import_module(system.cli).register(g)
+    for name in ("ingest", "data", "synth", "train"):
+        app.add_typer(GROUPS[name][0], name=name, help=GROUPS[name][1])
+    register_eval(app)
+    for name in ("sim", "bench"):
+        app.add_typer(GROUPS[name][0], name=name, help=GROUPS[name][1])
+
+
+_mount()
 
 
 def main(argv: list[str] | None = None) -> None:

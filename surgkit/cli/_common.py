@@ -1,4 +1,4 @@
-"""Shared CLI plumbing: error handling, progress bars, JSON output, --fail-under."""
+"""Shared CLI plumbing: error handling, progress bars, --fail-under."""
 from __future__ import annotations
 
 import json
@@ -8,7 +8,8 @@ from typing import Any, Iterable, Sequence
 
 import typer
 
-from ..errors import MetricBelowBar, SurgkitError
+from surgkit.core.errors import MetricBelowBar, SurgkitError
+from surgkit.core.jsonio import write_json  # noqa: F401  (the commands' JSON output)
 
 
 def run_cli(app: typer.Typer, argv: Sequence[str]) -> None:
@@ -52,32 +53,9 @@ def console():
 
 def progress(items: Iterable[Any] | None = None, *, total: int | None = None, description: str = "working"):
     """A rich progress bar on stderr that stays silent when stderr is not a TTY."""
-    from ..progress import track
+    from surgkit.core.progress import track
 
     return track(items, total=total, description=description)
-
-
-def write_json(obj: Any, path: Path | None, force: bool = True) -> None:
-    """Write ``obj`` as JSON atomically to ``path`` (or stdout when path is None or '-')."""
-    from ..fileio import write_text_atomic
-
-    text = json.dumps(obj, indent=2, sort_keys=False, default=_json_default)
-    if path is None or str(path) == "-":
-        sys.stdout.write(text + "\n")
-    else:
-        write_text_atomic(path, text + "\n", force=force)
-
-
-def _json_default(o: Any) -> Any:
-    import numpy as np
-
-    if isinstance(o, np.generic):
-        return o.item()
-    if isinstance(o, np.ndarray):
-        return o.tolist()
-    if isinstance(o, Path):
-        return str(o)
-    raise TypeError(f"not JSON serialisable: {type(o)}")
 
 
 def parse_fail_under(specs: Sequence[str] | None) -> dict[str, float]:

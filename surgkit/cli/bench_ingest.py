@@ -6,12 +6,10 @@ from typing import Optional
 
 import typer
 
-from .bench import app
 
 DEFAULT_DATA = Path("../shared/realdata/jigsaws")
 
 
-@app.command("ingest")
 def ingest_cmd(
     data_dir: Path = typer.Option(DEFAULT_DATA, "--data-dir", help="JIGSAWS root (holding Suturing/kinematics)."),
     json_out: Optional[Path] = typer.Option(None, "--json-out", help="Write the results as JSON to this file."),
@@ -29,15 +27,15 @@ def ingest_cmd(
     from rich.console import Console
     from rich.table import Table
 
-    from ..bench.ingest import run, table
-    from ._common import console, write_json
+    from surgkit.bench.ingest import run, table
+    from surgkit.cli._common import console, write_json
 
     if not data_dir.exists():
-        from ..errors import SurgkitError
+        from surgkit.core.errors import SurgkitError
 
         raise SurgkitError("no such folder (give the JIGSAWS root with --data-dir)", path=data_dir, field="--data-dir")
     if json_out is not None and str(json_out) != "-":
-        from ..fileio import check_output
+        from surgkit.core.fileio import check_output
 
         check_output(json_out, force)  # refuse before the (long) benchmark, not after it
     console().print(f"[dim]benchmarking JIGSAWS Suturing ingest from {data_dir} ({repeats} repeats)…[/]")

@@ -6,10 +6,8 @@ from typing import Optional
 
 import typer
 
-from .bench import app
 
 
-@app.command("video")
 def bench_video_cmd(
     video: Path = typer.Argument(..., help="Video file to ingest (e.g. a JIGSAWS capture .avi)."),
     clip_frac: float = typer.Option(0.1, "--clip-frac", help="Length of the short clip, as a fraction of the video, for the peak-RSS comparison."),
@@ -18,11 +16,11 @@ def bench_video_cmd(
     force: bool = typer.Option(False, "--force", help="Overwrite an existing --json-out."),
 ) -> None:
     """Video ingest frames/s against bare OpenCV decoding, and peak RSS of the full video vs a short clip."""
-    from ..bench.video import bench_video
-    from ._common import write_json
+    from surgkit.bench.video import bench_video
+    from surgkit.cli._common import write_json
 
     if json_out is not None and str(json_out) != "-":
-        from ..fileio import check_output
+        from surgkit.core.fileio import check_output
 
         check_output(json_out, force)  # refuse before the (long) benchmark, not after it
     r = bench_video(video, clip_frac=clip_frac, size=size)

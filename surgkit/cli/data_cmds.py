@@ -7,18 +7,16 @@ from typing import List, Optional
 
 import typer
 
-from .data import app
 
 
-@app.command("info")
 def info_cmd(
     file: Path = typer.Argument(..., help="A surgkit HDF5 file."),
     as_json: bool = typer.Option(False, "--json", help="Print the summary as JSON on stdout (for pipelines)."),
     json_out: Optional[Path] = typer.Option(None, "--json-out", help="Also write the JSON summary to this file."),
 ) -> None:
     """Print the tree, episodes, frames, durations, rates, label counts, stream ranges, images and splits."""
-    from ..data.info import info, render
-    from ._common import write_json
+    from surgkit.data.info import info, render
+    from surgkit.cli._common import write_json
 
     d = info(file)
     if json_out is not None:
@@ -29,7 +27,6 @@ def info_cmd(
         render(d)
 
 
-@app.command("validate")
 def validate_cmd(
     file: Path = typer.Argument(..., help="A surgkit HDF5 file."),
     rate_tol: float = typer.Option(0.05, "--rate-tol",
@@ -39,8 +36,8 @@ def validate_cmd(
     json_out: Optional[Path] = typer.Option(None, "--json-out", help="Also write the report as JSON to this file."),
 ) -> None:
     """Check a file against format v1. Exit 0 when it passes, 1 with a report when a check fails, 2 if unreadable."""
-    from ..data.validate import validate_file
-    from ._common import write_json
+    from surgkit.data.validate import validate_file
+    from surgkit.cli._common import write_json
 
     rep = validate_file(file, rate_tol=rate_tol, max_outlier_frac=max_outliers)
     if json_out is not None:
@@ -55,7 +52,6 @@ def validate_cmd(
     raise SystemExit(1)
 
 
-@app.command("split")
 def split_cmd(
     file: Path = typer.Argument(..., help="A surgkit HDF5 file; the splits are written into it (atomically)."),
     by: str = typer.Option(..., "--by", help="user (whole users per split, plus LOUO folds), episode "
@@ -66,7 +62,7 @@ def split_cmd(
     force: bool = typer.Option(False, "--force", help="Replace existing splits of the same names."),
 ) -> None:
     """Write named splits (train/valid/test) and, with --by user, leave-one-user-out folds into FILE."""
-    from ..data.splits import split_file
+    from surgkit.data.splits import split_file
 
     splits = split_file(file, by=by, ratios=ratios, seed=seed, prefix=prefix, force=force)
     louo = [k for k in splits if "/louo/" in f"/{k}" and k.endswith("/test")]
@@ -78,7 +74,6 @@ def split_cmd(
     typer.echo(f"wrote {len(splits)} splits into {file}")
 
 
-@app.command("merge")
 def merge_cmd(
     inputs: List[Path] = typer.Argument(..., help="Surgkit HDF5 files to merge."),
     output: Path = typer.Option(..., "-o", "--output", help="The merged file to write."),
@@ -88,7 +83,7 @@ def merge_cmd(
                                       "(rename to <file stem>_<id>)."),
 ) -> None:
     """Copy the episodes (and splits) of several files into one new file."""
-    from ..data.merge import merge_files
+    from surgkit.data.merge import merge_files
 
     res = merge_files(inputs, output, force=force, on_clash=on_clash)
     n_ren = sum(len(r) for r in res["renamed"].values())

@@ -6,10 +6,8 @@ from typing import List, Optional
 
 import typer
 
-from .data import app
 
 
-@app.command("preview")
 def data_preview(
     file: Path = typer.Argument(..., help="surgkit HDF5 file."),
     episode: str = typer.Option(..., "--episode", help="Episode id to show."),
@@ -22,7 +20,7 @@ def data_preview(
     force: bool = typer.Option(False, "--force", help="Overwrite the output if it exists."),
 ) -> None:
     """Render an episode's video (or a synthetic view) with labels, a tool-tip plot and the time."""
-    from ..data.preview import render_preview
+    from surgkit.data.preview import render_preview
 
     s = render_preview(file, episode, out, frame=frame, seconds=seconds, camera=camera, force=force)
     typer.echo(f"{s['out']}: {s['frames']} frame(s) from {s['first_frame']} of {episode} "

@@ -1,39 +1,35 @@
 """``surgkit eval --metric NAME``: score a checkpoint on a file, write JSON.
 
-Each metric family lives in its own library module; :data:`EVALUATORS` maps the
-``--metric`` name to ``"module:function"``. The function receives the parsed
-options as keyword arguments and returns a JSON-able dict (always with ``n``).
-Adding a metric is one line here plus its module.
+Each system registers its metric families (``System.metrics`` in
+:mod:`surgkit.models.registry`): the ``--metric`` name maps to ``"module:function"``.
+The function receives the parsed options as keyword arguments and returns a
+JSON-able dict (always with ``n``).
 """
 from __future__ import annotations
 
-import importlib
 from pathlib import Path
 from typing import List, Optional
 
 import typer
 
-from ..errors import SurgkitError
-from ._common import check_fail_under, parse_fail_under, write_json
-
-# --metric name -> "module:function(**options) -> dict"
-EVALUATORS: dict[str, str] = {
-    "f1": "surgkit.eval.gesture:evaluate",
-    "euclid": "surgkit.eval.camera:evaluate",
-}
+from surgkit.core.errors import SurgkitError
+from surgkit.cli._common import check_fail_under, parse_fail_under
+from surgkit.core.jsonio import write_json
+from surgkit.models import registry
 
 
 def evaluator(name: str):
-    if name not in EVALUATORS:
-        raise SurgkitError(f"unknown metric {name!r}; choose one of {sorted(EVALUATORS)}", field="--metric")
-    mod, fn = EVALUATORS[name].split(":")
-    return getattr(importlib.import_module(mod), fn)
+    """The evaluator function registered for ``--metric name``."""
+    table = registry.metrics()
+    if name not in table:
+        raise SurgkitError(f"unknown metric {name!r}; choose one of {sorted(table)}", field="--metric")
+    return registry.resolve(table[name])
 
 
 def register(app: typer.Typer) -> None:
     @app.command("eval")
     def eval_cmd(
-        metric: str = typer.Option(..., "--metric", "-m", help="Metric family: " + ", ".join(sorted(EVALUATORS)) + "."),
+        metric: str = typer.Option(..., "--metric", "-m", help="Metric family: " + ", ".join(sorted(registry.metrics())) + "."),
         checkpoint: Path = typer.Option(..., "--checkpoint", "-c", help="Run directory or checkpoint file to score."),
         data: Path = typer.Option(..., "--data", "-d", help="surgkit HDF5 file to score on."),
         split: Optional[str] = typer.Option(None, "--split", help="Named split in the file (e.g. test, louo:3/test). Default: every episode."),
@@ -48,11 +44,11 @@ def register(app: typer.Typer) -> None:
         bars = parse_fail_under(fail_under)
         fn = evaluator(metric)
         if json_out is not None and str(json_out) != "-":
-            from ..fileio import check_output
+            from surgkit.core.fileio import check_output
 
             check_output(json_out, force)  # refuse before the (long) evaluation, not after it
         if plot is not None:
-            from ..fileio import check_output
+            from surgkit.core.fileio import check_output
 
             check_output(plot, force)
         result = fn(checkpoint=checkpoint, data=data, split=split, episodes=episode,

@@ -6,7 +6,6 @@ from typing import List, Optional
 
 import typer
 
-from .ingest import app
 
 
 def _print_episodes(out: Path, rows: list[dict]) -> None:
@@ -17,7 +16,6 @@ def _print_episodes(out: Path, rows: list[dict]) -> None:
     typer.echo(f"wrote {out} ({len(rows)} episode{'s' if len(rows) != 1 else ''})")
 
 
-@app.command("dvrk-bag")
 def dvrk_bag(
     bags: List[Path] = typer.Argument(..., help="ROS1 .bag files or ROS2 bag folders; one episode each (id = file stem)."),
     out: Path = typer.Option(..., "-o", "--out", help="Output surgkit HDF5 file."),
@@ -27,14 +25,13 @@ def dvrk_bag(
     force: bool = typer.Option(False, "--force", help="Overwrite an existing output file."),
 ) -> None:
     """Read dVRK bags (PoseStamped/TransformStamped, TwistStamped, JointState topics) onto one clock."""
-    from ..data.readers.dvrk_bag import ingest_bags
+    from surgkit.data.readers.dvrk_bag import ingest_bags
 
     rows = ingest_bags(bags, out, rate_hz=rate, topics=[topics] if topics else None, force=force,
                        allow_nan=allow_nan)
     _print_episodes(out, rows)
 
 
-@app.command("dvrk-csv")
 def dvrk_csv(
     files: List[Path] = typer.Argument(..., help="CSV exports named <recording>__<TOPIC>.csv (or folders of them); files of one recording form one episode."),
     out: Path = typer.Option(..., "-o", "--out", help="Output surgkit HDF5 file."),
@@ -44,13 +41,12 @@ def dvrk_csv(
     force: bool = typer.Option(False, "--force", help="Overwrite an existing output file."),
 ) -> None:
     """Read CSV exports of dVRK topics, resampled exactly like dvrk-bag."""
-    from ..data.readers.dvrk_csv import ingest_csvs
+    from surgkit.data.readers.dvrk_csv import ingest_csvs
 
     rows = ingest_csvs(files, out, rate_hz=rate, force=force, allow_nan=allow_nan, arm=arm)
     _print_episodes(out, rows)
 
 
-@app.command("images")
 def images(
     folder: Path = typer.Argument(..., help="Folder of images (jpg, png, bmp, tif, webp); one episode, frames in name order."),
     labels: str = typer.Option(..., "--labels", help="Label format: coco, voc, keypoints (CSV file,x,y,visible) or none."),
@@ -64,7 +60,7 @@ def images(
     force: bool = typer.Option(False, "--force", help="Overwrite an existing output file."),
 ) -> None:
     """Read a labelled image folder (stored as RGB) with boxes or keypoints and optional depth."""
-    from ..data.readers.images import ingest_images
+    from surgkit.data.readers.images import ingest_images
 
     cls = [c.strip() for c in classes.split(",") if c.strip()] if classes else None
     r = ingest_images(folder, out, labels, force=force, ann=ann, depth_dir=depth_dir, size=size,

@@ -6,7 +6,6 @@ from typing import List, Optional
 
 import typer
 
-from .ingest import app
 
 _OUT = typer.Option(..., "-o", "--out", help="Output surgkit HDF5 file.")
 _FORCE = typer.Option(False, "--force", help="Overwrite an existing output file.")
@@ -20,7 +19,7 @@ _JSON = typer.Option(False, "--json", help="Print the summary as JSON on stdout 
 def _report(summary: dict, as_json: bool) -> None:
     import sys
 
-    from ._common import write_json
+    from surgkit.cli._common import write_json
 
     for w in summary.get("warnings", []):
         print(f"warning: {w}", file=sys.stderr)
@@ -42,7 +41,6 @@ def _level(kw: dict, level: Optional[int]) -> dict:
     return kw
 
 
-@app.command("grace")
 def grace_cmd(
     files: List[Path] = typer.Argument(..., help="GRACE CSV files (userU_T.csv), or folders of them."),
     out: Path = _OUT,
@@ -52,12 +50,11 @@ def grace_cmd(
     as_json: bool = _JSON,
 ) -> None:
     """GRACE dVRK suturing CSVs (36 columns, per-arm gestures): one episode per file."""
-    from ..data.readers.grace import ingest_grace
+    from surgkit.data.readers.grace import ingest_grace
 
     _report(ingest_grace(files, out, **_level({"force": force, "allow_nan": allow_nan}, compression_level)), as_json)
 
 
-@app.command("jigsaws")
 def jigsaws_cmd(
     root: Path = typer.Argument(..., help="JIGSAWS folder: the root, a task folder, or a flat folder like other_tasks/."),
     out: Path = _OUT,
@@ -71,14 +68,13 @@ def jigsaws_cmd(
     as_json: bool = _JSON,
 ) -> None:
     """JIGSAWS kinematics (76 columns) + transcriptions (G1-G15) + meta file (skill, GRS)."""
-    from ..data.readers.jigsaws import ingest_jigsaws
+    from surgkit.data.readers.jigsaws import ingest_jigsaws
 
     kw = {"task": task, "force": force, "allow_nan": allow_nan, "trials": trial, "labelled_only": labelled_only,
           "video_dir": video}
     _report(ingest_jigsaws(root, out, **_level(kw, compression_level)), as_json)
 
 
-@app.command("csv")
 def csv_cmd(
     files: List[Path] = typer.Argument(..., help="CSV files; each becomes one episode (unless the map splits them)."),
     map_file: Path = typer.Option(..., "--map", help="TOML mapping of columns to streams, time and labels."),
@@ -89,7 +85,7 @@ def csv_cmd(
     as_json: bool = _JSON,
 ) -> None:
     """Any CSV, with a TOML map from columns to streams (with units), time and labels."""
-    from ..data.readers.csvmap import ingest_csv
+    from surgkit.data.readers.csvmap import ingest_csv
 
     _report(ingest_csv(files, map_file, out, **_level({"force": force, "allow_nan": allow_nan}, compression_level)),
             as_json)

@@ -6,10 +6,8 @@ from typing import List, Optional
 
 import typer
 
-from .ingest import app
 
 
-@app.command("video")
 def ingest_video(
     videos: List[Path] = typer.Argument(..., help="Video file(s); several files are consecutive segments "
                                                   "of one recording, read in the order given."),
@@ -26,8 +24,8 @@ def ingest_video(
     force: bool = typer.Option(False, "--force", help="Replace images/<camera> if the episode already has it."),
 ) -> None:
     """Add endoscope video to an episode, with a frame->time map and the frame index into the kinematics."""
-    from ..data.readers.video import add_video, parse_size
-    from ._common import write_json
+    from surgkit.data.readers.video import add_video, parse_size
+    from surgkit.cli._common import write_json
 
     s = add_video(into, episode, videos, camera=camera, stride=stride, size_wh=parse_size(size), offset_s=offset,
                   max_mismatch_s=max_mismatch, level=level, force=force, threads=threads)

@@ -1,5 +1,5 @@
 """The surgkit data model: one versioned HDF5 format, readers, and torch datasets."""
-from .format import (  # noqa: F401
+from surgkit.data.format import (  # noqa: F401
     FORMAT_VERSION,
     UNLABELLED,
     Annotations,

@@ -13,7 +13,7 @@ from typing import Callable, Sequence
 
 import numpy as np
 
-from .format import SurgFile
+from surgkit.data.format import SurgFile
 
 
 def concat_streams(f: SurgFile, eid: str, streams: Sequence[str]) -> np.ndarray:

@@ -37,9 +37,9 @@ from typing import Any, Iterable, Iterator, Sequence
 import h5py
 import numpy as np
 
-from .. import __version__
-from ..errors import SurgkitError
-from ..fileio import atomic_path
+from surgkit import __version__
+from surgkit.core.errors import SurgkitError
+from surgkit.core.fileio import atomic_path
 
 FORMAT_VERSION = 1
 UNLABELLED = -1

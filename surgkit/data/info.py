@@ -12,8 +12,8 @@ from typing import Any
 import h5py
 import numpy as np
 
-from ..errors import SurgkitError
-from .format import SurgFile, json_attr, read_attr
+from surgkit.core.errors import SurgkitError
+from surgkit.data.format import SurgFile, json_attr, read_attr
 
 
 def _read(ds: h5py.Dataset, path: Path, fld: str) -> np.ndarray:
@@ -131,7 +131,7 @@ def episode_info(f: SurgFile, eid: str) -> dict[str, Any]:
                 "chunks": list(rgb.chunks) if rgb.chunks else None, "compression": rgb.compression,
             }
             if "align_rule" in ig.attrs or "fps" in ig.attrs:
-                from .readers.video import image_alignment  # attrs only; no cv2 import
+                from surgkit.data.readers.video import image_alignment  # attrs only; no cv2 import
 
                 ep["images"][cam]["alignment"] = image_alignment(ig)
     if "annotations" in g:

@@ -19,10 +19,10 @@ from typing import Any, Sequence
 import h5py
 import numpy as np
 
-from .. import __version__
-from ..errors import SurgkitError
-from ..fileio import atomic_path
-from .format import FORMAT_VERSION, STR_DTYPE, SurgFile
+from surgkit import __version__
+from surgkit.core.errors import SurgkitError
+from surgkit.core.fileio import atomic_path
+from surgkit.data.format import FORMAT_VERSION, STR_DTYPE, SurgFile
 
 CLASH_MODES = ("error", "prefix")
 

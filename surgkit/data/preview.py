@@ -16,9 +16,9 @@ from typing import Any
 
 import numpy as np
 
-from ..errors import SurgkitError
-from ..fileio import atomic_path, check_output
-from .format import SurgFile, _json_attr
+from surgkit.core.errors import SurgkitError
+from surgkit.core.fileio import atomic_path, check_output
+from surgkit.data.format import SurgFile, _json_attr
 
 TIP_STREAMS = (("psm1_tip_m", "R", (60, 60, 230)), ("psm2_tip_m", "L", (230, 140, 40)),
                ("ecm_tip_m", "E", (80, 200, 80)))  # name, tag, BGR colour
@@ -33,7 +33,7 @@ GREY = (110, 110, 110)
 
 
 
-from .readers.video import _cv2  # noqa: E402  (quiet OpenCV import, shared)
+from surgkit.data.readers.video import _cv2  # noqa: E402  (quiet OpenCV import, shared)
 
 
 @dataclass

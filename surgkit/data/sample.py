@@ -5,7 +5,7 @@ from pathlib import Path
 
 import numpy as np
 
-from .format import Episode, write_file
+from surgkit.data.format import Episode, write_file
 
 
 def sample_episodes(n_episodes: int = 3, n: int = 300, rate_hz: float = 30.0, seed: int = 0) -> list[Episode]:
@@ -31,8 +31,8 @@ def sample_episodes(n_episodes: int = 3, n: int = 300, rate_hz: float = 30.0, se
 
 def demo_step(out: Path, ckpt: Path, seed: int) -> dict:
     """Write the built-in sample, then run ``data info`` and ``data validate`` on it."""
-    from .info import info
-    from .validate import validate_file
+    from surgkit.data.info import info
+    from surgkit.data.validate import validate_file
 
     p = write_file(out / "sample.h5", sample_episodes(seed=seed), "sample", force=True)
     d = info(p)

@@ -22,9 +22,9 @@ from typing import Sequence
 import h5py
 import numpy as np
 
-from ..errors import SurgkitError
-from ..fileio import atomic_path
-from .format import SurgFile, open_h5, read_attr, write_split
+from surgkit.core.errors import SurgkitError
+from surgkit.core.fileio import atomic_path
+from surgkit.data.format import SurgFile, open_h5, read_attr, write_split
 
 STRATEGIES = ("user", "episode", "random")
 LOUO = "louo"

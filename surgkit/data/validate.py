@@ -15,8 +15,8 @@ from typing import Any
 import h5py
 import numpy as np
 
-from ..errors import SurgkitError
-from .format import KNOWN_FORMAT_VERSIONS, json_attr, open_h5, parse_format_version, read_attr
+from surgkit.core.errors import SurgkitError
+from surgkit.data.format import KNOWN_FORMAT_VERSIONS, json_attr, open_h5, parse_format_version, read_attr
 
 REQUIRED_FILE_ATTRS = ("format_version", "source_kind")
 REQUIRED_EPISODE_ATTRS = ("user", "trial", "source_file", "rate_hz")

@@ -11,7 +11,7 @@ from typing import Sequence
 
 import numpy as np
 
-from ..camera import KEYHOLE_M
+from surgkit.core.geometry import KEYHOLE_M
 
 FIELDS = ("n", "within_1mm", "within_10mm", "median_mm", "p95_mm", "max_mm", "mean_mm")
 
@@ -104,7 +104,7 @@ def histogram_png(err_mm: np.ndarray, path: str | Path, title: str, max_mm: floa
     fig.tight_layout()
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
-    from ..fileio import atomic_path
+    from surgkit.core.fileio import atomic_path
 
     with atomic_path(path, force=True) as tmp:
         fig.savefig(tmp, dpi=110, format="png")

@@ -1,6 +1,6 @@
 """Scene parameters of the closed-loop camera check (one dataclass, no magic numbers elsewhere).
 
-All lengths are metres in the ``scene`` frame of :mod:`surgkit.camera` (origin at the centre
+All lengths are metres in the ``scene`` frame of :mod:`surgkit.core.geometry` (origin at the centre
 of the task board's top surface, +z up, +x the operator's right, +y away from the operator).
 """
 from __future__ import annotations
@@ -9,7 +9,7 @@ from dataclasses import dataclass, replace
 
 import numpy as np
 
-from ..camera import DEFAULT_CAMERA, KEYHOLE_M, CameraModel
+from surgkit.core.geometry import DEFAULT_CAMERA, KEYHOLE_M, CameraModel
 
 Vec3 = tuple[float, float, float]
 

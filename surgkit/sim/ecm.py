@@ -27,7 +27,7 @@ from pathlib import Path
 
 import numpy as np
 
-from ..errors import SurgkitError
+from surgkit.core.errors import SurgkitError
 
 # Where the shared checkout keeps the saw kinematic files, relative to the repository root.
 _REPO = Path(__file__).resolve().parents[2]

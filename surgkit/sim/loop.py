@@ -7,7 +7,7 @@ Each tick ``i``:
 2. the controller gets an observation: the tool tips (scene frame), the ECM tip *measured
    in the simulation* (the result of its own past commands, never the dataset's ECM), the
    time, and the recording's other streams in their source frame (see :func:`observation`);
-3. a desired tip ``p`` becomes a pose by seed 000 eqs. 1-8 (:func:`surgkit.camera.ecm_pose_towards`:
+3. a desired tip ``p`` becomes a pose by seed 000 eqs. 1-8 (:func:`surgkit.core.geometry.ecm_pose_towards`:
    g = p - k, c = b - k, R_cg by Rodrigues, R_desired = R_cg R_current, T = [R_desired p]),
    with ``b`` and ``R_current`` the measured tip pose;
 4. the ECM inverse kinematics turn T into joints, clamped to the joint limits;
@@ -28,12 +28,12 @@ from typing import Any, Callable
 
 import numpy as np
 
-from .. import camera as camera_mod
-from ..camera import unit
-from ..policy import Policy
-from .config import SceneConfig
-from .mjcf import CV_TO_MJ, Scene, build_scene, setup_gl
-from .replay import ToolMotion
+from surgkit.core import geometry as camera_mod
+from surgkit.core.geometry import unit
+from surgkit.core.policy import Policy
+from surgkit.sim.config import SceneConfig
+from surgkit.sim.mjcf import CV_TO_MJ, Scene, build_scene, setup_gl
+from surgkit.sim.replay import ToolMotion
 
 
 def _shaft_quat(tip: np.ndarray, port: np.ndarray) -> np.ndarray:
@@ -67,7 +67,7 @@ class CameraSim:
         self.keyhole = self.cfg.keyhole()
         self.ports = (np.asarray(self.cfg.psm1_port_m, float), np.asarray(self.cfg.psm2_port_m, float))
         if self.cfg.actuation not in ("position", "qpos"):
-            from ..errors import SurgkitError
+            from surgkit.core.errors import SurgkitError
 
             raise SurgkitError(f"unknown actuation {self.cfg.actuation!r}; use position or qpos", field="actuation")
 
@@ -221,7 +221,7 @@ def run_episode(sim: CameraSim, policy: Policy, motion: ToolMotion, *,
 
 def figures(rec: EpisodeRecord, cfg: SceneConfig) -> dict[str, Any]:
     """The episode's figures (:mod:`surgkit.sim.metrics`) plus timing."""
-    from .metrics import episode_figures
+    from surgkit.sim.metrics import episode_figures
 
     f = episode_figures(rec.psm1, rec.psm2, rec.ecm_tip, rec.cam_pos, rec.cam_R, rec.blind, cfg.dt_s, cfg.camera,
                         rec.ik_clamped)

@@ -5,7 +5,7 @@ Definitions (``N`` frames, one per 100 Hz tick; ``dt`` = 0.01 s):
 - ``frames``: N.
 - ``frames_any_tool_in_view`` / ``frames_both_tools_in_view``: frames where at least one /
   both tool tips project, through the endoscope's pinhole intrinsics
-  (:class:`surgkit.camera.CameraModel`), in front of the camera and inside the image
+  (:class:`surgkit.core.geometry.CameraModel`), in front of the camera and inside the image
   (0 <= u < width, 0 <= v < height).  Pure geometry: occlusion is ignored (a test checks
   the count against a segmentation render on poses without occlusion).
 - ``ecm_path_m``: length of the camera tip's path, sum of |x[k+1] - x[k]|.
@@ -23,7 +23,7 @@ from typing import Any, Sequence
 
 import numpy as np
 
-from ..camera import CameraModel
+from surgkit.core.geometry import CameraModel
 
 JERK_UNIT = "m^2/s^6"
 

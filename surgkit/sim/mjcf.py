@@ -14,9 +14,9 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from ..camera import look_rotation
-from .config import SceneConfig
-from .ecm import EcmKinematics, homogeneous, load_ecm, post_joint, pre_joint, rot_z, tip_to_camera
+from surgkit.core.geometry import look_rotation
+from surgkit.sim.config import SceneConfig
+from surgkit.sim.ecm import EcmKinematics, homogeneous, load_ecm, post_joint, pre_joint, rot_z, tip_to_camera
 
 # OpenCV camera axes (+z forward, +y down) -> MuJoCo camera axes (-z forward, +y up)
 CV_TO_MJ = np.diag([1.0, -1.0, -1.0])

@@ -4,7 +4,7 @@ Any surgkit episode with ``psm1_tip_m`` and/or ``psm2_tip_m`` can be replayed.  
 documented steps turn it into 100 Hz scene-frame tool tips:
 
 1. **Frame.**  :func:`source_to_scene` maps the recording's frame (episode attr ``frame``)
-   into the ``scene`` frame of :mod:`surgkit.camera`:
+   into the ``scene`` frame of :mod:`surgkit.core.geometry`:
 
    - ``scene``: identity, no shift (the synthetic camera episodes are generated there,
      so the sim sees exactly what the networks were trained on).
@@ -43,10 +43,10 @@ from typing import Any
 
 import numpy as np
 
-from ..data.format import SurgFile
-from ..errors import SurgkitError
-from .config import SceneConfig
-from .ecm import rot_z
+from surgkit.data.format import SurgFile
+from surgkit.core.errors import SurgkitError
+from surgkit.sim.config import SceneConfig
+from surgkit.sim.ecm import rot_z
 
 TIP_STREAMS = ("psm1_tip_m", "psm2_tip_m")
 

@@ -13,9 +13,9 @@ from pathlib import Path
 
 import numpy as np
 
-from ..errors import SurgkitError
-from ..fileio import atomic_path, check_output
-from .loop import CameraSim
+from surgkit.core.errors import SurgkitError
+from surgkit.core.fileio import atomic_path, check_output
+from surgkit.sim.loop import CameraSim
 
 
 def render_views(sim: CameraSim, renderer, segmentation: bool = False) -> tuple[np.ndarray, np.ndarray]:

@@ -17,7 +17,7 @@ from typing import Iterable, Mapping, Sequence
 
 import numpy as np
 
-from ...errors import SurgkitError
+from surgkit.core.errors import SurgkitError
 
 WHITESPACE = "whitespace"
 

@@ -15,11 +15,11 @@ from typing import Any, Sequence
 
 import numpy as np
 
-from ...errors import SurgkitError
-from ..format import Episode, FileWriter
-from ._tables import (WHITESPACE, as_label_strings, check_input_file, check_time, episode_summary, label_codes, numeric_block,
+from surgkit.core.errors import SurgkitError
+from surgkit.data.format import Episode, FileWriter
+from surgkit.data.readers._tables import (WHITESPACE, as_label_strings, check_input_file, check_time, episode_summary, label_codes, numeric_block,
                       read_table, require_columns, where)
-from .grace import expand_inputs
+from surgkit.data.readers.grace import expand_inputs
 
 # unit -> (factor to SI, SI unit)
 UNITS: dict[str, tuple[float, str]] = {
@@ -354,7 +354,7 @@ def ingest_csv(paths: Sequence[str | Path], map_path: str | Path, out: str | Pat
     so every episode shares one code table.  ``compression_level`` 0 (default) stores
     the streams uncompressed; 1-9 gzip them.
     """
-    from ...progress import track
+    from surgkit.core.progress import track
 
     m = load_map(map_path)
     files = expand_inputs(paths)

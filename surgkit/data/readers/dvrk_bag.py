@@ -32,9 +32,9 @@ from typing import Any, Iterable, Sequence
 
 import numpy as np
 
-from ...errors import SurgkitError
-from ..format import Episode
-from .resample import (LINEAR, RESAMPLE_METHOD, SLERP, Field, TopicSeries, check_rate, drop_nan_rows,
+from surgkit.core.errors import SurgkitError
+from surgkit.data.format import Episode
+from surgkit.data.readers.resample import (LINEAR, RESAMPLE_METHOD, SLERP, Field, TopicSeries, check_rate, drop_nan_rows,
                        resample_topics)
 
 # dVRK 1.x topic leaves -> the dVRK 2 (CRTK) names used for streams
@@ -377,8 +377,8 @@ def ingest_bags(paths: Sequence[str | Path], out: str | Path, *, rate_hz: float 
 
     :returns: one summary dict per episode (id, frames, duration_s, topics).
     """
-    from ...fileio import check_output
-    from ..format import write_file
+    from surgkit.core.fileio import check_output
+    from surgkit.data.format import write_file
 
     check_rate(rate_hz)
     check_output(out, force)

@@ -23,11 +23,11 @@ from typing import Any, Sequence
 
 import numpy as np
 
-from ...errors import SurgkitError
-from ..format import Episode
-from ._tables import numeric_block, read_table, require_columns
-from .dvrk_bag import _unique_ids, build_episode, joint_fields, pose_fields, summary, topic_prefix, twist_fields
-from .resample import TopicSeries, check_rate, drop_nan_rows
+from surgkit.core.errors import SurgkitError
+from surgkit.data.format import Episode
+from surgkit.data.readers._tables import numeric_block, read_table, require_columns
+from surgkit.data.readers.dvrk_bag import _unique_ids, build_episode, joint_fields, pose_fields, summary, topic_prefix, twist_fields
+from surgkit.data.readers.resample import TopicSeries, check_rate, drop_nan_rows
 
 TIME_COLUMNS = ("stamp_s", "bag_time_s")
 POSE_COLUMNS = ["x", "y", "z", "qx", "qy", "qz", "qw"]
@@ -197,8 +197,8 @@ def read_recording(files: Sequence[Path], rate_hz: float = 100.0, *, episode_id:
 def ingest_csvs(paths: Sequence[str | Path], out: str | Path, *, rate_hz: float = 100.0, force: bool = False,
                 allow_nan: bool = False, arm: str | None = None) -> list[dict]:
     """Group CSV exports by recording, read each as one episode and write ``out`` atomically."""
-    from ...fileio import check_output
-    from ..format import write_file
+    from surgkit.core.fileio import check_output
+    from surgkit.data.format import write_file
 
     if not paths:
         raise SurgkitError("no CSV files given", field="FILES")

@@ -20,10 +20,10 @@ from typing import Sequence
 
 import numpy as np
 
-from ...errors import SurgkitError
-from .. import streams as S
-from ..format import Episode, FileWriter
-from ._tables import check_input_file, episode_summary, check_time, label_codes, numeric_block, read_table, require_columns
+from surgkit.core.errors import SurgkitError
+from surgkit.data import streams as S
+from surgkit.data.format import Episode, FileWriter
+from surgkit.data.readers._tables import check_input_file, episode_summary, check_time, label_codes, numeric_block, read_table, require_columns
 
 RATE_HZ = 30.0
 SX, DX, TS = "SX Gesture", "DX Gesture", "Timestamps"
@@ -144,7 +144,7 @@ def ingest_grace(paths: Sequence[str | Path], out: str | Path, *, force: bool = 
 
     :returns: a summary ``{"out", "episodes": [{"id", "frames", "label_counts"}]}``.
     """
-    from ...progress import track
+    from surgkit.core.progress import track
 
     files = expand_inputs(paths)
     episodes = [read_grace(f, allow_nan=allow_nan) for f in track(files, description="GRACE")]

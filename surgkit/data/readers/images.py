@@ -39,8 +39,8 @@ from typing import Any, Sequence
 
 import numpy as np
 
-from ...errors import SurgkitError
-from ..format import Annotations, Episode, ImageStream
+from surgkit.core.errors import SurgkitError
+from surgkit.data.format import Annotations, Episode, ImageStream
 
 IMAGE_EXTS = {".jpg", ".jpeg", ".png", ".bmp", ".tif", ".tiff", ".webp"}
 LABEL_KINDS = ("coco", "voc", "keypoints", "none")
@@ -273,7 +273,7 @@ def _read_voc(ann_dir: Path, files: list[Path], sizes: list[tuple[int, int]], cl
 
 
 def _read_keypoints(ann: Path, files: list[Path], sizes: list[tuple[int, int]], allow_nan: bool):
-    from ._tables import numeric_block, read_table, require_columns
+    from surgkit.data.readers._tables import numeric_block, read_table, require_columns
 
     if not ann.exists():
         raise SurgkitError("keypoint file not found", path=ann)
@@ -364,7 +364,7 @@ def read_images(folder: str | Path, labels: str = "none", *, ann: str | Path | N
     if dd is not None and not dd.is_dir():
         raise SurgkitError("depth folder not found", path=dd, field="--depth-dir")
 
-    from ...progress import track
+    from surgkit.core.progress import track
 
     frames = [decode_image(f) for f in track(files, description="decoding images")]
     sizes = [(int(im.shape[0]), int(im.shape[1])) for im in frames]
@@ -451,8 +451,8 @@ def read_images(folder: str | Path, labels: str = "none", *, ann: str | Path | N
 def ingest_images(folder: str | Path, out: str | Path, labels: str = "none", *, force: bool = False,
                   **kw: Any) -> dict:
     """Read an image folder (see :func:`read_images`) and write it to ``out`` atomically."""
-    from ...fileio import check_output
-    from ..format import FileWriter
+    from surgkit.core.fileio import check_output
+    from surgkit.data.format import FileWriter
 
     check_output(out, force)
     ep = read_images(folder, labels, **kw)

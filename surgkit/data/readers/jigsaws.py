@@ -24,10 +24,10 @@ from typing import Sequence
 
 import numpy as np
 
-from ...errors import SurgkitError
-from .. import streams as S
-from ..format import Episode, FileWriter
-from ._tables import WHITESPACE, check_input_file, episode_summary, numeric_block, read_table, where
+from surgkit.core.errors import SurgkitError
+from surgkit.data import streams as S
+from surgkit.data.format import Episode, FileWriter
+from surgkit.data.readers._tables import WHITESPACE, check_input_file, episode_summary, numeric_block, read_table, where
 
 RATE_HZ = 30.0
 N_COLUMNS = 76
@@ -347,7 +347,7 @@ def ingest_jigsaws(root: str | Path, out: str | Path, *, task: str = "Suturing",
         parsing the text, which would break the ingest benchmark's 1.5x-of-parse goal).
     :returns: ``{"out", "task", "episodes": [...], "warnings": [...]}``.
     """
-    from ...progress import track
+    from surgkit.core.progress import track
 
     if video_dir is not None and not Path(video_dir).is_dir():
         raise SurgkitError("video folder does not exist", path=video_dir, field="--video")
@@ -387,13 +387,13 @@ def ingest_jigsaws(root: str | Path, out: str | Path, *, task: str = "Suturing",
             w.add_episode(ep)
             summaries.append(episode_summary(ep))
             if video_dir is not None:
-                from .video import attach_jigsaws_video
+                from surgkit.data.readers.video import attach_jigsaws_video
 
                 # Kinematics default to level 0 (uncompressed); frames never should be (~2.6 GB a trial).
                 summaries[-1]["video"] = attach_jigsaws_video(w.h5["episodes"][ep.id], video_dir, ep.id, warnings,
                                                               level=max(1, compression_level))
     if video_dir is not None:
-        from .video import video_coverage_warnings
+        from surgkit.data.readers.video import video_coverage_warnings
 
         warnings.extend(video_coverage_warnings(summaries, video_dir))
     return {"out": str(out), "task": task, "episodes": summaries, "warnings": warnings}

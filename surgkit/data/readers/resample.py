@@ -20,7 +20,7 @@ from typing import Any, Sequence
 
 import numpy as np
 
-from ...errors import SurgkitError
+from surgkit.core.errors import SurgkitError
 
 LINEAR = "linear"
 SLERP = "slerp"

@@ -32,8 +32,8 @@ from typing import Any, Callable, Iterator, Sequence
 import h5py
 import numpy as np
 
-from ...errors import SurgkitError
-from ...fileio import atomic_path
+from surgkit.core.errors import SurgkitError
+from surgkit.core.fileio import atomic_path
 
 ALIGN_RULE = ("t(i) = time_s[0] + offset_s + i/fps; frame_index(i) = nearest kinematics row, "
               "-1 when farther than half a kinematics period")
@@ -360,7 +360,7 @@ def add_video(path: str | Path, episode: str, videos: Sequence[str | Path], *, c
     error the original is untouched.  Cheap checks (episode exists, camera free,
     videos open) run before the copy.
     """
-    from ..format import SurgFile
+    from surgkit.data.format import SurgFile
 
     path = Path(path)
     with SurgFile(path) as f:

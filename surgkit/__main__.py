@@ -1,0 +1,4 @@
+"""``python -m surgkit``: the command line."""
+from surgkit.cli import main
+
+main()

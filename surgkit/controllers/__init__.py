@@ -1,1 +1,0 @@
-"""Rule-based and learned controllers, all implementing surgkit.policy.Policy."""

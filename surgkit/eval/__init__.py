@@ -1,1 +1,0 @@
-"""Evaluators behind `surgkit eval --metric NAME`."""

@@ -1,1 +1,0 @@
-"""Feature extraction from episodes (per-arm gesture features, ...)."""

@@ -1,1 +1,0 @@
-"""surgkit.synth"""

@@ -1,0 +1,85 @@
+"""surgkit sim camera."""
+from __future__ import annotations
+
+from pathlib import Path
+from typing import List, Optional
+
+import typer
+
+
+
+def _size(text: str) -> tuple[int, int]:
+    from surgkit.core.errors import SurgkitError
+
+    try:
+        w, h = (int(v) for v in text.lower().split("x"))
+        if w < 16 or h < 16:
+            raise ValueError
+        return w, h
+    except ValueError:
+        raise SurgkitError(f"expected WIDTHxHEIGHT (e.g. 320x240), got {text!r}", field="--video-size") from None
+
+
+def camera(
+    controller: Optional[str] = typer.Option(None, "--controller", "-c", help="Controller name (see --list-controllers)."),
+    checkpoint: Optional[Path] = typer.Option(None, "--checkpoint", help="Run directory or model.pt for learned controllers (dense, gru)."),
+    data: Optional[Path] = typer.Option(None, "--data", help="surgkit HDF5 file whose episodes give the tool motion to replay."),
+    episode: Optional[List[str]] = typer.Option(None, "--episode", help="Episode id to run (repeatable); default: every episode."),
+    split: Optional[str] = typer.Option(None, "--split", help="Run the episodes of this split (e.g. test, louo:3/test)."),
+    seconds: Optional[float] = typer.Option(None, "--seconds", help="Replay only the first S seconds of each episode."),
+    scope: float = typer.Option(0.0, "--scope", help="Endoscope angle in degrees: 0 (straight), 30 (down) or -30 (up)."),
+    json_out: Optional[Path] = typer.Option(None, "--json-out", help="Write the figures JSON here ('-' for stdout)."),
+    video: Optional[Path] = typer.Option(None, "--video", help="Also write an mp4 (endoscope view | overview) of the first episode."),
+    video_size: str = typer.Option("320x240", "--video-size", help="Size of each view in the video, WIDTHxHEIGHT px."),
+    still: Optional[Path] = typer.Option(None, "--still", help="With --video: PNG of the endoscope view at the episode's middle tick."),
+    actuation: str = typer.Option("position", "--actuation", help="ECM joints: 'position' servos stepped by physics, or 'qpos' set directly."),
+    one_arm: str = typer.Option("hold", "--one-arm", help="Second tool for one-arm recordings: 'hold' (still) or 'mirror'."),
+    seed: int = typer.Option(0, "--seed", help="Seed for any randomness in controllers."),
+    force: bool = typer.Option(False, "--force", help="Overwrite existing outputs."),
+    list_controllers: bool = typer.Option(False, "--list-controllers", help="List the controllers and exit."),
+) -> None:
+    """Closed-loop camera check: replay tool motion, let a controller drive the ECM, score the view."""
+    from surgkit.core.errors import SurgkitError
+
+    if list_controllers:
+        from surgkit.systems.camera.closed_loop import list_controllers as _list
+
+        for name, desc in _list():
+            typer.echo(f"{name:12s} {desc}")
+        return
+    if controller is None:
+        raise SurgkitError("missing --controller (see --list-controllers)", field="--controller")
+    if data is None:
+        raise SurgkitError("missing --data FILE", field="--data")
+    if json_out is None:
+        raise SurgkitError("missing --json-out FILE ('-' for stdout)", field="--json-out")
+    if still is not None and video is None:
+        raise SurgkitError("--still needs --video", field="--still")
+    from surgkit.core.fileio import check_output
+
+    for out in (json_out, video, still):
+        if out is not None and str(out) != "-":
+            check_output(out, force)
+    size = _size(video_size)
+
+    from surgkit.systems.camera.closed_loop import run_camera_check
+    from surgkit.sim.config import SceneConfig
+    from surgkit.core.jsonio import write_json
+
+    result = run_camera_check(controller, data, checkpoint=checkpoint, episodes=episode, split=split,
+                              seconds=seconds, scope_deg=scope, cfg=SceneConfig(actuation=actuation, one_arm=one_arm),
+                              video=video, video_size=size, still=still, force=force, seed=seed)
+    write_json(result, json_out, force=True)
+    if str(json_out) != "-":
+        r = result
+        typer.echo(
+            f"{controller}: {r['n_episodes']} episodes, {r['frames']} frames, "
+            f"any tool in view {_f(r['frac_any_tool_in_view'], '.1f', 100)}%, "
+            f"both {_f(r['frac_both_tools_in_view'], '.1f', 100)}%, blind {r['blind_frames']}, "
+            f"path {_f(r['ecm_path_m'], '.3f')} m, jerk {_f(r['ecm_jerk'], '.3g')} m^2/s^6, "
+            f"offset {_f(r['mean_tool_offset_px'], '.1f')} px, zoom {_f(r['zoom_m']['mean'], '.0f', 1000)} mm, "
+            f"{_f(r['ticks_per_s'], '.0f')} ticks/s ({_f(r['realtime_factor'], '.1f')}x real time) -> {json_out}")
+
+
+def _f(v, spec: str, scale: float = 1.0) -> str:
+    return "n/a" if v is None else format(v * scale, spec)

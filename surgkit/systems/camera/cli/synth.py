@@ -1,0 +1,26 @@
+"""surgkit synth camera."""
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import typer
+
+
+
+def camera(
+    out: Path = typer.Option(..., "-o", "--out", help="Output surgkit HDF5 file (e.g. data/camera.h5)."),
+    minutes: float = typer.Option(..., "--minutes", help="Total recorded duration in minutes (100 Hz; 170 min is about 1M frames)."),
+    seed: int = typer.Option(0, "--seed", help="Random seed; fixes every episode, operator and split."),
+    episode_seconds: float = typer.Option(60.0, "--episode-seconds", help="Length of each episode in seconds (>= 1)."),
+    autocamera_fraction: float = typer.Option(0.7, "--autocamera-fraction",
+                                              help="Share of the duration driven by the autocamera teacher; the rest is the joystick operator."),
+    workers: int = typer.Option(1, "--workers", help="Processes simulating episodes in parallel (1 = in-process)."),
+    force: bool = typer.Option(False, "--force", help="Overwrite the output if it exists."),
+) -> None:
+    """Simulate seed 000's camera-control data: two tools, and an ECM driven by the autocamera or a joystick operator."""
+    from surgkit.systems.camera.synth import generate
+
+    summary = generate(out, minutes, seed, episode_seconds=episode_seconds,
+                       autocamera_fraction=autocamera_fraction, force=force, workers=workers)
+    typer.echo(json.dumps(summary, indent=2))

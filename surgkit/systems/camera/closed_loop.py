@@ -1,0 +1,180 @@
+"""``surgkit sim camera`` as a library function: controllers x episodes -> figures JSON."""
+from __future__ import annotations
+
+import importlib
+import inspect
+import time
+from pathlib import Path
+from typing import Any, Sequence
+
+import numpy as np
+
+from surgkit.data.format import open_file
+from surgkit.core.errors import SurgkitError
+from surgkit.core.policy import Policy
+from surgkit.models.registry import controllers, make_controller
+from surgkit.sim.config import SceneConfig
+from surgkit.sim.ecm import SCOPES_DEG
+from surgkit.sim.loop import CameraSim, figures, run_episode
+from surgkit.sim.metrics import JERK_UNIT, combine
+from surgkit.sim.replay import load_motion, select_episodes
+
+
+def _factory(name: str):
+    CONTROLLERS = controllers()
+    if name not in CONTROLLERS:
+        raise SurgkitError(f"unknown controller {name!r}; choose one of {sorted(CONTROLLERS)}", field="--controller")
+    mod, fn = CONTROLLERS[name].split(":")
+    try:
+        return getattr(importlib.import_module(mod), fn)
+    except (ImportError, AttributeError) as e:
+        raise SurgkitError(f"controller {name!r} is registered but not available ({e})", field="--controller") from None
+
+
+def list_controllers() -> list[tuple[str, str]]:
+    """(name, one-line description) of every registered controller."""
+    out = []
+    for name in sorted(controllers()):
+        try:
+            f = _factory(name)
+            mod = inspect.getmodule(f)
+            doc = ((mod.__doc__ if mod else "") or f.__doc__ or "").strip().splitlines()
+            desc = doc[0] if doc else ""
+            takes = "checkpoint" in inspect.signature(f).parameters
+            out.append((name, desc + ("  [--checkpoint RUN]" if takes else "")))
+        except SurgkitError as e:
+            out.append((name, f"(unavailable: {e})"))
+    return out
+
+
+def build_controller(name: str, checkpoint: str | Path | None = None) -> Policy:
+    """Instantiate a registered controller, passing ``checkpoint`` to factories that take one."""
+    f = _factory(name)
+    params = inspect.signature(f).parameters
+    accepts = "checkpoint" in params
+    kwargs: dict[str, Any] = {}
+    if checkpoint is not None:
+        from surgkit.models.checkpoint import resolve
+
+        cp = Path(checkpoint)
+        # a gesture run directory (per-arm models in fold sub-folders) is checked by its controller
+        if not (cp.is_dir() and (cp / "gesture_run.json").exists()):
+            resolve(checkpoint)  # a missing checkpoint is the user's mistake: one line, exit 2
+        if not accepts:
+            raise SurgkitError(f"controller {name!r} takes no --checkpoint", field="--checkpoint")
+        kwargs["checkpoint"] = checkpoint
+    elif "checkpoint" in params and params["checkpoint"].default is inspect.Parameter.empty:
+        raise SurgkitError(f"controller {name!r} needs --checkpoint RUN", field="--checkpoint")
+    return make_controller(name, **kwargs)
+
+
+def run_camera_check(controller: str, data: str | Path, *, checkpoint: str | Path | None = None,
+                     episodes: Sequence[str] | None = None, split: str | None = None, seconds: float | None = None,
+                     scope_deg: float = 0.0, cfg: SceneConfig | None = None, video: str | Path | None = None,
+                     video_size: tuple[int, int] = (320, 240), still: str | Path | None = None,
+                     force: bool = False, seed: int = 0, policy: Policy | None = None,
+                     sim: CameraSim | None = None) -> dict[str, Any]:
+    """Run one controller in closed loop over the selected episodes of ``data``.
+
+    :param policy: an already-built Policy (overrides ``controller``/``checkpoint``; used by tests and reproduce).
+    :param sim: reuse a compiled scene (its config wins over ``cfg``/``scope_deg``).
+    :returns: the JSON-ready dict: totals at the top level, per-episode figures under ``episodes``.
+    """
+    if float(scope_deg) not in SCOPES_DEG:
+        raise SurgkitError(f"scope must be one of {[int(s) for s in SCOPES_DEG]}, got {scope_deg:g}", field="--scope")
+    if seconds is not None and not seconds > 0:
+        raise SurgkitError(f"--seconds must be > 0, got {seconds}", field="--seconds")
+    sf = open_file(data)
+    ids = select_episodes(sf, list(episodes) if episodes else None, split)
+    if policy is None:
+        policy = build_controller(controller, checkpoint)
+    _seed_everything(seed)
+    if sim is None:
+        sim = CameraSim((cfg or SceneConfig()).with_(scope_deg=float(scope_deg)))
+    cfg = sim.cfg
+
+    per_ep = []
+    video_info = None
+    for k, eid in enumerate(ids):
+        motion = load_motion(sf, eid, cfg, seconds=seconds)
+        if motion.n < 1:
+            raise SurgkitError("episode is empty", path=str(data), field=eid)
+        rec_video = None
+        if video is not None and k == 0:
+            from surgkit.sim.video import VideoRecorder
+
+            rec_video = VideoRecorder(sim, video, width=video_size[0], height=video_size[1], n_ticks=motion.n,
+                                      title=controller, still=still, force=force)
+        try:
+            t0 = time.perf_counter()
+            rec = run_episode(sim, policy, motion, on_tick=rec_video.tick if rec_video else None)
+            wall = time.perf_counter() - t0
+        except BaseException:
+            if rec_video:
+                rec_video.close(ok=False)
+            raise
+        fig = figures(rec, cfg)
+        if rec_video:
+            rec_video.close(ok=True)
+            video_info = {"path": str(video), "still": str(still) if still else None, "episode": eid,
+                          "frames": rec_video.frames, "fps": rec_video.fps, "size_px": list(video_size),
+                          "wall_s_with_video": wall, "render_s": rec_video.render_s,
+                          "realtime_factor_with_video": fig["sim_s"] / wall if wall > 0 else float("nan")}
+            # the loop's own timing excludes nothing; report the no-render rate separately
+            fig["wall_s"] = wall - rec_video.render_s
+            fig["ticks_per_s"] = rec.n / fig["wall_s"] if fig["wall_s"] > 0 else float("nan")
+            fig["realtime_factor"] = fig["sim_s"] / fig["wall_s"] if fig["wall_s"] > 0 else float("nan")
+        per_ep.append({"episode": eid, "source": _source_summary(motion.info), **fig})
+    sf.close()
+
+    totals = combine(per_ep)
+    wall = sum(e["wall_s"] for e in per_ep)
+    sim_s = sum(e["sim_s"] for e in per_ep)
+    out: dict[str, Any] = {
+        "controller": controller,
+        "checkpoint": str(checkpoint) if checkpoint is not None else None,
+        "data": str(data),
+        "split": split,
+        "n": totals["frames"],
+        "n_episodes": len(per_ep),
+        **totals,
+        "ecm_jerk_unit": JERK_UNIT,
+        "sim_s": sim_s,
+        "wall_s": wall,
+        "ticks_per_s": totals["frames"] / wall if wall > 0 else float("nan"),
+        "realtime_factor": sim_s / wall if wall > 0 else float("nan"),
+        "scene": {"rate_hz": cfg.control_rate_hz, "scope_deg": cfg.scope_deg, "actuation": cfg.actuation,
+                  "camera": {"width_px": cfg.camera.width_px, "height_px": cfg.camera.height_px,
+                             "fovy_deg": cfg.camera.fovy_deg},
+                  "keyhole_m": list(cfg.keyhole_m), "ecm_kinematics": sim.ecm.source, "one_arm": cfg.one_arm},
+        "video": video_info,
+        "episodes": per_ep,
+    }
+    return _json_safe(out)
+
+
+def _json_safe(o: Any) -> Any:
+    """NaN/inf (e.g. the jerk of a 3-frame episode) become None so the JSON is strict."""
+    if isinstance(o, dict):
+        return {k: _json_safe(v) for k, v in o.items()}
+    if isinstance(o, (list, tuple)):
+        return [_json_safe(v) for v in o]
+    if isinstance(o, (float, np.floating)) and not np.isfinite(o):
+        return None
+    return o
+
+
+def _source_summary(info: dict[str, Any]) -> dict[str, Any]:
+    keep = ("source_file", "frame", "rate_in_hz", "source_frames", "shift_m", "one_arm", "user", "trial")
+    return {k: info.get(k) for k in keep}
+
+
+def _seed_everything(seed: int) -> None:
+    import random
+
+    random.seed(seed)
+    np.random.seed(seed)
+    import sys
+
+    if "torch" in sys.modules:  # only when a controller already brought torch in
+        sys.modules["torch"].manual_seed(seed)

@@ -1,0 +1,1 @@
+"""Rule-based and learned ECM controllers (streaming Policies) of the camera system."""

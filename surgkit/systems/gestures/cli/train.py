@@ -1,0 +1,45 @@
+"""surgkit train gesture."""
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Optional
+
+import typer
+
+
+
+def train_gesture(
+    data: Path = typer.Option(..., "--data", "-d", help="surgkit HDF5 file with per-arm (GRACE) or JIGSAWS gesture labels."),
+    out: Path = typer.Option(..., "--out", "-o", help="Run directory to write (gesture_run.json, <fold>/<arm>/model.pt)."),
+    fold: Optional[str] = typer.Option(None, "--fold", help="Train one leave-one-user-out fold, e.g. louo:3. Default: every episode."),
+    all_folds: bool = typer.Option(False, "--all-folds", help="Train every LOUO fold of the file."),
+    arm: str = typer.Option("both", "--arm", help="left, right, both (one model per arm) or joint (one model over both arms; automatic for JIGSAWS labels)."),
+    window: int = typer.Option(5, "--window", min=1, help="Window length in samples (paper: 5 at 30 Hz)."),
+    standardise: bool = typer.Option(True, "--standardise/--no-standardise", help="z-score features with training statistics (stored in the checkpoint)."),
+    relative: bool = typer.Option(True, "--relative/--absolute", help="Make tip positions relative to each window's first sample (paper)."),
+    epochs: int = typer.Option(30, "--epochs", min=1, help="Maximum epochs (the paper early-stops with patience 200; CPU default 30)."),
+    batch_size: int = typer.Option(512, "--batch-size", min=2, help="Windows per optimisation step."),
+    lr_patience: int = typer.Option(3, "--lr-patience", min=1, help="Epochs without validation gain before halving lr (paper: 40)."),
+    es_patience: int = typer.Option(8, "--es-patience", min=1, help="Epochs without validation gain before stopping (paper: 200)."),
+    stride: int = typer.Option(2, "--stride", min=1, help="Step between training windows in frames."),
+    fusion: str = typer.Option("joint", "--fusion", help="Fusion rule eval reports at the top level: joint (default) or max_conf (the paper's; both are always under variants)."),
+    smooth_s: float = typer.Option(0.0, "--smooth-s", min=0.0, help="Causal EMA time constant on model probabilities, s (0 = none)."),
+    threads: int = typer.Option(1, "--threads", min=1, help="torch CPU threads."),
+    monitor: str = typer.Option("loss", "--monitor", help="Early stopping follows validation 'loss' (paper) or macro 'f1'."),
+    seed: int = typer.Option(0, "--seed", help="Random seed (weights, shuffling, dropout)."),
+    resume: bool = typer.Option(False, "--resume", help="Continue an interrupted run in --out from its last finished epoch."),
+    force: bool = typer.Option(False, "--force", help="Overwrite an existing run in --out."),
+) -> None:
+    """Train GRACE's per-arm gesture LSTMs (or one JIGSAWS model), optionally leave-one-user-out."""
+    from surgkit.systems.gestures.train import TrainConfig, train
+
+    tc = TrainConfig(epochs=epochs, batch_size=batch_size, lr_patience=lr_patience, es_patience=es_patience,
+                     stride=stride, threads=threads, monitor=monitor)
+    man = train(data, out, fold=fold, all_folds=all_folds, arm=arm, window=window, standardise=standardise,
+                relative=relative, tc=tc, seed=seed, resume=resume, force=force, fusion=fusion, smooth_s=smooth_s)
+    for name, e in man["folds"].items():
+        for key, s in e["summary"].items():
+            typer.echo(f"{name}/{key}: {s['epochs']} epochs (best {s['best_epoch']}), val loss {s['best_val_loss']:.3f}, "
+                       f"val macro F1 {s['best_val_macro_f1']:.3f}, "
+                       f"{s['train_windows_per_s']:.0f} windows/s, {s['train_seconds']:.1f} s")
+    typer.echo(f"wrote {out / 'gesture_run.json'}")

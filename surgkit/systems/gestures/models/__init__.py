@@ -1,0 +1,1 @@
+"""The gesture system's networks."""

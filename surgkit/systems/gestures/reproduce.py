@@ -1,0 +1,331 @@
+"""``make reproduce-gestures``: GRACE (seed 001) gesture recognition on real and synthetic data.
+
+Steps (each result is written to the JSON as soon as it exists, so a partial run
+still reports what it measured):
+
+1. **GRACE, paper recipe**: ingest the labelled GRACE CSVs (users 1, 3, 6), train the
+   per-arm LSTMs leave-one-user-out with 5-step windows, score online; fusion variants
+   (the paper's max-confidence, our joint rule) and causal smoothing are scored on the
+   same pass.
+2. **GRACE, other configurations**: absolute tip positions (no window-relative subtraction) and
+   a 10-step window (``--full`` adds a 15-step window and no standardisation; each costs about
+   as much CPU as the recipe).
+3. **Baselines**: majority class and a per-frame logistic regression, per fold.
+4. **JIGSAWS Suturing** (surgeons B-F): one G1-G15 model from both arms, LOUO, online.
+5. **Closed loop**: ``grace`` with the best configuration (each trial driven by the fold
+   model that never saw its user; SC weight w = 0.5 and 0.8) against ``scan`` on three
+   replayed GRACE trials in the MuJoCo sim.
+6. **Synthetic suturing**: LOUO on ``surgkit synth suturing`` data.
+
+The "best configuration" is the one with the highest mean fused macro F1 over the
+three GRACE folds (chosen on those three users only, as the issue asks).
+"""
+from __future__ import annotations
+
+import argparse
+import sys
+import time
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from surgkit.data import streams as S
+from surgkit.data.format import open_file
+from surgkit.metrics import classification as C
+
+VARIANTS = [("max_conf", 0.0), ("joint", 0.0), ("max_conf", 0.33), ("joint", 0.2), ("joint", 0.33), ("joint", 0.5)]
+
+
+def _log(msg: str) -> None:
+    print(f"[reproduce-gestures {time.strftime('%H:%M:%S')}] {msg}", file=sys.stderr, flush=True)
+
+
+def _summary(ev: dict) -> dict:
+    """Compact per-fold and mean±std figures of one evaluation."""
+    out: dict[str, Any] = {"fusion": ev["fusion"], "smooth_s": ev["smooth_s"], "timing": ev["timing"]}
+    for k in ("right", "left", "fused", "gesture"):
+        if k not in ev:
+            continue
+        ms = ev["mean_std"][k]
+        out[k] = {
+            "pooled": {m: ev[k][m] for m in ("macro_f1", "accuracy", "n", "edit", "f1@10", "f1@25", "f1@50")},
+            "mean_std": {m: ms[m] for m in C_KEYS},
+            "worst_fold": ev["worst_fold"][k],
+            "per_fold": {fo: {m: v[k][m] for m in ("macro_f1", "accuracy", "n", "edit", "f1@10", "f1@25", "f1@50")}
+                         for fo, v in ev["folds"].items() if k in v},
+            "confusion_normalised": ev[k]["confusion_normalised"],
+            "labels": ev[k]["labels"],
+        }
+    out["variants"] = ev["variants"]
+    return out
+
+
+C_KEYS = ("macro_f1", "accuracy", "edit", "f1@10", "f1@25", "f1@50")
+
+
+def _train_eval(data: Path, run: Path, *, window: int, standardise: bool, epochs: int, stride: int, seed: int,
+                variants, json_out: Path, arm: str = "both", relative: bool = True) -> dict:
+    from surgkit.systems.gestures.train import TrainConfig, train
+    from surgkit.systems.gestures.eval import evaluate
+
+    t0 = time.time()
+    tc = TrainConfig(epochs=epochs, stride=stride)
+    man = train(data, run, all_folds=True, arm=arm, window=window, standardise=standardise, relative=relative,
+                tc=tc, seed=seed, force=True)
+    t_train = time.time() - t0
+    t1 = time.time()
+    ev = evaluate(run, data, json_out=json_out, variants=variants)
+    from surgkit.core.jsonio import write_json
+
+    write_json(ev, json_out)
+    res = _summary(ev)
+    res["train"] = {fo: {k: {m: s[m] for m in ("epochs", "best_epoch", "train_seconds", "train_windows_per_s",
+                                                "n_train_windows")} for k, s in e["summary"].items()}
+                    for fo, e in man["folds"].items()}
+    res["train_wall_s"] = round(t_train, 1)
+    res["eval_wall_s"] = round(time.time() - t1, 1)
+    res["config"] = {"window": window, "standardise": standardise, "relative_positions": relative,
+                     "epochs_max": epochs, "stride": stride,
+                     "seed": seed, "batch_size": tc.batch_size, "lr_patience": tc.lr_patience,
+                     "es_patience": tc.es_patience}
+    res["eval_json"] = str(json_out)
+    return res
+
+
+def baselines(data: Path, seed: int = 0) -> dict:
+    """Majority class and per-frame logistic regression per LOUO fold (per arm and fused)."""
+    from sklearn.linear_model import LogisticRegression
+    from sklearn.preprocessing import StandardScaler
+
+    from surgkit.systems.gestures import features as G
+    from surgkit.systems.gestures.online import FUSED_NAMES, fuse, fused_truth
+    from surgkit.systems.gestures.train import folds_of
+
+    f = open_file(data)
+    folds = folds_of(f)
+    specs = {"right": G.FeatureSpec(arms=("psm1",), window=1, relative=False),
+             "left": G.FeatureSpec(arms=("psm2",), window=1, relative=False)}
+    res: dict[str, dict] = {"majority": {}, "logreg": {}}
+    for u, sp in folds.items():
+        ys: dict[str, dict[str, list]] = {"majority": {}, "logreg": {}}
+        probs_te: dict[str, list] = {}
+        truth_te: dict[str, list] = {}
+        for side, spec in specs.items():
+            lab = G.DEFAULT_LABEL[side]
+            tr = [(G.raw_features(G.episode_streams(f, e, spec), spec), f.labels(e, lab)) for e in sp["train"]]
+            te = [(G.raw_features(G.episode_streams(f, e, spec), spec), f.labels(e, lab)) for e in sp["test"]]
+            xtr = np.concatenate([x for x, _ in tr])
+            ytr = np.concatenate([y for _, y in tr]).astype(int)
+            keep = ytr >= 0
+            sc = StandardScaler().fit(xtr[keep])
+            lr = LogisticRegression(max_iter=300).fit(sc.transform(xtr[keep]), ytr[keep])
+            maj = int(np.bincount(ytr[keep]).argmax())
+            n_cls = len(f.label_names(sp["test"][0], lab))
+            probs_te[side], truth_te[side] = [], []
+            for x, y in te:
+                p = np.zeros((len(x), n_cls))
+                p[:, lr.classes_] = lr.predict_proba(sc.transform(x))
+                probs_te[side].append(p)
+                truth_te[side].append(y.astype(int))
+                ys["logreg"].setdefault(side, []).append((y.astype(int), p.argmax(1)))
+                ys["majority"].setdefault(side, []).append((y.astype(int), np.full(len(y), maj)))
+        # fused truth and predictions
+        for i in range(len(sp["test"])):
+            ft = fused_truth(truth_te["left"][i], truth_te["right"][i])
+            pl, pr = probs_te["left"][i], probs_te["right"][i]
+            for rule in ("max_conf", "joint"):
+                fp = np.array([fuse(pl[t], pr[t], rule) for t in range(len(ft))])
+                ys["logreg"].setdefault(f"fused_{rule}", []).append((ft, fp))
+            trf = [fused_truth(f.labels(e, S.GESTURE_LEFT), f.labels(e, S.GESTURE_RIGHT)) for e in sp["train"]]
+            trf = np.concatenate(trf)
+            ys["majority"].setdefault("fused", []).append((ft, np.full(len(ft), int(np.bincount(trf[trf >= 0]).argmax()))))
+        for kind in ys:
+            res[kind][u] = {}
+            for k, trials in ys[kind].items():
+                yt = np.concatenate([t for t, _ in trials])
+                yp = np.concatenate([p for _, p in trials])
+                n_cls = 4 if k.startswith("fused") else (3 if k == "right" else 2)
+                sc_ = C.frame_scores(yt, yp, n_cls)
+                sc_.pop("confusion_normalised")
+                sc_.update(C.segmental_scores(trials))
+                res[kind][u][k] = sc_
+    out: dict[str, Any] = {"per_fold": res, "mean": {}}
+    for kind, per in res.items():
+        keys = next(iter(per.values())).keys()
+        out["mean"][kind] = {k: {m: C.mean_std([per[u][k][m] for u in per]) for m in ("macro_f1", "accuracy")}
+                             for k in keys}
+    out["fused_names"] = FUSED_NAMES
+    return out
+
+
+def closed_loop(grace_data: Path, run: Path, trials: list[str], seconds: float, fusion: str = "joint",
+                smooth_s: float = 0.0) -> dict:
+    """``grace`` (fold model of each trial's user) vs ``scan`` in the MuJoCo loop."""
+    from surgkit.systems.gestures.policies import GraceCamera
+    from surgkit.systems.camera.policies.scan import Scan
+    from surgkit.systems.camera.closed_loop import run_camera_check
+    from surgkit.sim.config import SceneConfig
+    from surgkit.sim.loop import CameraSim
+
+    f = open_file(grace_data)
+    sim = CameraSim(SceneConfig())
+    keep = ("ecm_path_m", "ecm_jerk", "frames_both_tools_in_view", "frac_both_tools_in_view", "mean_tool_offset_px",
+            "frac_any_tool_in_view", "blind_frames", "frames", "realtime_factor")
+    out: dict[str, Any] = {"seconds_per_trial": seconds, "run": str(run), "fusion": fusion, "smooth_s": smooth_s,
+                           "trials": {}}
+    tot: dict[str, dict[str, float]] = {"grace": {}, "grace_w0.8": {}, "scan": {}}
+    for eid in trials:
+        user = str(f.episode_attrs(eid)["user"])
+        row = {}
+        for name in ("grace", "grace_w0.8", "scan"):
+            if name.startswith("grace"):
+                w = 0.8 if name == "grace_w0.8" else 0.5
+                pol = GraceCamera(run, fold=user, fusion=fusion, smooth_s=smooth_s, weight=w)
+            else:
+                pol = Scan()
+            r = run_camera_check(name, grace_data, episodes=[eid], seconds=seconds, policy=pol, sim=sim)
+            row[name] = {k: r.get(k) for k in keep}
+            if name.startswith("grace"):
+                g = [x for _, x in pol.log]
+                row[name]["gesture_share"] = {n: g.count(n) / max(1, len(g)) for n in ("NH", "NP", "TB", "ST")}
+                row[name]["gesture_infer_ms_mean"] = float(np.mean(pol.infer_s) * 1e3) if pol.infer_s else None
+            for k in ("ecm_path_m", "frames_both_tools_in_view", "frames"):
+                if r.get(k) is not None:
+                    tot[name][k] = tot[name].get(k, 0.0) + float(r[k])
+        out["trials"][eid] = row
+        _log(f"closed loop {eid}: grace path {row['grace']['ecm_path_m']:.3f} m vs scan {row['scan']['ecm_path_m']:.3f} m")
+    out["totals"] = tot
+    if tot["scan"].get("ecm_path_m"):
+        out["path_ratio_grace_over_scan"] = tot["grace"]["ecm_path_m"] / tot["scan"]["ecm_path_m"]
+        out["path_ratio_grace_w0.8_over_scan"] = tot["grace_w0.8"]["ecm_path_m"] / tot["scan"]["ecm_path_m"]
+    return out
+
+
+def main(argv: list[str] | None = None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--out", type=Path, default=Path("data/reproduce_gestures.json"))
+    ap.add_argument("--work", type=Path, default=Path("data/reproduce_gestures"))
+    ap.add_argument("--realdata", type=Path, default=Path("../shared/realdata"))
+    ap.add_argument("--epochs", type=int, default=20)
+    ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--loop-seconds", type=float, default=45.0)
+    ap.add_argument("--quick", action="store_true", help="paper recipe, baselines and synthetic only")
+    ap.add_argument("--full", action="store_true", help="also no standardisation and a 15-step window (slow on CPU)")
+    a = ap.parse_args(argv)
+    import torch
+
+    torch.set_num_threads(1)
+    a.work.mkdir(parents=True, exist_ok=True)
+    res: dict[str, Any] = {"paper": {"macro_f1": 0.84, "accuracy": 0.84, "users": 10, "online_tick_ms": 30},
+                           "steps_s": {}}
+    t_all = time.time()
+
+    def save() -> None:
+        from surgkit.core.jsonio import write_json
+
+        res["total_s"] = round(time.time() - t_all, 1)
+        write_json(res, a.out)
+
+    def timed(name: str, fn):
+        t0 = time.time()
+        _log(f"{name} ...")
+        try:
+            res[name] = fn()
+        except Exception as e:  # keep going: one failing step must not hide the others
+            res[name] = {"error": f"{e.__class__.__name__}: {e}"}
+            _log(f"{name} FAILED: {e}")
+        res["steps_s"][name] = round(time.time() - t0, 1)
+        save()
+
+    grace_dir = a.realdata / "grace"
+    gfile = a.work / "grace.h5"
+    have_grace = grace_dir.is_dir() and any(grace_dir.glob("user*_*.csv"))
+    if have_grace:
+        from surgkit.data.readers.grace import ingest_grace
+
+        ingest_grace(sorted(grace_dir.glob("user*_*.csv")), gfile, force=True)
+        timed("grace_recipe_w5", lambda: _train_eval(gfile, a.work / "grace_w5", window=5, standardise=True,
+                                                       epochs=a.epochs, stride=2, seed=a.seed, variants=VARIANTS,
+                                                       json_out=a.work / "grace_w5_eval.json"))
+        timed("grace_baselines", lambda: baselines(gfile, a.seed))
+        if not a.quick:
+            # absolute tip positions (no window-relative subtraction): the per-frame logistic
+            # regression baseline, which sees them, beats the recipe on the right arm
+            timed("grace_w5_abs", lambda: _train_eval(gfile, a.work / "grace_w5_abs", window=5, standardise=True,
+                                                      epochs=a.epochs, stride=2, seed=a.seed, variants=VARIANTS,
+                                                      json_out=a.work / "grace_w5_abs_eval.json", relative=False))
+            # a longer window (1/3 s instead of 1/6 s), every 4th frame to keep the CPU cost near the recipe's
+            timed("grace_w10", lambda: _train_eval(gfile, a.work / "grace_w10", window=10, standardise=True,
+                                                   epochs=a.epochs, stride=4, seed=a.seed,
+                                                   variants=[("max_conf", 0.0), ("joint", 0.0), ("joint", 0.2)],
+                                                   json_out=a.work / "grace_w10_eval.json"))
+        if a.full:
+            timed("grace_w5_nostd", lambda: _train_eval(gfile, a.work / "grace_w5_nostd", window=5, standardise=False,
+                                                        epochs=a.epochs, stride=3, seed=a.seed,
+                                                        variants=[("max_conf", 0.0), ("joint", 0.0), ("joint", 0.2)],
+                                                        json_out=a.work / "grace_w5_nostd_eval.json"))
+            timed("grace_w15", lambda: _train_eval(gfile, a.work / "grace_w15", window=15, standardise=True,
+                                                   epochs=a.epochs, stride=4, seed=a.seed,
+                                                   variants=[("max_conf", 0.0), ("joint", 0.0), ("joint", 0.2)],
+                                                   json_out=a.work / "grace_w15_eval.json"))
+        # choose the best configuration on the three users (mean fused macro F1 over folds)
+        best = None
+        for cfg_name in ("grace_recipe_w5", "grace_w5_abs", "grace_w10", "grace_w5_nostd", "grace_w15"):
+            r = res.get(cfg_name)
+            if not r or "variants" not in r:
+                continue
+            for vname, v in r["variants"].items():
+                score = v["fused"]["mean_macro_f1"]
+                if best is None or score > best["mean_fused_macro_f1"]:
+                    best = {"config": cfg_name, "variant": vname, "mean_fused_macro_f1": score,
+                            "right": v["right"], "left": v["left"], "fused": v["fused"]}
+        rec = res.get("grace_recipe_w5", {}).get("variants", {}).get("max_conf+ema0s")
+        res["grace_side_by_side"] = {"paper_recipe": {"config": "grace_recipe_w5", "variant": "max_conf+ema0s",
+                                                      **(rec or {})}, "best": best}
+        save()
+        if not a.quick and best is not None:
+            run_dir = {"grace_recipe_w5": "grace_w5", "grace_w5_abs": "grace_w5_abs", "grace_w10": "grace_w10",
+                       "grace_w15": "grace_w15",
+                       "grace_w5_nostd": "grace_w5_nostd"}[best["config"]]
+            fusion, sm = best["variant"].split("+ema")
+            trials = [e for e in ("user1_2", "user3_1", "user6_2") if e in open_file(gfile).episode_ids()]
+            timed("closed_loop", lambda: closed_loop(gfile, a.work / run_dir, trials, a.loop_seconds,
+                                                     fusion=fusion, smooth_s=float(sm.rstrip("s"))))
+    else:
+        res["grace_recipe_w5"] = {"skipped": f"no GRACE CSVs under {grace_dir}"}
+    jroot = a.realdata / "jigsaws" / "Suturing"
+    if jroot.is_dir() and not a.quick:
+        def jig() -> dict:
+            from surgkit.data.readers.jigsaws import ingest_jigsaws
+
+            jfile = a.work / "jigsaws_suturing.h5"
+            ingest_jigsaws(jroot, jfile, force=True, labelled_only=True)
+            best_rel = (res.get("grace_side_by_side", {}).get("best") or {}).get("config") != "grace_w5_abs"
+            out = {"features": "window 5, " + ("relative" if best_rel else "absolute") +
+                   " tip positions (the best GRACE configuration's)"}
+            out.update(_train_eval(jfile, a.work / "jigsaws_w5", window=5, standardise=True, epochs=a.epochs,
+                                   stride=4, seed=a.seed, variants=[("max_conf", 0.0), ("max_conf", 0.33),
+                                                                    ("max_conf", 1.0)],
+                                   json_out=a.work / "jigsaws_eval.json", arm="joint", relative=best_rel))
+            return out
+
+        timed("jigsaws_suturing", jig)
+
+    def synth() -> dict:
+        from surgkit.systems.gestures.synth import write
+
+        sfile = a.work / "synth_suturing.h5"
+        write(sfile, users=4, trials=2, seed=a.seed, stitches=5, force=True)
+        return _train_eval(sfile, a.work / "synth_w5", window=5, standardise=True, epochs=a.epochs, stride=3,
+                           seed=a.seed, variants=[("max_conf", 0.0), ("joint", 0.0), ("joint", 0.33)],
+                           json_out=a.work / "synth_eval.json")
+
+    timed("synthetic", synth)
+    save()
+    _log(f"done in {res['total_s']} s -> {a.out}")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
