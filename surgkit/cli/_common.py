@@ -10,6 +10,7 @@ import typer
 
 from surgkit.core.errors import MetricBelowBar, SurgkitError
 from surgkit.core.jsonio import write_json  # noqa: F401  (the commands' JSON output)
+from surgkit.core.progress import console  # noqa: F401
 
 
 def run_cli(app: typer.Typer, argv: Sequence[str]) -> None:
@@ -42,13 +43,6 @@ def run_cli(app: typer.Typer, argv: Sequence[str]) -> None:
             print(f"error: {where}: {e.format_message()} (see '{where} --help')", file=sys.stderr)
             sys.exit(int(e.exit_code) or 2)
         raise
-
-
-def console():
-    """A rich console on stderr (progress and chatter never pollute stdout/JSON)."""
-    from rich.console import Console
-
-    return Console(stderr=True)
 
 
 def progress(items: Iterable[Any] | None = None, *, total: int | None = None, description: str = "working"):

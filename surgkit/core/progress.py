@@ -65,3 +65,10 @@ class Bar:
 
     def __exit__(self, *exc) -> None:
         self.close()
+
+
+def console():
+    """A rich console on stderr (progress and chatter never pollute stdout/JSON)."""
+    from rich.console import Console
+
+    return Console(stderr=True)

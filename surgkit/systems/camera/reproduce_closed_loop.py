@@ -89,7 +89,7 @@ def _run_grace(spec: dict[str, Any], run: Path, sim, seconds: float | None, seed
     never saw its user (leave-one-user-out); without one the recorded gesture labels
     drive the camera laws (an oracle: it checks the laws, not the recogniser).
     """
-    from surgkit.systems.gestures.policies import GraceCamera
+    from surgkit.models.registry import make_controller
     from surgkit.data.format import open_file
     from surgkit.systems.camera.closed_loop import run_camera_check
     from surgkit.sim.metrics import combine
@@ -103,10 +103,10 @@ def _run_grace(spec: dict[str, Any], run: Path, sim, seconds: float | None, seed
     mode = f"gesture models from {run} (LOUO fold of each trial's user)"
     try:
         for eid, user in users.items():
-            policies[eid] = GraceCamera(run, fold=user)
+            policies[eid] = make_controller("grace", checkpoint=run, fold=user)
     except SurgkitError as e:  # no (complete) gesture run: every trial uses the oracle, never a mix
         mode = f"recorded gesture labels (oracle; gesture run unusable: {e})"
-        policies = {eid: GraceCamera(gestures="labels") for eid in users}
+        policies = {eid: make_controller("grace", gestures="labels") for eid in users}
     per, eps = [], []
     for eid, pol in policies.items():
         r = run_camera_check("grace", spec["data"], episodes=[eid], seconds=seconds, policy=pol, sim=sim, seed=seed)

@@ -20,7 +20,7 @@ def latency_cmd(
 ) -> None:
     """Per-tick latency, one thread: dense, GRU windowed (50-step re-run) and GRU streaming (state carried)."""
     from surgkit.systems.camera.latency import run
-    from surgkit.cli._common import console
+    from surgkit.core.progress import console
     from surgkit.core.jsonio import write_json
 
     res = run(checkpoint_dense, checkpoint_gru, data=data, ticks=ticks, seed=seed, block=block)

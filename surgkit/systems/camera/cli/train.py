@@ -22,7 +22,7 @@ def _train(model: str, data: Path, split: Optional[str], out: Path, seed: int, l
     import json
 
     from surgkit.systems.camera.train import TrainConfig, train
-    from surgkit.cli._common import console
+    from surgkit.core.progress import console
 
     con = console()
     cfg = TrainConfig(lr=lr, lr_final=lr_final, epochs=epochs, batch_size=batch_size, patience=patience, normalize=normalize,
