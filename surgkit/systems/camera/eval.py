@@ -125,7 +125,8 @@ GATE_STATES = tuple(f"{s}_{z}" for s in ("still", "moving") for z in ("zoom_in",
 
 def zoom_gate_steps(ep, run: np.ndarray) -> dict[str, np.ndarray] | None:
     """Per-tick step along the scope (mm) of a free run ``run`` (N, 3) and of the autocamera from
-    the same camera, sorted by the teacher's two zoom gates at that camera (session-4 diagnosis).
+    the same camera, sorted by the teacher's two zoom gates at that camera (where a free run's zoom
+    goes wrong).
 
     The camera at tick k is the command the run's last two tips imply through the servo lag; the
     tools' stillness comes from the teacher's own trace (it depends on the tools alone); the zone
