@@ -83,3 +83,20 @@ def test_user_errors_exit_2_with_one_line(synth, run, tmp_path):
     bad.write_bytes(b"not a checkpoint")
     code, _, err = run_cli("eval", "--metric", "f1-linear", "--checkpoint", bad.parent, "--data", synth)
     assert code == 2 and err.count("\n") == 1
+
+
+def test_recipe_file_and_set_override(synth, tmp_path):
+    import torch
+
+    from surgkit.core.config import recipe_path
+
+    out = tmp_path / "rec"
+    code, _, err = run_cli("train", "gesture-linear", "--data", synth, "--split", "louo:1", "--out", out,
+                           "--config", recipe_path("gesture_linear/grace.toml"), "--set", "max_iter=5")
+    assert code == 0, err
+    tc = torch.load(out / "right" / "model.pt", weights_only=True)["extra"]["train_config"]
+    assert tc["relative"] is False and tc["max_iter"] == 5  # from the file, then --set
+    bad = tmp_path / "bad.toml"
+    bad.write_text("[train]\nno_such_key = 1\n")
+    code, _, err = run_cli("train", "gesture-linear", "--data", synth, "--out", tmp_path / "x", "--config", bad)
+    assert code == 2 and err.count("\n") == 1 and "no_such_key" in err and not (tmp_path / "x").exists()

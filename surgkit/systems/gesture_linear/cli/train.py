@@ -2,12 +2,15 @@
 from __future__ import annotations
 
 from pathlib import Path
-from typing import Optional
+from typing import List, Optional
 
 import typer
 
 
 def train_gesture_linear(
+    ctx: typer.Context,
+    config: Optional[Path] = typer.Option(None, "--config", help="TOML recipe with a train table (e.g. configs/gesture_linear/grace.toml); options given here override it."),
+    sets: Optional[List[str]] = typer.Option(None, "--set", metavar="KEY=VALUE", help="Override one recipe value (repeatable), e.g. --set l2=0.01; wins over the file and the options."),
     data: Path = typer.Option(..., "--data", "-d", help="surgkit HDF5 file with per-arm (GRACE) or JIGSAWS gesture labels."),
     out: Path = typer.Option(..., "--out", "-o", help="Run directory to write (gesture_linear_run.json, <arm>/model.pt)."),
     split: Optional[str] = typer.Option(None, "--split", help="Training split, e.g. louo:3 (the fold's training users). Default: every episode."),
@@ -23,9 +26,10 @@ def train_gesture_linear(
     force: bool = typer.Option(False, "--force", help="Overwrite an existing run in --out."),
 ) -> None:
     """Train a per-frame linear (softmax) gesture classifier per arm: a baseline for GRACE's LSTMs."""
+    from surgkit.core.config import from_cli
     from surgkit.systems.gesture_linear.train import MANIFEST, TrainConfig, train
 
-    tc = TrainConfig(window=window, relative=relative, l2=l2, balanced=balanced, max_iter=max_iter, threads=threads)
+    tc = TrainConfig(**from_cli(ctx, {"train": TrainConfig}, config, sets)["train"])
     man = train(data, out, split=split, arm=arm, tc=tc, seed=seed, device=device, force=force)
     for key, s in man["summary"].items():
         typer.echo(f"{key}: {s['frames']} frames, train loss {s['train_loss']:.3f}, "
