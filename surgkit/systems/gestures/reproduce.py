@@ -26,7 +26,7 @@ import argparse
 import sys
 import time
 from pathlib import Path
-from typing import Any
+from typing import Any, Sequence
 
 import numpy as np
 
@@ -64,15 +64,27 @@ def _summary(ev: dict) -> dict:
 C_KEYS = ("macro_f1", "accuracy", "edit", "f1@10", "f1@25", "f1@50")
 
 
-def _train_eval(data: Path, run: Path, *, window: int, standardise: bool, epochs: int, stride: int, seed: int,
-                variants, json_out: Path, arm: str = "both", relative: bool = True) -> dict:
-    from surgkit.systems.gestures.train import TrainConfig, train
+def recipe(name: str, sets: Sequence[str] = ()) -> tuple[Any, Any]:
+    """``(TrainConfig, ModelRecipe)`` of ``configs/gestures/<name>.toml`` with ``KEY=VALUE`` overrides."""
+    from surgkit.core.config import recipe_path, resolve
+    from surgkit.systems.gestures.recipe import ModelRecipe
+    from surgkit.systems.gestures.train import TrainConfig
+
+    rec = resolve({"train": TrainConfig, "model": ModelRecipe}, config=recipe_path(f"gestures/{name}.toml"), sets=sets)
+    return TrainConfig(**rec["train"]), ModelRecipe(**rec["model"])
+
+
+def _train_eval(data: Path, run: Path, *, recipe_name: str, sets: Sequence[str] = (), seed: int, variants,
+                json_out: Path) -> dict:
+    """Train every LOUO fold with a recipe (and overrides), evaluate online, summarise."""
+    from dataclasses import asdict
+
+    from surgkit.systems.gestures.train import train
     from surgkit.systems.gestures.eval import evaluate
 
     t0 = time.time()
-    tc = TrainConfig(epochs=epochs, stride=stride)
-    man = train(data, run, all_folds=True, arm=arm, window=window, standardise=standardise, relative=relative,
-                tc=tc, seed=seed, force=True)
+    tc, m = recipe(recipe_name, sets)
+    man = train(data, run, all_folds=True, tc=tc, seed=seed, force=True, **asdict(m))
     t_train = time.time() - t0
     t1 = time.time()
     ev = evaluate(run, data, json_out=json_out, variants=variants)
@@ -85,8 +97,8 @@ def _train_eval(data: Path, run: Path, *, window: int, standardise: bool, epochs
                     for fo, e in man["folds"].items()}
     res["train_wall_s"] = round(t_train, 1)
     res["eval_wall_s"] = round(time.time() - t1, 1)
-    res["config"] = {"window": window, "standardise": standardise, "relative_positions": relative,
-                     "epochs_max": epochs, "stride": stride,
+    res["config"] = {"window": m.window, "standardise": m.standardise, "relative_positions": m.relative,
+                     "epochs_max": tc.epochs, "stride": tc.stride,
                      "seed": seed, "batch_size": tc.batch_size, "lr_patience": tc.lr_patience,
                      "es_patience": tc.es_patience}
     res["eval_json"] = str(json_out)
@@ -207,12 +219,13 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--out", type=Path, default=Path("data/reproduce_gestures.json"))
     ap.add_argument("--work", type=Path, default=Path("data/reproduce_gestures"))
     ap.add_argument("--realdata", type=Path, default=Path("../shared/realdata"))
-    ap.add_argument("--epochs", type=int, default=20)
+    ap.add_argument("--epochs", type=int, default=None, help="override every recipe's epochs (configs/gestures/*.toml)")
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--loop-seconds", type=float, default=45.0)
     ap.add_argument("--quick", action="store_true", help="paper recipe, baselines and synthetic only")
     ap.add_argument("--full", action="store_true", help="also no standardisation and a 15-step window (slow on CPU)")
     a = ap.parse_args(argv)
+    budget = [f"epochs={a.epochs}"] if a.epochs is not None else []
     import torch
 
     torch.set_num_threads(1)
@@ -245,28 +258,28 @@ def main(argv: list[str] | None = None) -> int:
         from surgkit.data.readers.grace import ingest_grace
 
         ingest_grace(sorted(grace_dir.glob("user*_*.csv")), gfile, force=True)
-        timed("grace_recipe_w5", lambda: _train_eval(gfile, a.work / "grace_w5", window=5, standardise=True,
-                                                       epochs=a.epochs, stride=2, seed=a.seed, variants=VARIANTS,
+        timed("grace_recipe_w5", lambda: _train_eval(gfile, a.work / "grace_w5", recipe_name="grace", sets=budget,
+                                                       seed=a.seed, variants=VARIANTS,
                                                        json_out=a.work / "grace_w5_eval.json"))
         timed("grace_baselines", lambda: baselines(gfile, a.seed))
         if not a.quick:
             # absolute tip positions (no window-relative subtraction): the per-frame logistic
             # regression baseline, which sees them, beats the recipe on the right arm
-            timed("grace_w5_abs", lambda: _train_eval(gfile, a.work / "grace_w5_abs", window=5, standardise=True,
-                                                      epochs=a.epochs, stride=2, seed=a.seed, variants=VARIANTS,
-                                                      json_out=a.work / "grace_w5_abs_eval.json", relative=False))
+            timed("grace_w5_abs", lambda: _train_eval(gfile, a.work / "grace_w5_abs", recipe_name="grace",
+                                                      sets=["relative=false", *budget], seed=a.seed,
+                                                      variants=VARIANTS, json_out=a.work / "grace_w5_abs_eval.json"))
             # a longer window (1/3 s instead of 1/6 s), every 4th frame to keep the CPU cost near the recipe's
-            timed("grace_w10", lambda: _train_eval(gfile, a.work / "grace_w10", window=10, standardise=True,
-                                                   epochs=a.epochs, stride=4, seed=a.seed,
+            timed("grace_w10", lambda: _train_eval(gfile, a.work / "grace_w10", recipe_name="grace",
+                                                   sets=["window=10", "stride=4", *budget], seed=a.seed,
                                                    variants=[("max_conf", 0.0), ("joint", 0.0), ("joint", 0.2)],
                                                    json_out=a.work / "grace_w10_eval.json"))
         if a.full:
-            timed("grace_w5_nostd", lambda: _train_eval(gfile, a.work / "grace_w5_nostd", window=5, standardise=False,
-                                                        epochs=a.epochs, stride=3, seed=a.seed,
+            timed("grace_w5_nostd", lambda: _train_eval(gfile, a.work / "grace_w5_nostd", recipe_name="grace",
+                                                        sets=["standardise=false", "stride=3", *budget], seed=a.seed,
                                                         variants=[("max_conf", 0.0), ("joint", 0.0), ("joint", 0.2)],
                                                         json_out=a.work / "grace_w5_nostd_eval.json"))
-            timed("grace_w15", lambda: _train_eval(gfile, a.work / "grace_w15", window=15, standardise=True,
-                                                   epochs=a.epochs, stride=4, seed=a.seed,
+            timed("grace_w15", lambda: _train_eval(gfile, a.work / "grace_w15", recipe_name="grace",
+                                                   sets=["window=15", "stride=4", *budget], seed=a.seed,
                                                    variants=[("max_conf", 0.0), ("joint", 0.0), ("joint", 0.2)],
                                                    json_out=a.work / "grace_w15_eval.json"))
         # choose the best configuration on the three users (mean fused macro F1 over folds)
@@ -304,10 +317,10 @@ def main(argv: list[str] | None = None) -> int:
             best_rel = (res.get("grace_side_by_side", {}).get("best") or {}).get("config") != "grace_w5_abs"
             out = {"features": "window 5, " + ("relative" if best_rel else "absolute") +
                    " tip positions (the best GRACE configuration's)"}
-            out.update(_train_eval(jfile, a.work / "jigsaws_w5", window=5, standardise=True, epochs=a.epochs,
-                                   stride=4, seed=a.seed, variants=[("max_conf", 0.0), ("max_conf", 0.33),
-                                                                    ("max_conf", 1.0)],
-                                   json_out=a.work / "jigsaws_eval.json", arm="joint", relative=best_rel))
+            out.update(_train_eval(jfile, a.work / "jigsaws_w5", recipe_name="jigsaws_suturing",
+                                   sets=[f"relative={str(best_rel).lower()}", *budget], seed=a.seed,
+                                   variants=[("max_conf", 0.0), ("max_conf", 0.33), ("max_conf", 1.0)],
+                                   json_out=a.work / "jigsaws_eval.json"))
             return out
 
         timed("jigsaws_suturing", jig)
@@ -317,8 +330,8 @@ def main(argv: list[str] | None = None) -> int:
 
         sfile = a.work / "synth_suturing.h5"
         write(sfile, users=4, trials=2, seed=a.seed, stitches=5, force=True)
-        return _train_eval(sfile, a.work / "synth_w5", window=5, standardise=True, epochs=a.epochs, stride=3,
-                           seed=a.seed, variants=[("max_conf", 0.0), ("joint", 0.0), ("joint", 0.33)],
+        return _train_eval(sfile, a.work / "synth_w5", recipe_name="synth_suturing", sets=budget, seed=a.seed,
+                           variants=[("max_conf", 0.0), ("joint", 0.0), ("joint", 0.33)],
                            json_out=a.work / "synth_eval.json")
 
     timed("synthetic", synth)

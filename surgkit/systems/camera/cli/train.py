@@ -8,44 +8,29 @@ import typer
 
 
 
-def _train(model: str, data: Path, split: Optional[str], out: Path, seed: int, lr: float, epochs: int,
-           batch_size: int, patience: int, normalize: bool, resume: bool, windows_per_epoch: int,
-           valid_windows: int, ecm_noise_p: float, ecm_noise_mm: float, threads: int, force: bool,
-           input_frame: str | None, rollout_p: float, max_minutes: float, active_weight: float,
-           rollout_leash_mm: float = 3.0, rollout_label: str = "gap", lr_final: float = 0.0,
-           rollout_weight: float = 1.0, init_from: Path | None = None, tbptt: int = 50,
-           rollout_noise_mm: float = 0.0, segment_len: int = 600, loss: str = "mse", ema: float = 0.0,
-           out_axes: str | None = None, rollout_kicks: float = 0.0, restart_p: float = 0.0,
-           restart_mm: float = 20.0, warp_p: float = 0.0, decision_weight: float = 1.0,
-           start_p: float = 0.0, expert_weights: str = "recording", select: str = "loss",
-           select_episodes: int = 0, loss_frame: str = "tip") -> None:
+def _train(model: str, ctx: typer.Context) -> None:
+    """Train ``model`` with the recipe of ``--config``, the options given and ``--set`` (surgkit.core.config)."""
     import json
 
-    from surgkit.systems.camera.train import TrainConfig, train
+    from surgkit.core.config import from_cli
     from surgkit.core.progress import console
+    from surgkit.models import registry
+    from surgkit.systems.camera.train import TrainConfig, train
 
+    p = ctx.params
+    rec = from_cli(ctx, {"train": TrainConfig, "model": registry.get(model).Config}, p["config"], p["sets"])
     con = console()
-    cfg = TrainConfig(lr=lr, lr_final=lr_final, epochs=epochs, batch_size=batch_size, patience=patience, normalize=normalize,
-                      windows_per_epoch=windows_per_epoch, valid_windows=valid_windows,
-                      ecm_noise_p=ecm_noise_p, ecm_noise_mm=ecm_noise_mm, threads=threads,
-                      rollout_p=rollout_p, max_minutes=max_minutes, active_weight=active_weight,
-                      rollout_leash_mm=rollout_leash_mm, rollout_label=rollout_label,
-                      rollout_weight=rollout_weight, tbptt=tbptt, rollout_noise_mm=rollout_noise_mm,
-                      segment_len=segment_len, loss=loss, ema=ema,
-                      rollout_kicks=rollout_kicks, restart_p=restart_p, restart_mm=restart_mm,
-                      warp_p=warp_p, decision_weight=decision_weight, start_p=start_p,
-                      expert_weights=expert_weights, select=select, select_episodes=select_episodes,
-                      loss_frame=loss_frame)
-    mc = {}
-    if model == "gru":
-        mc.update({k: v for k, v in (("input_frame", input_frame), ("out_axes", out_axes)) if v is not None})
-    summary = train(model, data, out, seed=seed, split=split, cfg=cfg, resume=resume, force=force, model_config=mc,
-                    log=lambda m: con.print(m, highlight=False), init_from=init_from)
+    summary = train(model, p["data"], p["out"], seed=p["seed"], split=p["split"], cfg=TrainConfig(**rec["train"]),
+                    resume=p["resume"], force=p["force"], model_config=rec["model"],
+                    log=lambda m: con.print(m, highlight=False), init_from=p["init_from"])
     typer.echo(json.dumps(summary, indent=2))
 
 
 def _command(model: str, doc: str):
     def cmd(
+        ctx: typer.Context,
+        config: Optional[Path] = typer.Option(None, "--config", help="TOML recipe with a train and a model table (e.g. configs/camera/gru_stage1.toml); options given here override it."),
+        sets: Optional[List[str]] = typer.Option(None, "--set", metavar="KEY=VALUE", help="Override one recipe value (repeatable), e.g. --set epochs=2 or --set model.input_frame=camera_zone; wins over the file and the options."),
         data: Path = typer.Option(..., "--data", "-d", help="surgkit HDF5 file with psm1_tip_m, psm2_tip_m, ecm_tip_m."),
         split: Optional[str] = typer.Option(None, "--split", help="Training split name (its '...valid' partner validates). Default: train (dense) or gru/train (GRU), else a seeded split by episode."),
         out: Path = typer.Option(..., "--out", "-o", help="Run directory (model.pt, loss.csv, loss.png)."),
@@ -88,11 +73,7 @@ def _command(model: str, doc: str):
         init_from: Optional[Path] = typer.Option(None, "--init-from", help="Fine-tune: start from this run's best weights, model options and normalisation (a new run; use --resume to continue one)."),
         force: bool = typer.Option(False, "--force", help="Overwrite an existing run in --out."),
     ) -> None:
-        _train(model, data, split, out, seed, lr, epochs, batch_size, patience, normalize, resume,
-               windows_per_epoch, valid_windows, ecm_noise_p, ecm_noise_mm, threads, force, input_frame, rollout_p, max_minutes, active_weight,
-               rollout_leash_mm, rollout_label, lr_final, rollout_weight, init_from, tbptt, rollout_noise_mm,
-               segment_len, loss, ema, out_axes, rollout_kicks, restart_p, restart_mm, warp_p, decision_weight, start_p,
-               expert_weights, select, select_episodes, loss_frame)
+        _train(model, ctx)
 
     cmd.__doc__ = doc
     return cmd

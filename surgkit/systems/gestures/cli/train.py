@@ -2,13 +2,16 @@
 from __future__ import annotations
 
 from pathlib import Path
-from typing import Optional
+from typing import List, Optional
 
 import typer
 
 
 
 def train_gesture(
+    ctx: typer.Context,
+    config: Optional[Path] = typer.Option(None, "--config", help="TOML recipe with a train and a model table (e.g. configs/gestures/grace.toml); options given here override it."),
+    sets: Optional[List[str]] = typer.Option(None, "--set", metavar="KEY=VALUE", help="Override one recipe value (repeatable), e.g. --set epochs=5 or --set model.window=10; wins over the file and the options."),
     data: Path = typer.Option(..., "--data", "-d", help="surgkit HDF5 file with per-arm (GRACE) or JIGSAWS gesture labels."),
     out: Path = typer.Option(..., "--out", "-o", help="Run directory to write (gesture_run.json, <fold>/<arm>/model.pt)."),
     fold: Optional[str] = typer.Option(None, "--fold", help="Train one leave-one-user-out fold, e.g. louo:3. Default: every episode."),
@@ -31,12 +34,16 @@ def train_gesture(
     force: bool = typer.Option(False, "--force", help="Overwrite an existing run in --out."),
 ) -> None:
     """Train GRACE's per-arm gesture LSTMs (or one JIGSAWS model), optionally leave-one-user-out."""
+    from dataclasses import asdict
+
+    from surgkit.core.config import from_cli
+    from surgkit.systems.gestures.recipe import ModelRecipe
     from surgkit.systems.gestures.train import TrainConfig, train
 
-    tc = TrainConfig(epochs=epochs, batch_size=batch_size, lr_patience=lr_patience, es_patience=es_patience,
-                     stride=stride, threads=threads, monitor=monitor)
-    man = train(data, out, fold=fold, all_folds=all_folds, arm=arm, window=window, standardise=standardise,
-                relative=relative, tc=tc, seed=seed, resume=resume, force=force, fusion=fusion, smooth_s=smooth_s)
+    rec = from_cli(ctx, {"train": TrainConfig, "model": ModelRecipe}, config, sets)
+    tc = TrainConfig(**rec["train"])
+    man = train(data, out, fold=fold, all_folds=all_folds, tc=tc, seed=seed, resume=resume, force=force,
+                **asdict(ModelRecipe(**rec["model"])))
     for name, e in man["folds"].items():
         for key, s in e["summary"].items():
             typer.echo(f"{name}/{key}: {s['epochs']} epochs (best {s['best_epoch']}), val loss {s['best_val_loss']:.3f}, "
