@@ -24,12 +24,13 @@ import json
 import time
 from dataclasses import asdict, dataclass
 from pathlib import Path
-from typing import Sequence
+from typing import Callable, Sequence
 
 import numpy as np
 
 from surgkit.data import streams as S
 from surgkit.data.format import SurgFile, open_file
+from surgkit.core.device import resolve_device
 from surgkit.core.errors import SurgkitError
 from surgkit.systems.gestures import features as G
 from surgkit.core.fileio import write_text_atomic
@@ -55,6 +56,7 @@ class TrainConfig:
     :param threads: torch CPU threads.
     :param monitor: what early stopping and the kept weights follow: validation ``loss``
         (the paper) or validation macro ``f1``; the lr schedule always follows the loss.
+    :param device: ``cpu`` or ``cuda``.
     """
 
     epochs: int = 30
@@ -67,6 +69,7 @@ class TrainConfig:
     stride: int = 2
     threads: int = 1
     monitor: str = "loss"
+    device: str = "cpu"
 
 
 def model_keys(f: SurgFile, eids: Sequence[str], arm: str) -> dict[str, tuple[tuple[str, ...], str]]:
@@ -151,24 +154,6 @@ def make_windows(arrays, spec: G.FeatureSpec, stride: int, val_fraction: float, 
             cat(va_x, (spec.window, spec.n_features)), cat(va_y, ()).astype(np.int64))
 
 
-def _plot_loss(rows: list[dict], path: Path) -> None:
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
-    fig, ax = plt.subplots(figsize=(5, 3))
-    ep = [r["epoch"] for r in rows]
-    ax.plot(ep, [r["train_loss"] for r in rows], label="train")
-    ax.plot(ep, [r["val_loss"] for r in rows], label="validation")
-    ax.set_xlabel("epoch")
-    ax.set_ylabel("cross-entropy")
-    ax.legend()
-    fig.tight_layout()
-    fig.savefig(path, dpi=100)
-    plt.close(fig)
-
-
 def recalibrate_bn(model, x, batch_size: int) -> None:
     """Replace the batch-norm running statistics by exact averages over ``x`` (dropout off).
 
@@ -196,12 +181,17 @@ def recalibrate_bn(model, x, batch_size: int) -> None:
 
 def train_model(data: Path, eids: Sequence[str], out_dir: Path, *, arms: tuple[str, ...], label: str,
                 window: int, standardise: bool, relative: bool, tc: TrainConfig, seed: int,
-                split: str | None, resume: bool) -> dict:
-    """Train one gesture LSTM on ``eids``; write ``out_dir/model.pt``; return a summary."""
+                split: str | None, resume: bool, log: Callable[[str], None] | None = None) -> dict:
+    """Train one gesture LSTM on ``eids``; write ``out_dir/model.pt``; return a summary.
+
+    :param log: called with one line per epoch (default: a progress bar on a terminal only).
+    """
     import torch
 
     from surgkit.systems.gestures.models import lstm as M
+    from surgkit.train import engine as E
 
+    device = resolve_device(tc.device)
     torch.set_num_threads(max(1, tc.threads))
     f = open_file(data)
     names = f.label_names(eids[0], label)
@@ -220,97 +210,91 @@ def train_model(data: Path, eids: Sequence[str], out_dir: Path, *, arms: tuple[s
     xtr, xva = G.normalise(xtr, spec), G.normalise(xva, spec)
     cfg = M.Config(n_features=spec.n_features, n_classes=len(names))
     torch.manual_seed(seed)
-    model = M.Model(cfg)
+    model = M.Model(cfg).to(device)
     opt = torch.optim.Adam(model.parameters(), lr=tc.lr)
     sched = torch.optim.lr_scheduler.ReduceLROnPlateau(opt, mode="min", factor=0.5, patience=tc.lr_patience,
                                                        min_lr=tc.lr_min)
+    # early stopping and the kept weights follow the monitored quantity; the lr follows the loss
+    select = E.Selector("min" if tc.monitor == "loss" else "max", patience=tc.es_patience, min_delta=1e-5)
     out_dir.mkdir(parents=True, exist_ok=True)
     last_path = out_dir / "last.pt"
-    state = {"epoch": 0, "best": float("inf"), "best_epoch": 0, "bad": 0, "rows": [], "best_state": None,
-             "train_s": 0.0, "windows_seen": 0}
+    epoch, history, train_s, seen = 0, [], 0.0, 0
     if resume and last_path.exists():
         p = ckpt.load(last_path, expect_model=MODEL_NAME)
         ts = p["train_state"] or {}
         model.load_state_dict(p["state_dict"])
-        opt.load_state_dict(ts["optimizer"])
-        sched.load_state_dict(ts["scheduler"])
-        torch.set_rng_state(ts["torch_rng"])
-        state = ts["loop"]
-    xt, yt = torch.from_numpy(xtr), torch.from_numpy(ytr)
-    xv, yv = torch.from_numpy(xva), torch.from_numpy(yva)
+        epoch, history = E.restore_train_state(ts, optimizer=opt, scheduler=sched, selector=select, device=device,
+                                               path=last_path)
+        train_s, seen = ts.get("train_s", 0.0), ts.get("windows_seen", 0)
+    xt, yt = torch.from_numpy(xtr).to(device), torch.from_numpy(ytr).to(device)
+    xv, yv = torch.from_numpy(xva).to(device), torch.from_numpy(yva).to(device)
     lossf = torch.nn.CrossEntropyLoss()
-    extra = {"label": label, "label_names": names, "feature_spec": None, "train_episodes": list(eids),
+    extra = {"label": label, "label_names": names, "feature_spec": spec.to_dict(), "train_episodes": list(eids),
              "train_config": asdict(tc), "n_train_windows": int(len(xt)), "n_val_windows": int(len(xv))}
+    common = dict(model_name=MODEL_NAME, config=cfg, data_file=data, split=split, seed=seed,
+                  norm={"mean": spec.mean, "std": spec.std}, features=spec.columns)
 
-    def save_last() -> None:
-        ckpt.save(last_path, model_name=MODEL_NAME, config=cfg, state_dict=model.state_dict(), data_file=data,
-                  split=split, seed=seed, norm={"mean": spec.mean, "std": spec.std}, features=spec.columns,
-                  extra={**extra, "feature_spec": spec.to_dict()},
-                  train_state={"optimizer": opt.state_dict(), "scheduler": sched.state_dict(),
-                               "torch_rng": torch.get_rng_state(), "loop": state})
-
-    while state["epoch"] < tc.epochs and state["bad"] < tc.es_patience:
-        ep = state["epoch"]
-        t0 = time.perf_counter()
-        model.train()
-        perm = np.random.default_rng([seed, ep]).permutation(len(xt))
-        tot = 0.0
-        for i in range(0, len(perm), tc.batch_size):
-            b = torch.from_numpy(perm[i:i + tc.batch_size])
-            if len(b) < 2:  # batch norm needs two samples
-                continue
-            logits = model(xt[b])
-            loss = lossf(logits, yt[b])
-            tot += float(loss.detach()) * len(b)
-            opt.zero_grad()
-            (loss + model.l1_penalty()).backward()
-            opt.step()
-        recalibrate_bn(model, xt, tc.batch_size)
-        dt = time.perf_counter() - t0
-        model.eval()
-        with torch.no_grad():
-            vlog = torch.cat([model(xv[i:i + 4096]) for i in range(0, len(xv), 4096)])
-        vl = float(lossf(vlog, yv))
-        vf1 = macro_f1(yva, vlog.argmax(1).numpy())
-        sched.step(vl)
-        state["train_s"] += dt
-        state["windows_seen"] += len(xt)
-        state["rows"].append({"epoch": ep + 1, "train_loss": tot / len(xt), "val_loss": vl, "val_macro_f1": vf1,
-                              "lr": opt.param_groups[0]["lr"], "seconds": dt})
-        # early stopping and the kept weights follow the monitored quantity (lower is better)
-        score = vl if tc.monitor == "loss" else -vf1
-        if score < state["best"] - 1e-5:
-            state["best"], state["best_epoch"], state["bad"] = score, ep + 1, 0
-            state["best_state"] = {k: v.detach().clone() for k, v in model.state_dict().items()}
-        else:
-            state["bad"] += 1
-        state["epoch"] = ep + 1
-        save_last()
-    if state["best_state"] is not None:
-        model.load_state_dict(state["best_state"])
-    wps = state["windows_seen"] / state["train_s"] if state["train_s"] else 0.0
-    best_row = state["rows"][state["best_epoch"] - 1] if state["best_epoch"] else {}
-    summary = {"epochs": state["epoch"], "best_epoch": state["best_epoch"], "monitor": tc.monitor,
+    with E.EpochProgress(tc.epochs, f"{out_dir.parent.name}/{out_dir.name}", done=epoch, log=log) as progress:
+        while epoch < tc.epochs and not select.stopped:
+            t0 = time.perf_counter()
+            model.train()
+            perm = np.random.default_rng([seed, epoch]).permutation(len(xt))
+            tot = 0.0
+            for i in range(0, len(perm), tc.batch_size):
+                b = torch.from_numpy(perm[i:i + tc.batch_size]).to(device)
+                if len(b) < 2:  # batch norm needs two samples
+                    continue
+                logits = model(xt[b])
+                loss = lossf(logits, yt[b])
+                tot += float(loss.detach()) * len(b)
+                opt.zero_grad()
+                (loss + model.l1_penalty()).backward()
+                opt.step()
+            recalibrate_bn(model, xt, tc.batch_size)
+            dt = time.perf_counter() - t0
+            model.eval()
+            with torch.no_grad():
+                vlog = torch.cat([model(xv[i:i + 4096]) for i in range(0, len(xv), 4096)])
+            vl = float(lossf(vlog, yv))
+            vf1 = macro_f1(yva, vlog.argmax(1).cpu().numpy())
+            sched.step(vl)
+            train_s += dt
+            seen += len(xt)
+            epoch += 1
+            row = {"epoch": epoch, "train_loss": tot / len(xt), "val_loss": vl, "val_macro_f1": vf1,
+                   "lr": opt.param_groups[0]["lr"], "seconds": dt}
+            history.append(row)
+            improved = select.update(vl if tc.monitor == "loss" else vf1, epoch, model.state_dict())
+            progress.epoch(E.format_epoch(epoch, tc.epochs, {k: row[k] for k in ("train_loss", "val_loss",
+                                                                                  "val_macro_f1", "lr")}, improved))
+            ckpt.save(last_path, state_dict=model.state_dict(), extra=extra, **common,
+                      train_state=E.train_state(epoch=epoch, history=history, optimizer=opt, scheduler=sched,
+                                                selector=select, device=device, train_s=train_s, windows_seen=seen))
+    if select.best_state is not None:
+        model.load_state_dict(select.best_state)
+    wps = seen / train_s if train_s else 0.0
+    best_row = history[select.best_epoch - 1] if select.best_epoch else {}
+    summary = {"epochs": epoch, "best_epoch": select.best_epoch, "monitor": tc.monitor,
                "best_val_loss": best_row.get("val_loss"), "best_val_macro_f1": best_row.get("val_macro_f1"),
-               "train_seconds": round(state["train_s"], 2), "train_windows_per_s": round(wps, 1),
+               "train_seconds": round(train_s, 2), "train_windows_per_s": round(wps, 1),
                "n_train_windows": int(len(xt)), "n_val_windows": int(len(xv)), "label_names": names}
-    ckpt.save(out_dir / "model.pt", model_name=MODEL_NAME, config=cfg, state_dict=model.state_dict(),
-              data_file=data, split=split, seed=seed, norm={"mean": spec.mean, "std": spec.std},
-              features=spec.columns, extra={**extra, "feature_spec": spec.to_dict(), "summary": summary})
-    rows = state["rows"]
-    text = "epoch,train_loss,val_loss,lr,seconds\n" + "".join(
-        f"{r['epoch']},{r['train_loss']:.6f},{r['val_loss']:.6f},{r['lr']:.2e},{r['seconds']:.3f}\n" for r in rows)
-    write_text_atomic(out_dir / "loss.csv", text)
-    if rows:
-        _plot_loss(rows, out_dir / "loss.png")
+    ckpt.save(out_dir / "model.pt", state_dict=model.state_dict(), extra={**extra, "summary": summary}, **common)
+    E.write_csv(out_dir / "loss.csv", history, ["epoch", "train_loss", "val_loss", "lr", "seconds"],
+                {"train_loss": ".6f", "val_loss": ".6f", "lr": ".2e", "seconds": ".3f"})
+    if history:
+        E.plot_curves(out_dir / "loss.png", history,
+                      [E.Curve("train_loss", "train"), E.Curve("val_loss", "validation")], ylabel="cross-entropy")
     return summary
 
 
 def train(data: str | Path, out: str | Path, *, fold: str | None = None, all_folds: bool = False,
           arm: str = "both", window: int = 5, standardise: bool = True, relative: bool = True,
           tc: TrainConfig | None = None, seed: int = 0, resume: bool = False, force: bool = False,
-          fusion: str = "joint", smooth_s: float = 0.0) -> dict:
-    """Train the gesture models of one fold, of every LOUO fold, or on the whole file."""
+          fusion: str = "joint", smooth_s: float = 0.0, log: Callable[[str], None] | None = None) -> dict:
+    """Train the gesture models of one fold, of every LOUO fold, or on the whole file.
+
+    :param log: called with one line per epoch of every model (default: none).
+    """
     data, out = Path(data), Path(out)
     tc = tc or TrainConfig()
     if arm not in ("left", "right", "both", "joint"):
@@ -319,6 +303,7 @@ def train(data: str | Path, out: str | Path, *, fold: str | None = None, all_fol
 
     if fusion not in FUSIONS:
         raise SurgkitError(f"--fusion must be one of {', '.join(FUSIONS)}, got {fusion!r}", field="--fusion")
+    resolve_device(tc.device)  # an unusable device fails before any training
     if tc.monitor not in ("loss", "f1"):
         raise SurgkitError(f"--monitor must be loss or f1, got {tc.monitor!r}", field="--monitor")
     if fold is not None and all_folds:
@@ -354,7 +339,8 @@ def train(data: str | Path, out: str | Path, *, fold: str | None = None, all_fol
             d = out / name / key
             split = f"louo:{p['user']}" if p["user"] is not None else None
             s = train_model(data, p["train"], d, arms=arms, label=label, window=window, standardise=standardise,
-                            relative=relative, tc=tc, seed=seed, split=split, resume=resume)
+                            relative=relative, tc=tc, seed=seed, split=split, resume=resume,
+                            log=None if log is None else (lambda m, pre=f"{name}/{key} ": log(pre + m)))
             entry["models"][key] = str((d / "model.pt").relative_to(out))
             entry["summary"][key] = s
         manifest["folds"][name] = entry
