@@ -29,6 +29,7 @@ def train_gesture(
     smooth_s: float = typer.Option(0.0, "--smooth-s", min=0.0, help="Causal EMA time constant on model probabilities, s (0 = none)."),
     threads: int = typer.Option(1, "--threads", min=1, help="torch CPU threads."),
     monitor: str = typer.Option("loss", "--monitor", help="Early stopping follows validation 'loss' (paper) or macro 'f1'."),
+    device: str = typer.Option("cpu", "--device", help="Train on cpu or cuda."),
     seed: int = typer.Option(0, "--seed", help="Random seed (weights, shuffling, dropout)."),
     resume: bool = typer.Option(False, "--resume", help="Continue an interrupted run in --out from its last finished epoch."),
     force: bool = typer.Option(False, "--force", help="Overwrite an existing run in --out."),
