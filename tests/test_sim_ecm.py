@@ -3,7 +3,7 @@ import numpy as np
 import pytest
 
 from surgkit.core.errors import SurgkitError
-from surgkit.sim.ecm import DEFAULT_LINKS, EcmKinematics, load_ecm, read_saw_json, tip_to_camera
+from surgkit.sim.ecm import EcmKinematics, classic_links, load_ecm, read_saw_json, tip_to_camera
 
 
 def _random_q(ecm, rng, n):
@@ -46,11 +46,15 @@ def test_ik_clamps_unreachable_pose_into_limits():
 
 
 def test_default_table_matches_readme_values():
-    names = [ln.name for ln in DEFAULT_LINKS]
+    links = classic_links()
+    names = [ln.name for ln in links]
     assert names == ["yaw", "pitch", "insertion", "roll"]
-    ins = DEFAULT_LINKS[2]
+    ins = links[2]
     assert (ins.kind, ins.qmin, ins.qmax, ins.offset) == ("prismatic", 0.0, 0.255, -0.3822)
-    assert DEFAULT_LINKS[3].D == 0.3829
+    assert links[3].D == 0.3829
+    assert (links[0].alpha, links[0].offset, links[1].alpha, links[1].offset) == (1.5708, 1.5708, -1.5708, -1.5708)
+    assert (links[0].qmin, links[0].qmax, links[3].qmin, links[3].qmax) == (-1.5708, 1.5708, -1.552, 1.552)
+    assert (round(links[1].qmin, 3), round(links[1].qmax, 3)) == (-0.768, 1.134)
     # tip 0.7 mm beyond the RCM at zero insertion
     assert EcmKinematics().insertion_offset_m == pytest.approx(0.3829 - 0.3822, abs=1e-12)
 
@@ -86,24 +90,70 @@ def test_reads_commented_saw_json(tmp_path):
     np.testing.assert_allclose(ecm.fk(q), EcmKinematics().fk(q), atol=1e-12)
 
 
-def test_bad_saw_json_is_a_user_error(tmp_path):
+@pytest.mark.parametrize("damage, field", [
+    ("{ not json", None),
+    ("[1, 2]", "DH"),
+    ('{"DH": {"convention": "standard", "links": []}}', "DH.convention"),
+    (SAW_LIKE.replace(', "qmin": 0.0, "qmax": 0.2', ', "qmax": 0.2'), "DH.links[2].qmin"),
+    (SAW_LIKE.replace('"D": 0.3829', '"D": "0.38"'), "DH.links[3].D"),
+    (SAW_LIKE.replace('"prismatic"', '"revolute"'), "DH.links[2].type"),
+    (SAW_LIKE.replace('"qmin": -1.5, "qmax": 1.5', '"qmin": 1.5, "qmax": -1.5'), "DH.links[3].qmax"),
+    (SAW_LIKE.replace('"alpha": 0.0', '"alpha": NaN'), "DH.links[3].alpha"),
+])
+def test_damaged_saw_json_is_one_line_naming_file_and_field(tmp_path, damage, field):
     f = tmp_path / "ECM.json"
-    f.write_text('{"DH": {"convention": "standard", "links": []}}')
-    with pytest.raises(SurgkitError, match="modified"):
-        read_saw_json(f)
-    f.write_text("{ not json")
-    with pytest.raises(SurgkitError, match="cannot read"):
-        read_saw_json(f)
+    f.write_text(damage)
+    with pytest.raises(SurgkitError) as e:
+        load_ecm(f)  # an explicit file is never replaced by the packaged table
+    msg = str(e.value)
+    assert "\n" not in msg and msg.startswith(str(f))
+    if field:
+        assert msg.startswith(f"{f}: {field}:")
 
 
-def test_shared_ecm_json_matches_builtin(realdata):
-    path = realdata / "dvrk" / "kinematics" / "saw" / "kinematic" / "ECM.json"
-    shared = load_ecm(path)
-    builtin = EcmKinematics()
-    np.testing.assert_allclose(shared.qmin, builtin.qmin)
-    np.testing.assert_allclose(shared.qmax, builtin.qmax)
-    for q in _random_q(builtin, np.random.default_rng(2), 10):
-        np.testing.assert_allclose(shared.fk(q), builtin.fk(q), atol=1e-12)
+def test_offset_may_be_left_out(tmp_path):
+    f = tmp_path / "ECM.json"
+    f.write_text(SAW_LIKE.replace('"offset": 0.0, ', ""))
+    assert read_saw_json(f)[3].offset == 0.0
+
+
+def test_damaged_ecm_json_from_the_cli_is_exit_2(tmp_path):
+    from conftest import run_cli
+
+    f = tmp_path / "ECM.json"
+    f.write_text(SAW_LIKE.replace('"D": 0.3829', '"D": null'))
+    code, _, err = run_cli("sim", "camera", "--controller", "static", "--data", tmp_path / "none.h5",
+                           "--json-out", tmp_path / "o.json", "--ecm-json", f)
+    assert code == 2 and len(err.strip().splitlines()) == 1 and f"{f}: DH.links[3].D:" in err
+
+
+def test_packaged_table_ships_in_the_wheel_and_loads_from_it(tmp_path):
+    """Built as a wheel and unpacked away from the source tree, the table comes from package data."""
+    import shutil
+    import subprocess
+    import sys
+    import zipfile
+    from pathlib import Path
+
+    pytest.importorskip("setuptools")
+    repo = Path(__file__).resolve().parents[1]
+    src = tmp_path / "src"  # a copy, so the build leaves nothing in the checkout
+    shutil.copytree(repo / "surgkit", src / "surgkit", ignore=shutil.ignore_patterns("__pycache__"))
+    for name in ("pyproject.toml", "README.md"):
+        shutil.copy(repo / name, src / name)
+    subprocess.run([sys.executable, "-m", "pip", "wheel", "--no-deps", "--no-build-isolation", "-q", "-w",
+                    str(tmp_path / "whl"), str(src)], check=True, capture_output=True)
+    wheel = next((tmp_path / "whl").glob("surgkit-*.whl"))
+    assert "surgkit/sim/data/ecm_classic.json" in zipfile.ZipFile(wheel).namelist()
+    site = tmp_path / "site"
+    zipfile.ZipFile(wheel).extractall(site)
+    code = ("import surgkit, surgkit.sim.ecm as e; k = e.load_ecm(); "
+            "print(surgkit.__file__); print(k.source); print(k.qmax.tolist())")
+    out = subprocess.run([sys.executable, "-c", code], cwd=tmp_path, capture_output=True, text=True,
+                         env={"PYTHONPATH": str(site), "PATH": ""}, check=True).stdout.splitlines()
+    assert out[0].startswith(str(site))
+    assert out[1] == "surgkit.sim:data/ecm_classic.json"
+    assert out[2] == "[1.5708, 1.1344, 0.255, 1.552]"
 
 
 @pytest.mark.parametrize("scope", [0.0, 30.0, -30.0])

@@ -30,7 +30,7 @@ class SceneConfig:
     scope_deg: float = 0.0
     """Endoscope angle: 0 (straight, default), +30 (down) or -30 (up)."""
     ecm_json: str | None = None
-    """Path of a saw ``ECM.json``; None uses the shared copy if present, else the built-in table."""
+    """Path of a saw ``ECM.json`` (parsed strictly); None uses the packaged Classic ECM table."""
 
     # tools: each PSM's shaft passes through its own port
     psm1_port_m: Vec3 = (0.075, -0.055, 0.14)

@@ -1,10 +1,11 @@
 """dVRK Classic ECM kinematics: outer yaw, outer pitch, insertion and roll about the RCM.
 
 The link parameters are the modified Denavit-Hartenberg table of the sawIntuitiveResearchKit
-``share/kinematic/ECM.json``.  :func:`load_ecm` reads that file when it is present
-(``../shared/realdata/dvrk/kinematics/saw/kinematic/ECM.json`` by default, or any path
-given), and otherwise uses :data:`DEFAULT_LINKS`, the same numbers as quoted in the
-realdata README, so the simulator works without the shared folder.
+``share/kinematic/ECM.json``.  surgkit ships that table as package data
+(``surgkit/sim/data/ecm_classic.json``, read through :mod:`importlib.resources`, so it works
+from an installed wheel); :func:`load_ecm` uses it unless given the path of another file in
+the saw format, such as ``../shared/realdata/dvrk/kinematics/saw/kinematic/ECM.json``.  Both
+are parsed strictly: a damaged file is a one-line error naming the file and the field.
 
 Frames.  The base frame of the chain (frame 0) has its origin at the remote centre of
 motion (RCM, the keyhole).  Modified DH (Craig): link i contributes
@@ -23,15 +24,17 @@ import json
 import math
 import re
 from dataclasses import dataclass, field, replace
+from functools import lru_cache
+from importlib import resources
 from pathlib import Path
 
 import numpy as np
 
 from surgkit.core.errors import SurgkitError
 
-# Where the shared checkout keeps the saw kinematic files, relative to the repository root.
-_REPO = Path(__file__).resolve().parents[2]
-SHARED_ECM_JSON = _REPO.parent / "shared" / "realdata" / "dvrk" / "kinematics" / "saw" / "kinematic" / "ECM.json"
+# The packaged Classic ECM table (package data of surgkit.sim).
+PACKAGED_ECM = "data/ecm_classic.json"
+PACKAGED_SOURCE = f"surgkit.sim:{PACKAGED_ECM}"
 
 
 @dataclass(frozen=True)
@@ -48,14 +51,6 @@ class DHLink:
     qmin: float
     qmax: float
 
-
-# The Classic ECM as given in the realdata README (sawIntuitiveResearchKit share/kinematic/ECM.json).
-DEFAULT_LINKS: tuple[DHLink, ...] = (
-    DHLink("yaw", 1.5708, 0.0, 0.0, 0.0, "revolute", 1.5708, -1.5708, 1.5708),
-    DHLink("pitch", -1.5708, 0.0, 0.0, 0.0, "revolute", -1.5708, -0.76794, 1.1344),
-    DHLink("insertion", 1.5708, 0.0, 0.0, 0.0, "prismatic", -0.3822, 0.0, 0.255),
-    DHLink("roll", 0.0, 0.0, 0.0, 0.3829, "revolute", 0.0, -1.552, 1.552),
-)
 
 SCOPES_DEG = (0.0, 30.0, -30.0)
 
@@ -133,28 +128,75 @@ def _strip_json_comments(text: str) -> str:
     return "\n".join(out)
 
 
+_LINK_KINDS = ("revolute", "revolute", "prismatic", "revolute")
+_NUMBERS = ("alpha", "A", "theta", "D", "offset", "qmin", "qmax")
+
+
+def parse_ecm_table(text: str, where: str | Path) -> tuple[DHLink, ...]:
+    """Parse ECM kinematics (saw JSON, modified DH, // and /* */ comments allowed) into links.
+
+    :param text: the file's text.
+    :param where: the file's name, for error messages.
+    :raises SurgkitError: one line naming ``where`` and the field for anything malformed.
+    """
+    try:
+        doc = json.loads(_strip_json_comments(text))
+    except json.JSONDecodeError as e:
+        raise SurgkitError(f"not valid JSON (line {e.lineno}: {e.msg})", path=where) from None
+    dh = doc.get("DH") if isinstance(doc, dict) else None
+    if not isinstance(dh, dict):
+        raise SurgkitError("expected an object with a DH table", path=where, field="DH")
+    if dh.get("convention") != "modified":
+        raise SurgkitError(f"expected modified DH convention, got {dh.get('convention')!r}", path=where,
+                           field="DH.convention")
+    raw = dh.get("links")
+    if not isinstance(raw, list) or len(raw) != len(_LINK_KINDS):
+        raise SurgkitError("expected 4 links (yaw, pitch, insertion, roll)", path=where, field="DH.links")
+    links = []
+    for i, ln in enumerate(raw):
+        at = f"DH.links[{i}]"
+        if not isinstance(ln, dict):
+            raise SurgkitError("expected an object", path=where, field=at)
+        ln = {"offset": 0.0, **ln}
+        vals = {}
+        for key in ("name", "type", *_NUMBERS):
+            if key not in ln:
+                raise SurgkitError("missing", path=where, field=f"{at}.{key}")
+        for key in _NUMBERS:
+            v = ln[key]
+            if isinstance(v, bool) or not isinstance(v, (int, float)) or not math.isfinite(v):
+                raise SurgkitError(f"expected a finite number, got {v!r}", path=where, field=f"{at}.{key}")
+            vals[key] = float(v)
+        if ln["type"] != _LINK_KINDS[i]:
+            raise SurgkitError(f"expected a {_LINK_KINDS[i]} joint, got {ln['type']!r}", path=where,
+                               field=f"{at}.type")
+        if not vals["qmin"] < vals["qmax"]:
+            raise SurgkitError(f"qmin {vals['qmin']} is not below qmax {vals['qmax']}", path=where,
+                               field=f"{at}.qmax")
+        links.append(DHLink(str(ln["name"]), vals["alpha"], vals["A"], vals["theta"], vals["D"], ln["type"],
+                            vals["offset"], vals["qmin"], vals["qmax"]))
+    return tuple(links)
+
+
 def read_saw_json(path: str | Path) -> tuple[DHLink, ...]:
-    """Parse an ECM kinematic JSON (modified DH) into links; SurgkitError on a malformed file."""
+    """Parse an ECM kinematic JSON file (saw format, modified DH) into links.
+
+    :param path: the file.
+    :raises SurgkitError: one line naming the file and the field for an unreadable or malformed file.
+    """
     path = Path(path)
     try:
-        doc = json.loads(_strip_json_comments(path.read_text()))
-    except (OSError, json.JSONDecodeError) as e:
+        text = path.read_text()
+    except (OSError, UnicodeDecodeError) as e:
         raise SurgkitError(f"cannot read ECM kinematics ({e.__class__.__name__})", path=path) from None
-    dh = doc.get("DH", {})
-    if dh.get("convention") != "modified":
-        raise SurgkitError("expected modified DH convention", path=path, field="DH.convention")
-    links = []
-    for i, ln in enumerate(dh.get("links", [])):
-        try:
-            links.append(DHLink(str(ln["name"]), float(ln["alpha"]), float(ln["A"]), float(ln["theta"]),
-                                float(ln["D"]), str(ln["type"]), float(ln.get("offset", 0.0)),
-                                float(ln["qmin"]), float(ln["qmax"])))
-        except (KeyError, TypeError, ValueError) as e:
-            raise SurgkitError(f"link {i + 1} is incomplete ({e})", path=path, field="DH.links") from None
-    kinds = [ln.kind for ln in links]
-    if kinds != ["revolute", "revolute", "prismatic", "revolute"]:
-        raise SurgkitError(f"expected yaw, pitch, insertion, roll joints, got {kinds}", path=path, field="DH.links")
-    return tuple(links)
+    return parse_ecm_table(text, path)
+
+
+@lru_cache(maxsize=1)
+def classic_links() -> tuple[DHLink, ...]:
+    """The packaged Classic ECM table (``surgkit/sim/data/ecm_classic.json``)."""
+    text = resources.files("surgkit.sim").joinpath(PACKAGED_ECM).read_text(encoding="utf-8")
+    return parse_ecm_table(text, PACKAGED_SOURCE)
 
 
 @dataclass
@@ -167,13 +209,15 @@ class IKResult:
 class EcmKinematics:
     """FK and IK of the 4-DOF ECM in its RCM base frame.
 
-    :param links: the four modified-DH links (yaw, pitch, insertion, roll).
-    :param source: where the numbers came from (a file path or ``"built-in"``).
+    :param links: the four modified-DH links (yaw, pitch, insertion, roll); default the packaged table.
+    :param source: where the numbers came from (a file path, or the packaged table's name).
     """
 
-    def __init__(self, links: tuple[DHLink, ...] = DEFAULT_LINKS, source: str = "built-in"):
+    def __init__(self, links: tuple[DHLink, ...] | None = None, source: str | None = None):
+        if links is None:
+            links, source = classic_links(), source or PACKAGED_SOURCE
         self.links = tuple(_snapped(ln) for ln in links)
-        self.source = source
+        self.source = source or "given links"
         self.qmin = np.array([ln.qmin for ln in self.links])
         self.qmax = np.array([ln.qmax for ln in self.links])
         self._pre = [pre_joint(ln) for ln in self.links]
@@ -272,15 +316,15 @@ class EcmKinematics:
 
 
 def load_ecm(path: str | Path | None = None) -> EcmKinematics:
-    """The ECM from ``path``, else from the shared saw file if present, else the built-in table."""
+    """The ECM from a saw ``ECM.json`` at ``path``, else the packaged Classic ECM table.
+
+    :param path: a kinematic file the user chose; parsed strictly (a damaged file is an error,
+        never replaced by the packaged table).
+    :raises SurgkitError: for a missing or malformed file.
+    """
     if path is not None:
         return EcmKinematics(read_saw_json(path), source=str(path))
-    if SHARED_ECM_JSON.exists():
-        try:
-            return EcmKinematics(read_saw_json(SHARED_ECM_JSON), source=str(SHARED_ECM_JSON))
-        except SurgkitError:
-            pass  # a damaged shared copy should not stop the sim; the built-in table is the same robot
-    return EcmKinematics(DEFAULT_LINKS, source="built-in")
+    return EcmKinematics()
 
 
 def tip_to_camera(scope_deg: float) -> np.ndarray:

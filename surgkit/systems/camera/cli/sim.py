@@ -34,6 +34,7 @@ def camera(
     still: Optional[Path] = typer.Option(None, "--still", help="With --video: PNG of the endoscope view at the episode's middle tick."),
     actuation: str = typer.Option("position", "--actuation", help="ECM joints: 'position' servos stepped by physics, or 'qpos' set directly."),
     one_arm: str = typer.Option("hold", "--one-arm", help="Second tool for one-arm recordings: 'hold' (still) or 'mirror'."),
+    ecm_json: Optional[Path] = typer.Option(None, "--ecm-json", help="ECM kinematics in the saw ECM.json format (modified DH); default: the packaged Classic ECM table."),
     seed: int = typer.Option(0, "--seed", help="Seed for any randomness in controllers."),
     force: bool = typer.Option(False, "--force", help="Overwrite existing outputs."),
     list_controllers: bool = typer.Option(False, "--list-controllers", help="List the controllers and exit."),
@@ -61,13 +62,18 @@ def camera(
         if out is not None and str(out) != "-":
             check_output(out, force)
     size = _size(video_size)
+    if ecm_json is not None:
+        from surgkit.sim.ecm import read_saw_json
+
+        read_saw_json(ecm_json)  # a damaged file stops here, before any episode is read
 
     from surgkit.systems.camera.closed_loop import run_camera_check
     from surgkit.sim.config import SceneConfig
     from surgkit.core.jsonio import write_json
 
+    scene = SceneConfig(actuation=actuation, one_arm=one_arm, ecm_json=None if ecm_json is None else str(ecm_json))
     result = run_camera_check(controller, data, checkpoint=checkpoint, episodes=episode, split=split,
-                              seconds=seconds, scope_deg=scope, cfg=SceneConfig(actuation=actuation, one_arm=one_arm),
+                              seconds=seconds, scope_deg=scope, cfg=scene,
                               video=video, video_size=size, still=still, force=force, seed=seed)
     write_json(result, json_out, force=True)
     if str(json_out) != "-":
