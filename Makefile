@@ -63,43 +63,34 @@ reproduce-closed-loop: venv
 	    --work data/closed_loop --out data/reproduce_closed_loop.json
 
 ## reproduce-camera: seed 000 end to end: >=1M-frame camera set, dense + GRU, euclid scores on the
-## test episodes and on a second seed's file, latency; writes data/reproduce_camera.json (< 45 min)
+## test episodes and on a second seed's file, latency; writes data/reproduce_camera.json (< 45 min).
+## The recipes are configs/camera/{dense,gru_stage1,gru_stage2}.toml (fixed epochs; their max_minutes is a
+## safety net that fails the target) and the pass bars configs/camera/bars.toml
 .PHONY: reproduce-camera
 CAM_BENCH := data/camera_bench.h5
 CAM_SEED1 := data/camera_bench_seed1.h5
 CAM_RUNS := checkpoints/reproduce-camera
 CAM_SEEDS := 0 1
+CAM_CONFIGS := configs/camera
 reproduce-camera: venv
 	mkdir -p data $(CAM_RUNS)
 	date +%s > data/.reproduce_camera_t0
 	$(SURGKIT) synth camera -o $(CAM_BENCH) --minutes 170 --seed 0 --force > data/reproduce_camera_synth.json
 	$(SURGKIT) synth camera -o $(CAM_SEED1) --minutes 30 --seed 1 --force > data/reproduce_camera_synth_seed1.json
-	$(SURGKIT) train dense --data $(CAM_BENCH) --out $(CAM_RUNS)/dense --seed 0 --lr 1e-3 --batch-size 256 \
-		--normalize --epochs 4 --windows-per-epoch 250000 --valid-windows 50000 --max-minutes 4 --force
-	# GRU stage 1, at seeds 0 and 1 side by side (one core each; logs in $(CAM_RUNS)/*.log): teacher forcing +
-	# one-step expert (DAgger) labels, lr decayed 1e-3 -> 5e-5, the camera_zone frame (what the autocamera reads:
-	# midpoint, insertion, zone measure, ECM step, stillness cue), the step in endoscope axes, mean-distance loss,
-	# averaged weights, 10 % of segments from an episode's cold start; the kept epoch is the one whose free run over
-	# the validation split's autocamera episodes stays closest to the recording (--select rollout: the validation
-	# loss is teacher-forced and kept seed 0's epoch 8, which drifts 17.5 mm, where epoch 23 drifts 11.8)
-	# (9-10 min; the 15-minute cap only on a slower machine)
+	$(SURGKIT) train dense --config $(CAM_CONFIGS)/dense.toml --data $(CAM_BENCH) --out $(CAM_RUNS)/dense --seed 0 --force
+	# GRU stage 1: teacher forcing + one-step expert (DAgger) labels in the camera_zone frame (what the
+	# autocamera reads), kept by the validation free run; seeds 0 and 1 side by side, one core each
+	# (logs in $(CAM_RUNS)/*.log)
 	rm -rf $(CAM_RUNS)/gru_stage1
 	pids=; for s in $(CAM_SEEDS); do \
-	  $(SURGKIT) train gru --data $(CAM_BENCH) --out $(CAM_RUNS)/gru_stage1_seed$$s --seed $$s --lr 1e-3 --lr-final 5e-5 \
-	    --batch-size 16 --normalize --input-frame camera_zone --out-axes camera --loss euclid --ema 0.999 \
-	    --rollout-label expert --rollout-p 0.5 --rollout-leash-mm 30 --active-weight 20 --start-p 0.1 --epochs 24 \
-	    --windows-per-epoch 250000 --valid-windows 30000 --select rollout --patience 30 --max-minutes 15 --force \
-	    > $(CAM_RUNS)/gru_stage1_seed$$s.log 2>&1 & pids="$$pids $$!"; \
+	  $(SURGKIT) train gru --config $(CAM_CONFIGS)/gru_stage1.toml --data $(CAM_BENCH) \
+	    --out $(CAM_RUNS)/gru_stage1_seed$$s --seed $$s --force > $(CAM_RUNS)/gru_stage1_seed$$s.log 2>&1 & pids="$$pids $$!"; \
 	done; for p in $$pids; do wait $$p || { tail -n 3 $(CAM_RUNS)/gru_stage1_seed*.log; exit 1; }; done
-	# GRU stage 2 for each seed: a gentle closed-loop fine-tune against the autocamera's own runs, MSE,
-	# lr 1e-4 -> 1e-5 over 36 epochs, kept by the validation free run as in stage 1 (at seed 3 the loss kept
-	# epoch 15, 5.61 mm, where epoch 36 runs free at 4.84) (~24 min; the 28-minute cap only on a slower machine)
+	# GRU stage 2 for each seed: a gentle closed-loop fine-tune against the autocamera's own runs, so the
+	# net learns to recover from its own drift; kept by the validation free run as in stage 1
 	pids=; for s in $(CAM_SEEDS); do \
-	  $(SURGKIT) train gru --data $(CAM_BENCH) --out $(CAM_RUNS)/gru_seed$$s --init-from $(CAM_RUNS)/gru_stage1_seed$$s \
-	    --seed $$s --lr 1e-4 --lr-final 1e-5 --batch-size 16 --normalize --rollout-label expert-run --rollout-p 0.5 \
-	    --rollout-weight 0.02 --rollout-noise-mm 0.02 --tbptt 100 --rollout-leash-mm 30 --active-weight 20 \
-	    --start-p 0.1 --ema 0.999 --epochs 36 --windows-per-epoch 250000 --valid-windows 30000 --select rollout \
-	    --patience 30 --max-minutes 28 --force > $(CAM_RUNS)/gru_seed$$s.log 2>&1 & pids="$$pids $$!"; \
+	  $(SURGKIT) train gru --config $(CAM_CONFIGS)/gru_stage2.toml --data $(CAM_BENCH) --out $(CAM_RUNS)/gru_seed$$s \
+	    --init-from $(CAM_RUNS)/gru_stage1_seed$$s --seed $$s --force > $(CAM_RUNS)/gru_seed$$s.log 2>&1 & pids="$$pids $$!"; \
 	done; for p in $$pids; do wait $$p || { tail -n 3 $(CAM_RUNS)/gru_seed*.log; exit 1; }; done
 	# keep the seed whose free run over the validation split's autocamera episodes stays closest to the
 	# recording (validation data only; the test episodes and the seed-1 file are not looked at)
@@ -115,4 +106,5 @@ reproduce-camera: venv
 		--json-out data/reproduce_camera_gru_seed1.json --force
 	$(SURGKIT) bench latency --checkpoint-dense $(CAM_RUNS)/dense --checkpoint-gru $(CAM_RUNS)/gru \
 		--data $(CAM_BENCH) --json-out data/reproduce_camera_latency.json --force
-	$(PY) -m surgkit.systems.camera.eval summary data data/.reproduce_camera_t0 data/reproduce_camera.json
+	$(PY) -m surgkit.systems.camera.eval summary data data/.reproduce_camera_t0 data/reproduce_camera.json \
+		$(CAM_CONFIGS)/bars.toml

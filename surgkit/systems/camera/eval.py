@@ -290,25 +290,36 @@ def evaluate(checkpoint, data, split=None, episodes=None, json_out=None, plot=No
 
 # ---------------------------------------------------------------- demo and reproduce glue
 
+def train_recipe(model: str, recipe: str, data: Path, out: Path, seed: int, sets: Sequence[str] = ()) -> dict:
+    """Train ``model`` with ``configs/camera/<recipe>.toml`` and ``KEY=VALUE`` overrides (a new run in ``out``)."""
+    from surgkit.core.config import recipe_path, resolve
+    from surgkit.models import registry
+    from surgkit.systems.camera.train import TrainConfig, train
+
+    rec = resolve({"train": TrainConfig, "model": registry.get(model).Config},
+                  config=recipe_path(f"camera/{recipe}.toml"), sets=sets)
+    return train(model, data, out, seed=seed, force=True, cfg=TrainConfig(**rec["train"]), model_config=rec["model"])
+
+
+# the GRU demo's budget: the stage-1 recipe on a few epochs of small ones; the weight average
+# follows a few hundred steps instead of a thousand, which a 3-epoch run would not outgrow
+DEMO_GRU_BUDGET = ("epochs=3", "windows_per_epoch=12000", "valid_windows=6000", "ema=0.99")
+
+
 def demo_step(out: Path, ckpt: Path, seed: int) -> dict:
     """``make demo``: 10 min of simulated data -> short dense and GRU training -> euclid scores.
 
     10 minutes (10 episodes) is the smallest file whose stratified test split holds an
-    autocamera episode, which the GRU's rollout score needs."""
+    autocamera episode, which the GRU's rollout score needs. The networks train with the recipes
+    of ``make reproduce-camera`` (``configs/camera/{dense,gru_stage1}.toml``) on small budgets."""
     from surgkit.systems.camera.synth import generate
-    from surgkit.systems.camera.train import TrainConfig, train
 
     out, ckpt = Path(out), Path(ckpt)
     data = out / "camera_demo.h5"
     generate(data, 10.0, seed, force=True)
-    d = train("dense", data, ckpt / "camera_dense", seed=seed, force=True,
-              cfg=TrainConfig(lr=1e-3, epochs=3, batch_size=256, normalize=True))
-    g = train("gru", data, ckpt / "camera_gru", seed=seed, force=True,
-              model_config={"input_frame": "camera_axes", "out_axes": "camera"},
-              cfg=TrainConfig(lr=1e-3, lr_final=2e-4, epochs=3, batch_size=16, normalize=True,
-                              windows_per_epoch=12_000, rollout_p=0.3, rollout_label="expert",
-                              rollout_leash_mm=30.0, active_weight=20.0, valid_windows=6_000,
-                              loss="euclid", ema=0.99))
+    d = train_recipe("dense", "dense", data, ckpt / "camera_dense", seed,
+                     ["epochs=3", "windows_per_epoch=40000", "valid_windows=20000"])
+    g = train_recipe("gru", "gru_stage1", data, ckpt / "camera_gru", seed, DEMO_GRU_BUDGET)
     quiet = lambda m: None  # noqa: E731
     rd = evaluate(ckpt / "camera_dense", data, split="test", log=quiet, plot=out / "camera_dense_euclid.png")
     rg = evaluate(ckpt / "camera_gru", data, split="gru/test", log=quiet, rollout_episodes=1,
@@ -328,14 +339,21 @@ def demo_step(out: Path, ckpt: Path, seed: int) -> dict:
 
 
 def reproduce_summary(data_dir: str | Path = "data", t0_file: str | Path | None = None,
-                      out: str | Path = "data/reproduce_camera.json") -> dict:
-    """Collect the JSONs ``make reproduce-camera`` wrote into one report with the issue's bars."""
+                      out: str | Path = "data/reproduce_camera.json", bars: str | Path | None = None) -> dict:
+    """Collect the JSONs ``make reproduce-camera`` wrote into one report with its pass bars.
+
+    :param bars: the bar manifest (default ``configs/camera/bars.toml``, see :mod:`surgkit.core.bars`).
+    """
     import json
 
+    from surgkit.core.bars import check_bars, load_bars
+    from surgkit.core.config import recipe_path
     from surgkit.core.fileio import write_text_atomic
     from surgkit.models import checkpoint as ckpt
     from surgkit.systems.camera.train import best_scores
 
+    bars_path = Path(bars) if bars is not None else recipe_path("camera/bars.toml")
+    bar_list = load_bars(bars_path)  # a bad manifest fails before any report is read
     d = Path(data_dir)
     load = lambda n: json.loads((d / n).read_text())  # noqa: E731
     gt, gs = load("reproduce_camera_gru_test.json"), load("reproduce_camera_gru_seed1.json")
@@ -357,21 +375,11 @@ def reproduce_summary(data_dir: str | Path = "data", t0_file: str | Path | None 
                       "windows_per_s_median": float(np.median([h["windows_per_s"] for h in ts["history"]])),
                       "train_seconds": float(sum(h["seconds"] for h in ts["history"])),
                       "init_from": p.get("extra", {}).get("init_from")}
-    bars = {
-        "gru_within_1mm_test>=0.99": gt["within_1mm"] >= 0.99,
-        "gru_within_1mm_seed1>=0.99": gs["within_1mm"] >= 0.99,
-        "gru_active_persistence_ratio_test>=3": (gt["active"]["persistence_ratio"] or 0) >= 3,
-        "gru_active_persistence_ratio_seed1>=3": (gs["active"]["persistence_ratio"] or 0) >= 3,
-        "gru_rollout_mean_mm_test<=5": gt["rollout"]["mean_mm"] <= 5,
-        "gru_rollout_mean_mm_seed1<=5": gs["rollout"]["mean_mm"] <= 5,
-        "dense_pan_tilt_within_10mm_test>=0.968": dt["pan_tilt"]["within_10mm"] >= 0.968,
-        "dense_pan_tilt_within_10mm_seed1>=0.968": ds["pan_tilt"]["within_10mm"] >= 0.968,
-        "gru_streaming_ms<0.2": lat["gru_streaming_ms"] < 0.2,
-        "dense_ms<0.05": lat["dense_ms"] < 0.05,
-    }
+    met = check_bars(bar_list, {"gru_test": gt, "gru_seed1": gs, "dense_test": dt, "dense_seed1": ds,
+                                "latency": lat}, manifest=bars_path)
     pick = lambda r: {k: r.get(k) for k in ("n", "within_1mm", "within_10mm", "median_mm", "p95_mm", "max_mm")}  # noqa: E731
     rep = {
-        "bars_met": bars,
+        "bars_met": met,
         "gru": {s: {**pick(r), "active": r["active"], "rollout": r.get("rollout"),
                     "zoom": pick(r["zoom"]), "pan_tilt": pick(r["pan_tilt"]),
                     "windowed": r.get("windowed")} for s, r in (("test", gt), ("seed1", gs))},
@@ -396,9 +404,13 @@ def reproduce_summary(data_dir: str | Path = "data", t0_file: str | Path | None 
     return rep
 
 
-if __name__ == "__main__":  # python -m surgkit.systems.camera.eval summary DATA_DIR T0_FILE OUT
+if __name__ == "__main__":  # python -m surgkit.systems.camera.eval summary DATA_DIR T0_FILE OUT [BARS]
     args = sys.argv[1:]
     if args[:1] == ["summary"]:
-        r = reproduce_summary(*args[1:])
+        try:
+            r = reproduce_summary(*args[1:])
+        except SurgkitError as e:
+            print(f"error: {e}", file=sys.stderr)
+            sys.exit(2)
         print("\n".join(f"{k}: {v}" for k, v in r["bars_met"].items()))
         print(f"wall_s: {r.get('wall_s')}")

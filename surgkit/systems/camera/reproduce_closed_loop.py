@@ -40,6 +40,7 @@ def _surgkit(*args: str) -> None:
 
 def _camera_checkpoints(ckpt_dir: Path, work: Path, seed: int) -> tuple[dict[str, Path], Path, str, bool]:
     """(checkpoints by model, synthetic data file, test split, stand_in?)."""
+    from surgkit.core.config import recipe_path
     from surgkit.models.checkpoint import load
 
     runs = {m: ckpt_dir / m for m in ("dense", "gru")}
@@ -55,14 +56,13 @@ def _camera_checkpoints(ckpt_dir: Path, work: Path, seed: int) -> tuple[dict[str
     if not data.exists():
         _surgkit("synth", "camera", "-o", str(data), "--minutes", "6", "--episode-seconds", "30", "--seed", str(seed))
     small = work / "standin_checkpoints"
-    # the recipes of `make reproduce-camera`, shortened
-    for m, extra in (("dense", ["--lr", "1e-3", "--batch-size", "256", "--normalize", "--epochs", "6",
-                                "--windows-per-epoch", "100000"]),
-                     ("gru", ["--lr", "2e-3", "--batch-size", "16", "--normalize", "--input-frame", "camera",
-                              "--epochs", "8", "--windows-per-epoch", "50000"])):
+    # the recipes of `make reproduce-camera` (configs/camera), on small budgets
+    for m, recipe, budget in (("dense", "dense", ["epochs=6", "windows_per_epoch=100000"]),
+                              ("gru", "gru_stage1", ["epochs=8", "windows_per_epoch=50000"])):
         if not (small / m / "model.pt").exists():
-            _surgkit("train", m, "--data", str(data), "--out", str(small / m), "--seed", str(seed),
-                     "--valid-windows", "2000", *extra, "--force")
+            sets = [a for kv in [*budget, "valid_windows=2000"] for a in ("--set", kv)]
+            _surgkit("train", m, "--config", str(recipe_path(f"camera/{recipe}.toml")), "--data", str(data),
+                     "--out", str(small / m), "--seed", str(seed), *sets, "--force")
     return {m: small / m for m in ("dense", "gru")}, data, "test", True
 
 
