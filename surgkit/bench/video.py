@@ -22,7 +22,7 @@ from typing import Any
 import numpy as np
 
 from surgkit.data.format import Episode, write_file
-from surgkit.data.readers.video import _cv2, add_video, probe_video
+from surgkit.data.readers.video import add_video, import_cv2, probe_video
 from surgkit.core.errors import SurgkitError
 
 TIME_V = "/usr/bin/time"
@@ -30,7 +30,7 @@ TIME_V = "/usr/bin/time"
 
 def bare_decode_fps(path: Path) -> tuple[int, float]:
     """Frames and frames/s of a plain ``cap.read()`` loop (the floor any ingest pays)."""
-    cv2 = _cv2()
+    cv2 = import_cv2()
     cap = cv2.VideoCapture(str(path), cv2.CAP_FFMPEG)
     t0 = time.perf_counter()
     n = 0
@@ -46,7 +46,7 @@ def bare_decode_fps(path: Path) -> tuple[int, float]:
 
 def make_clip(src: Path, dst: Path, frames: int) -> int:
     """Re-encode the first ``frames`` frames of ``src`` (same size and rate, MPEG-4 part 2)."""
-    cv2 = _cv2()
+    cv2 = import_cv2()
     info = probe_video(src)
     cap = cv2.VideoCapture(str(src), cv2.CAP_FFMPEG)
     wr = cv2.VideoWriter(str(dst), cv2.VideoWriter_fourcc(*"FMP4"), info.fps, (info.width, info.height))
@@ -108,7 +108,7 @@ def bench_video(video: str | Path, *, clip_frac: float = 0.1, size: str | None =
         base = kinematics_file(tmp / "base.h5", n_bare, info.fps)
         h5 = tmp / "inproc.h5"
         shutil.copy2(base, h5)
-        from surgkit.data.readers.video import parse_size
+        from surgkit.core.parsing import parse_size
 
         t0 = time.perf_counter()
         s = add_video(h5, "ep", [video], size_wh=parse_size(size), warn=None)

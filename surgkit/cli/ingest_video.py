@@ -24,7 +24,8 @@ def ingest_video(
     force: bool = typer.Option(False, "--force", help="Replace images/<camera> if the episode already has it."),
 ) -> None:
     """Add endoscope video to an episode, with a frame->time map and the frame index into the kinematics."""
-    from surgkit.data.readers.video import add_video, parse_size
+    from surgkit.core.parsing import parse_size
+    from surgkit.data.readers.video import add_video
     from surgkit.cli._common import write_json
 
     s = add_video(into, episode, videos, camera=camera, stride=stride, size_wh=parse_size(size), offset_s=offset,

@@ -159,7 +159,8 @@ def _set_attr(obj: h5py.HLObject, name: str, value: Any) -> None:
             attr.close()
 
 
-def _read_attr(v: Any) -> Any:
+def read_attr(v: Any) -> Any:
+    """An HDF5 attribute value as Python: bytes decoded, numpy scalars as Python numbers."""
     if isinstance(v, bytes):
         v = v.decode()
     if isinstance(v, np.generic):
@@ -167,10 +168,11 @@ def _read_attr(v: Any) -> Any:
     return v
 
 
-def _json_attr(attrs: h5py.AttributeManager, key: str, default: Any = None) -> Any:
+def json_attr(attrs: h5py.AttributeManager, key: str, default: Any = None) -> Any:
+    """``attrs[key]`` read and JSON-decoded where it holds a stored list or dict; ``default`` when absent."""
     if key not in attrs:
         return default
-    return decode_json_value(_read_attr(attrs[key]))
+    return decode_json_value(read_attr(attrs[key]))
 
 
 def decode_json_value(v: Any) -> Any:
@@ -185,16 +187,12 @@ def decode_json_value(v: Any) -> Any:
     return v
 
 
-# Public names for the attribute helpers (used by data info/validate/split/merge).
-read_attr = _read_attr
-json_attr = _json_attr
-
 KNOWN_FORMAT_VERSIONS = (1,)
 
 
 def parse_format_version(v: Any) -> int | None:
     """The integer value of a ``format_version`` attribute, or None when it is not an integer."""
-    v = _read_attr(v)
+    v = read_attr(v)
     if isinstance(v, bool):
         return None
     if isinstance(v, (int, np.integer)):
@@ -236,6 +234,34 @@ def check_episode_id(eid: str) -> str:
     if not eid or "/" in eid or eid in (".", ".."):
         raise SurgkitError(f"invalid episode id {eid!r} (must be non-empty, without '/')")
     return eid
+
+
+def duplicate_ids(pairs: Iterable[tuple[str, Any]]) -> dict[str, list[Any]]:
+    """Episode ids given more than once, each with every source that gives it (in input order).
+
+    :param pairs: ``(episode id, source)`` for every episode, the source being e.g. its input file.
+    """
+    sources: dict[str, list[Any]] = {}
+    for eid, src in pairs:
+        sources.setdefault(eid, []).append(src)
+    return {eid: src for eid, src in sources.items() if len(src) > 1}
+
+
+def check_unique_ids(episodes: Iterable[Episode], sources: Sequence[Any] | None = None,
+                     hint: str = "rename one file") -> list[Episode]:
+    """``episodes`` as a list, after checking that no two share an id (before any file is written).
+
+    :param sources: where each episode came from (default its ``source_file`` attribute).
+    :param hint: what the user can do about a clash, appended to the message.
+    :raises SurgkitError: naming the id, both sources and the hint.
+    """
+    eps = list(episodes)
+    srcs = list(sources) if sources is not None else [ep.attrs.get("source_file") for ep in eps]
+    dup = duplicate_ids((ep.id, src) for ep, src in zip(eps, srcs))
+    if dup:
+        eid, (first, second, *_) = next(iter(dup.items()))
+        raise SurgkitError(f"episode id {eid!r} also comes from {first}; {hint}", path=second)
+    return eps
 
 
 class FileWriter:
@@ -435,7 +461,7 @@ class SurgFile:
             version = parse_format_version(v)
             if version is None or version not in KNOWN_FORMAT_VERSIONS:
                 h5.close()
-                shown = version if version is not None else repr(_read_attr(v))
+                shown = version if version is not None else repr(read_attr(v))
                 newer = version is not None and version > FORMAT_VERSION
                 raise SurgkitError(
                     f"format_version {shown} is " + (f"newer than this surgkit ({FORMAT_VERSION})" if newer
@@ -462,7 +488,7 @@ class SurgFile:
     # -- metadata
     @property
     def attrs(self) -> dict[str, Any]:
-        return {k: _read_attr(v) for k, v in self.h5.attrs.items()}
+        return {k: read_attr(v) for k, v in self.h5.attrs.items()}
 
     @property
     def format_version(self) -> int:
@@ -494,7 +520,7 @@ class SurgFile:
         return d
 
     def episode_attrs(self, eid: str) -> dict[str, Any]:
-        return {k: _read_attr(v) for k, v in self.group(eid).attrs.items()}
+        return {k: read_attr(v) for k, v in self.group(eid).attrs.items()}
 
     def n_frames(self, eid: str) -> int:
         return int(self.group(eid)["time_s"].shape[0])
@@ -504,7 +530,7 @@ class SurgFile:
         return list(g["streams"].keys()) if "streams" in g else []
 
     def label_names(self, eid: str, name: str) -> list[str]:
-        return list(_json_attr(self.group(eid)["labels"][name].attrs, "names", []))
+        return list(json_attr(self.group(eid)["labels"][name].attrs, "names", []))
 
     def time(self, eid: str) -> np.ndarray:
         return self.group(eid)["time_s"][()]
@@ -548,11 +574,11 @@ class SurgFile:
                 if streams is not None and name not in streams:
                     continue
                 ep.streams[name] = d[()]
-                ep.stream_attrs[name] = {k: _json_attr(d.attrs, k) for k in d.attrs}
+                ep.stream_attrs[name] = {k: json_attr(d.attrs, k) for k in d.attrs}
         if "labels" in g:
             for name, d in g["labels"].items():
                 ep.labels[name] = d[()]
-                ep.label_names[name] = list(_json_attr(d.attrs, "names", []))
+                ep.label_names[name] = list(json_attr(d.attrs, "names", []))
         if images and "images" in g:
             for cam, ig in g["images"].items():
                 ep.images[cam] = ImageStream(
@@ -561,14 +587,14 @@ class SurgFile:
                     frame_index=ig["frame_index"][()] if "frame_index" in ig else None,
                     time_s=ig["time_s"][()] if "time_s" in ig else None,
                     size_hw=ig["size_hw"][()] if "size_hw" in ig else None,
-                    attrs={k: _read_attr(v) for k, v in ig.attrs.items()},
+                    attrs={k: read_attr(v) for k, v in ig.attrs.items()},
                     files=[f.decode() if isinstance(f, bytes) else f for f in ig["files"][()]] if "files" in ig else None,
                 )
         if "annotations" in g:
             ag = g["annotations"]
-            a = Annotations(camera=str(_read_attr(ag.attrs.get("camera", "main"))),
-                            class_names=list(_json_attr(ag.attrs, "class_names", [])),
-                            keypoint_names=list(_json_attr(ag.attrs, "keypoint_names", [])))
+            a = Annotations(camera=str(read_attr(ag.attrs.get("camera", "main"))),
+                            class_names=list(json_attr(ag.attrs, "class_names", [])),
+                            keypoint_names=list(json_attr(ag.attrs, "keypoint_names", [])))
             if "boxes_xyxy_px" in ag:
                 a.boxes_xyxy_px = ag["boxes_xyxy_px"][()]
                 a.boxes_frame = ag["boxes_frame"][()]

@@ -22,7 +22,7 @@ import numpy as np
 from surgkit import __version__
 from surgkit.core.errors import SurgkitError
 from surgkit.core.fileio import atomic_path
-from surgkit.data.format import FORMAT_VERSION, STR_DTYPE, SurgFile
+from surgkit.data.format import FORMAT_VERSION, STR_DTYPE, SurgFile, duplicate_ids
 
 CLASH_MODES = ("error", "prefix")
 
@@ -80,19 +80,16 @@ def merge_files(inputs: Sequence[str | Path], output: str | Path, *, force: bool
             ids.append(f.episode_ids())
             kinds.append(str(f.attrs.get("source_kind", "")))
             splits_in.append({name: f.split(name) for name in f.splits()})
-    seen: dict[str, int] = {}
-    for i, lst in enumerate(ids):
-        for e in lst:
-            seen[e] = seen.get(e, 0) + 1
-    clashes = sorted(e for e, c in seen.items() if c > 1)
+    owners_of = duplicate_ids((e, str(paths[i])) for i, lst in enumerate(ids) for e in lst)
+    clashes = sorted(owners_of)
     if clashes and on_clash == "error":
-        owners = [str(paths[i]) for i, lst in enumerate(ids) if clashes[0] in lst]
+        owners = owners_of[clashes[0]]
         raise SurgkitError(f"episode id {clashes[0]!r} is in {' and '.join(owners)} ({len(clashes)} clashing ids); "
                            "pass --on-clash prefix to rename them to <file stem>_<id>",
                            path=paths[0], field="episodes")
     tags = _tags(paths)
     rename: list[dict[str, str]] = []
-    taken = {e for e, c in seen.items() if c == 1}
+    taken = {e for lst in ids for e in lst if e not in owners_of}
     for i, lst in enumerate(ids):
         m = {}
         for e in lst:

@@ -18,7 +18,7 @@ import numpy as np
 
 from surgkit.core.errors import SurgkitError
 from surgkit.core.fileio import atomic_path, check_output
-from surgkit.data.format import SurgFile, _json_attr
+from surgkit.data.format import SurgFile, json_attr
 
 TIP_STREAMS = (("psm1_tip_m", "R", (60, 60, 230)), ("psm2_tip_m", "L", (230, 140, 40)),
                ("ecm_tip_m", "E", (80, 200, 80)))  # name, tag, BGR colour
@@ -33,7 +33,7 @@ GREY = (110, 110, 110)
 
 
 
-from surgkit.data.readers.video import _cv2  # noqa: E402  (quiet OpenCV import, shared)
+from surgkit.data.readers.video import import_cv2  # noqa: E402  (quiet OpenCV import, shared)
 
 
 @dataclass
@@ -131,7 +131,7 @@ def _timeline(cv2, codes: np.ndarray, width: int, height: int = 8) -> np.ndarray
 
 class _Renderer:
     def __init__(self, f: SurgFile, episode: str, camera: str | None):
-        self.cv2 = cv2 = _cv2()
+        self.cv2 = cv2 = import_cv2()
         g = f.group(episode)
         self.episode = episode
         self.t_kin = g["time_s"][()]
@@ -141,7 +141,7 @@ class _Renderer:
         self.labels: dict[str, tuple[np.ndarray, list[str]]] = {}
         if "labels" in g:
             for name, d in g["labels"].items():
-                self.labels[name] = (d[()].astype(np.int64), list(_json_attr(d.attrs, "names", [])))
+                self.labels[name] = (d[()].astype(np.int64), list(json_attr(d.attrs, "names", [])))
         cams = list(g["images"].keys()) if "images" in g else []
         if camera is not None and camera not in cams:
             raise SurgkitError(f"episode {episode!r} has no camera {camera!r}; it has {cams}",
@@ -162,7 +162,7 @@ class _Renderer:
                 self.t = ig["time_s"][()]
             else:
                 self.t = np.where(self.frame_index >= 0, self.t_kin[np.clip(self.frame_index, 0, None)], np.nan)
-            fps = float(_json_attr(ig.attrs, "fps", 0) or 0) / float(_json_attr(ig.attrs, "stride", 1) or 1)
+            fps = float(json_attr(ig.attrs, "fps", 0) or 0) / float(json_attr(ig.attrs, "stride", 1) or 1)
             if not fps > 0 and self.n > 1 and np.isfinite(self.t).all():
                 fps = 1.0 / float(np.median(np.diff(self.t)))
             self.fps = fps if fps > 0 else self.kin_rate

@@ -16,7 +16,7 @@ from typing import Any, Sequence
 import numpy as np
 
 from surgkit.core.errors import SurgkitError
-from surgkit.data.format import Episode, FileWriter
+from surgkit.data.format import Episode, FileWriter, check_unique_ids
 from surgkit.data.readers._tables import (WHITESPACE, as_label_strings, check_input_file, check_time, episode_summary, label_codes, numeric_block,
                       read_table, require_columns, where)
 from surgkit.data.readers.grace import expand_inputs
@@ -370,12 +370,7 @@ def ingest_csv(paths: Sequence[str | Path], map_path: str | Path, out: str | Pat
             ep.label_names[lab.name] = discovered[lab.name]
     for ep in episodes:
         ep.attrs.pop("_pending_labels", None)
-    seen: dict[str, Path] = {}
-    for ep, f in zip(episodes, files):
-        if ep.id in seen:
-            raise SurgkitError(f"episode id {ep.id!r} also comes from {seen[ep.id]}; set episode.id in the map",
-                               path=f)
-        seen[ep.id] = f
+    check_unique_ids(episodes, files, hint="set episode.id in the map")
     with FileWriter(out, "csv", force=force, compression_level=compression_level,
                     attrs={"csv_map": m.path.name}) as w:
         for ep in episodes:

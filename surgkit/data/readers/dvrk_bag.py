@@ -28,12 +28,12 @@ from __future__ import annotations
 
 import re
 from pathlib import Path
-from typing import Any, Iterable, Sequence
+from typing import Any, Sequence
 
 import numpy as np
 
 from surgkit.core.errors import SurgkitError
-from surgkit.data.format import Episode
+from surgkit.data.format import Episode, check_unique_ids
 from surgkit.data.readers.resample import (LINEAR, RESAMPLE_METHOD, SLERP, Field, TopicSeries, check_rate, drop_nan_rows,
                        resample_topics)
 
@@ -359,18 +359,6 @@ def read_bag(path: str | Path, rate_hz: float = 100.0, topics: Sequence[str] | N
                          epoch_s=info["epoch_s"], extra_attrs=extra)
 
 
-def _unique_ids(eps: Iterable[Episode]) -> list[Episode]:
-    seen: dict[str, str] = {}
-    out = []
-    for ep in eps:
-        if ep.id in seen:
-            raise SurgkitError(f"episode id {ep.id!r} is already used by {seen[ep.id]}; rename one file",
-                               path=ep.attrs.get("source_file"))
-        seen[ep.id] = str(ep.attrs.get("source_file"))
-        out.append(ep)
-    return out
-
-
 def ingest_bags(paths: Sequence[str | Path], out: str | Path, *, rate_hz: float = 100.0,
                 topics: Sequence[str] | None = None, force: bool = False, allow_nan: bool = False) -> list[dict]:
     """Read each bag as one episode and write them to ``out`` atomically.
@@ -382,7 +370,7 @@ def ingest_bags(paths: Sequence[str | Path], out: str | Path, *, rate_hz: float 
 
     check_rate(rate_hz)
     check_output(out, force)
-    eps = _unique_ids(read_bag(p, rate_hz, topics, allow_nan=allow_nan) for p in paths)
+    eps = check_unique_ids(read_bag(p, rate_hz, topics, allow_nan=allow_nan) for p in paths)
     write_file(out, eps, "dvrk-bag", force=force)
     return [summary(ep) for ep in eps]
 

@@ -24,9 +24,9 @@ from typing import Any, Sequence
 import numpy as np
 
 from surgkit.core.errors import SurgkitError
-from surgkit.data.format import Episode
+from surgkit.data.format import Episode, check_unique_ids
 from surgkit.data.readers._tables import numeric_block, read_table, require_columns
-from surgkit.data.readers.dvrk_bag import _unique_ids, build_episode, joint_fields, pose_fields, summary, topic_prefix, twist_fields
+from surgkit.data.readers.dvrk_bag import build_episode, joint_fields, pose_fields, summary, topic_prefix, twist_fields
 from surgkit.data.readers.resample import TopicSeries, check_rate, drop_nan_rows
 
 TIME_COLUMNS = ("stamp_s", "bag_time_s")
@@ -205,7 +205,7 @@ def ingest_csvs(paths: Sequence[str | Path], out: str | Path, *, rate_hz: float 
     check_rate(rate_hz)
     check_output(out, force)
     groups = group_files(paths)
-    eps = _unique_ids(read_recording(files, rate_hz, episode_id=rec, allow_nan=allow_nan, arm=arm)
-                      for rec, files in groups.items())
+    eps = check_unique_ids(read_recording(files, rate_hz, episode_id=rec, allow_nan=allow_nan, arm=arm)
+                           for rec, files in groups.items())
     write_file(out, eps, "dvrk-csv", force=force)
     return [summary(ep) for ep in eps]

@@ -22,7 +22,7 @@ import numpy as np
 
 from surgkit.core.errors import SurgkitError
 from surgkit.data import streams as S
-from surgkit.data.format import Episode, FileWriter
+from surgkit.data.format import Episode, FileWriter, check_unique_ids
 from surgkit.data.readers._tables import check_input_file, episode_summary, check_time, label_codes, numeric_block, read_table, require_columns
 
 RATE_HZ = 30.0
@@ -148,11 +148,7 @@ def ingest_grace(paths: Sequence[str | Path], out: str | Path, *, force: bool = 
 
     files = expand_inputs(paths)
     episodes = [read_grace(f, allow_nan=allow_nan) for f in track(files, description="GRACE")]
-    seen: dict[str, Path] = {}
-    for ep, f in zip(episodes, files):
-        if ep.id in seen:
-            raise SurgkitError(f"episode id {ep.id!r} also comes from {seen[ep.id]}", path=f)
-        seen[ep.id] = f
+    check_unique_ids(episodes, files, hint="rename one file")
     with FileWriter(out, "grace", force=force, compression_level=compression_level) as w:
         for ep in episodes:
             w.add_episode(ep)

@@ -40,6 +40,7 @@ from typing import Any, Sequence
 import numpy as np
 
 from surgkit.core.errors import SurgkitError
+from surgkit.core.parsing import parse_size
 from surgkit.data.format import Annotations, Episode, ImageStream
 
 IMAGE_EXTS = {".jpg", ".jpeg", ".png", ".bmp", ".tif", ".tiff", ".webp"}
@@ -317,21 +318,6 @@ def _read_keypoints(ann: Path, files: list[Path], sizes: list[tuple[int, int]], 
     return kp, vis, names
 
 
-def _parse_size(size: str | tuple[int, int] | None) -> tuple[int, int] | None:
-    if size is None or size == "":
-        return None
-    if isinstance(size, tuple):
-        w, h = size
-    else:
-        try:
-            w, h = (int(v) for v in str(size).lower().split("x"))
-        except ValueError:
-            raise SurgkitError(f"expected WxH such as 640x480, got {size!r}", field="--size") from None
-    if w <= 0 or h <= 0:
-        raise SurgkitError(f"size must be positive, got {w}x{h}", field="--size")
-    return int(w), int(h)
-
-
 def read_images(folder: str | Path, labels: str = "none", *, ann: str | Path | None = None,
                 depth_dir: str | Path | None = None, size: str | tuple[int, int] | None = None,
                 classes: Sequence[str] | None = None, episode_id: str = "images",
@@ -359,7 +345,7 @@ def read_images(folder: str | Path, labels: str = "none", *, ann: str | Path | N
         ann_p = folder / "keypoints.csv"
     if labels in ("coco", "keypoints") and not ann_p.exists():  # type: ignore[union-attr]
         raise SurgkitError("annotation file not found (pass --ann)", path=ann_p, field="--ann")
-    wh = _parse_size(size)
+    wh = parse_size(size)
     dd = Path(depth_dir) if depth_dir is not None else None
     if dd is not None and not dd.is_dir():
         raise SurgkitError("depth folder not found", path=dd, field="--depth-dir")

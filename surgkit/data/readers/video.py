@@ -42,7 +42,7 @@ ALIGN_RULE = ("t(i) = time_s[0] + offset_s + i/fps; frame_index(i) = nearest kin
 _TRUNCATION_SLACK = 0.01
 
 
-def _cv2():
+def import_cv2():
     """Import OpenCV quietly: FFmpeg's own chatter would break the one-line error rule."""
     os.environ.setdefault("OPENCV_LOG_LEVEL", "ERROR")
     os.environ.setdefault("OPENCV_FFMPEG_LOGLEVEL", "-8")
@@ -62,21 +62,8 @@ class VideoInfo:
     frames_reported: int
 
 
-def parse_size(text: str | None) -> tuple[int, int] | None:
-    """Parse ``WxH`` (e.g. ``320x240``) into ``(width, height)``."""
-    if text is None or text == "":
-        return None
-    try:
-        w, h = (int(v) for v in text.lower().split("x"))
-    except ValueError:
-        raise SurgkitError(f"expected WxH such as 320x240, got {text!r}", field="--size") from None
-    if w <= 0 or h <= 0:
-        raise SurgkitError(f"size must be positive, got {text!r}", field="--size")
-    return w, h
-
-
 def _open(path: Path):
-    cv2 = _cv2()
+    cv2 = import_cv2()
     if not path.is_file():
         raise SurgkitError("no such video file", path=path)
     cap = cv2.VideoCapture(str(path), cv2.CAP_FFMPEG)
@@ -119,7 +106,7 @@ class VideoFrames:
         self.decoded = 0
 
     def __iter__(self) -> Iterator[tuple[int, np.ndarray]]:
-        cv2 = _cv2()
+        cv2 = import_cv2()
         cap, info = _open(self.path)
         n = 0
         try:

@@ -20,7 +20,11 @@ from surgkit.sim.metrics import JERK_UNIT, combine
 from surgkit.sim.replay import load_motion, select_episodes
 
 
-def _factory(name: str):
+def controller_factory(name: str):
+    """The registered factory of controller ``name`` (imported from its registry import string).
+
+    :raises SurgkitError: for an unknown name, or one whose module or function cannot be imported.
+    """
     CONTROLLERS = controllers()
     if name not in CONTROLLERS:
         raise SurgkitError(f"unknown controller {name!r}; choose one of {sorted(CONTROLLERS)}", field="--controller")
@@ -36,7 +40,7 @@ def list_controllers() -> list[tuple[str, str]]:
     out = []
     for name in sorted(controllers()):
         try:
-            f = _factory(name)
+            f = controller_factory(name)
             mod = inspect.getmodule(f)
             doc = ((mod.__doc__ if mod else "") or f.__doc__ or "").strip().splitlines()
             desc = doc[0] if doc else ""
@@ -49,7 +53,7 @@ def list_controllers() -> list[tuple[str, str]]:
 
 def build_controller(name: str, checkpoint: str | Path | None = None) -> Policy:
     """Instantiate a registered controller, passing ``checkpoint`` to factories that take one."""
-    f = _factory(name)
+    f = controller_factory(name)
     params = inspect.signature(f).parameters
     accepts = "checkpoint" in params
     kwargs: dict[str, Any] = {}

@@ -69,13 +69,13 @@ def _camera_checkpoints(ckpt_dir: Path, work: Path, seed: int) -> tuple[dict[str
 def _controllers() -> list[str]:
     from surgkit.models.registry import controllers
     CONTROLLERS = controllers()
-    from surgkit.systems.camera.closed_loop import _factory
+    from surgkit.systems.camera.closed_loop import controller_factory
 
     names = list(BASE_CONTROLLERS)
     for extra in EXTRA_CONTROLLERS:
         if extra in CONTROLLERS:
             try:
-                _factory(extra)
+                controller_factory(extra)
                 names.append(extra)
             except Exception as e:  # registered but not importable yet
                 _say(f"note: skipping controller {extra!r}: {e}")

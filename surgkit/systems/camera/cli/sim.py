@@ -7,19 +7,6 @@ from typing import List, Optional
 import typer
 
 
-
-def _size(text: str) -> tuple[int, int]:
-    from surgkit.core.errors import SurgkitError
-
-    try:
-        w, h = (int(v) for v in text.lower().split("x"))
-        if w < 16 or h < 16:
-            raise ValueError
-        return w, h
-    except ValueError:
-        raise SurgkitError(f"expected WIDTHxHEIGHT (e.g. 320x240), got {text!r}", field="--video-size") from None
-
-
 def camera(
     controller: Optional[str] = typer.Option(None, "--controller", "-c", help="Controller name (see --list-controllers)."),
     checkpoint: Optional[Path] = typer.Option(None, "--checkpoint", help="Run directory or model.pt for learned controllers (dense, gru)."),
@@ -57,11 +44,12 @@ def camera(
     if still is not None and video is None:
         raise SurgkitError("--still needs --video", field="--still")
     from surgkit.core.fileio import check_output
+    from surgkit.core.parsing import parse_size
 
     for out in (json_out, video, still):
         if out is not None and str(out) != "-":
             check_output(out, force)
-    size = _size(video_size)
+    size = parse_size(video_size, field="--video-size", min_px=16)
     if ecm_json is not None:
         from surgkit.sim.ecm import read_saw_json
 
