@@ -82,7 +82,7 @@ def test_gru_camera_out_axes_step_along_the_scope():
     from surgkit.core.geometry import KEYHOLE_M
     from surgkit.systems.camera.models.gru import Config, Model
 
-    m = Model(Config(input_frame="camera_axes", out_axes="camera")).eval()
+    m = Model(Config(input_frame="camera_zone", out_axes="camera")).eval()
     with torch.no_grad():
         m.dense_4.bias.copy_(torch.tensor([0.0, 0.0, 1.0]))
         m.dense_4.weight.zero_()
@@ -96,16 +96,11 @@ def test_gru_camera_out_axes_step_along_the_scope():
         Model(Config(input_frame="absolute", out_axes="camera"))
 
 
-@pytest.mark.parametrize("frame,out_axes", [("absolute", "world"), ("camera", "world"), ("camera_axes", "world"),
-                                             ("camera_ins", "world"), ("camera_image", "world"),
-                                             ("camera_axes", "camera"), ("camera_image", "camera"),
-                                             ("camera_still", "world"), ("camera_still", "camera"),
-                                             ("camera_cue", "camera"), ("camera_anchor", "camera"),
-                                             ("camera_zone", "camera")])
+@pytest.mark.parametrize("frame,out_axes", [("absolute", "world"), ("camera_zone", "world"), ("camera_zone", "camera")])
 def test_gru_policies_match_torch_and_are_never_blind(frame, out_axes):
     from surgkit.systems.camera.policies.learned import GRUPolicy
     from surgkit.systems.camera.models.gru import Config, Model
-    from surgkit.systems.camera.train import gru_rows
+    from surgkit.systems.camera.data import gru_rows
 
     torch.manual_seed(0)
     m = Model(Config(input_frame=frame, out_axes=out_axes)).eval()
@@ -141,7 +136,7 @@ def trained(camfile, tmp_path_factory):
     out = {}
     for name, extra in (("dense", ["--batch-size", "64", "--lr", "3e-3", "--normalize", "--epochs", "5"]),
                         ("gru", ["--batch-size", "4", "--lr", "2e-3", "--normalize", "--epochs", "3",
-                                 "--input-frame", "camera_axes", "--rollout-p", "0.3"])):
+                                 "--input-frame", "camera_zone", "--out-axes", "camera", "--rollout-p", "0.3"])):
         code, so, se = run_cli("train", name, "--data", camfile, "--out", root / name, "--seed", "0", *extra)
         assert code == 0, se
         out[name] = root / name
@@ -154,7 +149,7 @@ def test_tiny_train_eval_beats_trivial_baselines(trained, camfile, tmp_path):
                           "--split", "test", "--json-out", tmp_path / "d.json")
     assert code == 0, se
     d = json.loads((tmp_path / "d.json").read_text())
-    from surgkit.systems.camera.train import load_episodes
+    from surgkit.systems.camera.data import load_episodes
 
     tr = load_episodes(camfile, [f"ep{e:02d}" for e in range(5)])
     te = load_episodes(camfile, ["ep07"])[0]
@@ -194,7 +189,7 @@ def test_tiny_train_eval_beats_trivial_baselines(trained, camfile, tmp_path):
 def test_resume_continues_exactly(camfile, tmp_path):
     from surgkit.systems.camera.train import TrainConfig, train
 
-    for name, mc in (("gru", {"input_frame": "camera_axes"}), ("dense", {})):
+    for name, mc in (("gru", {"input_frame": "camera_zone"}), ("dense", {})):
         cfg = dict(lr=1e-3, batch_size=4 if name == "gru" else 64, windows_per_epoch=400 if name == "gru" else 0,
                    valid_windows=400, rollout_p=0.5, active_weight=5.0 if name == "gru" else 1.0)
         # epoch 2 of the GRU is the first with DAgger rollouts, so resume must restore those too
@@ -271,11 +266,11 @@ def test_still_cue_hand_worked_and_carried_across_chunks():
     np.testing.assert_allclose(m[0, 0, 3].item(), 1e-3 * (1 - (1 - STILL_ALPHA) ** 3), atol=1e-15)
     # the model carries the means (and the last row) across chunks: two chunks equal one pass
     torch.manual_seed(1)
-    net = Model(Config(input_frame="camera_still", out_axes="camera")).eval()
+    net = Model(Config(input_frame="camera_zone", out_axes="camera")).eval()
     with torch.no_grad():
         net.dense_4.weight.normal_(0, 0.3)
     ep = stand_in_episodes(1, 90, seed=4)[0]
-    from surgkit.systems.camera.train import gru_rows
+    from surgkit.systems.camera.data import gru_rows
 
     x = torch.tensor(gru_rows(ep.streams["psm1_tip_m"], ep.streams["psm2_tip_m"], ep.streams["ecm_tip_m"]),
                      dtype=torch.float32)[None]
@@ -289,41 +284,18 @@ def test_still_cue_hand_worked_and_carried_across_chunks():
     assert f.shape == (1, 90, 9) and float(f[0, 0, 8]) == 0.0 and float(f[0, 1:, 8].min()) > 0.0
 
 
-def test_camera_cue_frame_is_camera_axes_with_mean_depth_and_the_cue():
-    from surgkit.systems.camera.models.gru import Config, Model, still_cue
-    from surgkit.systems.camera.train import gru_rows
-
-    ep = stand_in_episodes(1, 80, seed=5)[0]
-    x = torch.tensor(gru_rows(ep.streams["psm1_tip_m"], ep.streams["psm2_tip_m"], ep.streams["ecm_tip_m"]),
-                     dtype=torch.float64)[None]
-    ax = Model(Config(input_frame="camera_axes")).double().features(x)
-    net = Model(Config(input_frame="camera_cue", out_axes="camera")).double()
-    cue = net.features(x)
-    # lateral tool offsets as camera_axes gives them, their mean depth, the ECM's full step, the cue
-    torch.testing.assert_close(cue[..., [0, 1, 2, 3]], ax[..., [0, 1, 3, 4]], rtol=0, atol=1e-12)
-    torch.testing.assert_close(cue[..., 4], 0.5 * (ax[..., 2] + ax[..., 5]), rtol=0, atol=1e-12)
-    torch.testing.assert_close(cue[..., 5:8], ax[..., 6:9], rtol=0, atol=1e-12)
-    torch.testing.assert_close(cue[..., 8:9], still_cue(x[..., 0:6])[0], rtol=0, atol=1e-12)
-    # the means are carried across chunks as in camera_still
-    with torch.no_grad():
-        net.dense_4.weight.normal_(0, 0.3)
-        whole, _ = net.forward_seq_raw(x)
-        a, st = net.forward_seq_raw(x[:, :29])
-        b, _ = net.forward_seq_raw(x[:, 29:], st)
-    torch.testing.assert_close(torch.cat([a, b], 1), whole, rtol=0, atol=1e-9)
-
-
 def test_camera_zone_frame_reads_the_autocameras_own_zone_measure():
     """On a noise-free autocamera run through the servo, the zone slot is the teacher's radial fraction
     at its own command (the servo inverted exactly), so the gate decisions agree on every still tick
-    without a re-aim; the other slots are the midpoint and insertion as camera_ins gives them, the
-    ECM's step and camera_cue's stillness cue; the means are carried across chunks."""
+    without a re-aim; the other slots are the midpoint and insertion in the endoscope's axes, the
+    ECM's step and the stillness cue; the means are carried across chunks."""
     import math
 
-    from surgkit.systems.camera.policies.autocamera import make, radial_fraction_fast, teacher_trace
-    from surgkit.systems.camera.models.gru import SERVO_A, ZONE_SCALE, Config, Model, still_cue
+    from surgkit.core.geometry import radial_fraction_fast
+    from surgkit.systems.camera.policies.autocamera import make, teacher_trace
+    from surgkit.systems.camera.models.gru import REL_SCALE_M, SERVO_A, STEP_SCALE_M, ZONE_SCALE, Config, Model, still_cue
     from surgkit.systems.camera.synth import ecm_response, initial_ecm, simulate_tools
-    from surgkit.systems.camera.train import gru_rows
+    from surgkit.systems.camera.data import gru_rows
 
     tm = simulate_tools(np.random.default_rng(4), 1500)
     p1, p2 = tm.meas1, tm.meas2
@@ -343,13 +315,22 @@ def test_camera_zone_frame_reads_the_autocameras_own_zone_measure():
     for t in ok:
         c = cmd[t - 1]
         u = (c - k) / np.linalg.norm(c - k)
-        r = max(radial_fraction_fast(*p1[t], *c, *u, teacher._fxw), radial_fraction_fast(*p2[t], *c, *u, teacher._fxw))
+        fxw = teacher.rule.fx_over_width
+        r = max(radial_fraction_fast(*p1[t], *c, *u, fxw), radial_fraction_fast(*p2[t], *c, *u, fxw))
         assert f[t, 4] * ZONE_SCALE == pytest.approx(min(r, 1.0), abs=1e-6)  # the keyhole buffer is float32
-        gate = lambda v: 1 if v < teacher.inner else (-1 if v > teacher.outer else 0)  # noqa: E731
+        gate = lambda v: 1 if v < teacher.rule.inner else (-1 if v > teacher.rule.outer else 0)  # noqa: E731
         assert gate(f[t, 4] * ZONE_SCALE) == gate(r)
-    ins = Model(Config(input_frame="camera_ins")).double().features(x)[0].numpy()
-    np.testing.assert_allclose(f[:, [0, 1, 2, 3]], ins[:, [0, 1, 2, 5]], rtol=0, atol=1e-12)
-    np.testing.assert_allclose(f[:, 5:8], ins[:, 6:9], rtol=0, atol=1e-12)
+    # midpoint and insertion in the endoscope's axes (look_rotation: z keyhole -> tip, x nearest world +x)
+    from surgkit.core.geometry import look_rotation
+
+    e_prev = np.concatenate([ecm[:1], ecm[:-1]])  # row t reads ecm(t-1)
+    e_prev2 = np.concatenate([e_prev[:1], e_prev[:-1]])
+    for t in (0, 3, 700, 1499):  # to 1e-6 units: the model's keyhole is a float32 buffer
+        R = look_rotation(e_prev[t] - np.asarray(k))
+        mid = 0.5 * (p1[t] + p2[t]) - e_prev[t]
+        np.testing.assert_allclose(f[t, 0:3], R.T @ mid / REL_SCALE_M, rtol=0, atol=1e-6)
+        assert f[t, 3] == pytest.approx(np.linalg.norm(e_prev[t] - np.asarray(k)) / REL_SCALE_M, abs=1e-6)
+        np.testing.assert_allclose(f[t, 5:8], R.T @ (e_prev[t] - e_prev2[t]) / STEP_SCALE_M, rtol=0, atol=1e-6)
     np.testing.assert_allclose(f[:, 8:9], still_cue(x[..., 0:6])[0][0].numpy(), rtol=0, atol=1e-12)
     with torch.no_grad():
         net.dense_4.weight.normal_(0, 0.3)
@@ -365,7 +346,7 @@ def test_camera_zone_cold_start_primes_as_moving_then_still():
     to rest, as the autocamera's timers assume); rows cut from a recording, and any chunk that carries
     state, are untouched."""
     from surgkit.systems.camera.models.gru import COLD_CUE_M, STILL_SCALE_M, Config, Model, padding_rows, still_cue
-    from surgkit.systems.camera.train import gru_rows
+    from surgkit.systems.camera.data import gru_rows
 
     ep = stand_in_episodes(1, 120, seed=2)[0]
     rows = torch.tensor(gru_rows(ep.streams["psm1_tip_m"], ep.streams["psm2_tip_m"], ep.streams["ecm_tip_m"]),
@@ -384,46 +365,3 @@ def test_camera_zone_cold_start_primes_as_moving_then_still():
     frozen = rows[:, -1:].expand(-1, 10, -1)
     torch.testing.assert_close(net._features(frozen, carried)[0][..., 8:9], still_cue(frozen[..., 0:6], carried[..., 9:15])[0],
                                rtol=0, atol=1e-12)
-
-
-def test_anchor_cue_hand_worked_matches_the_teachers_timer_and_is_carried():
-    from surgkit.systems.camera.policies.autocamera import AutoCamera
-    from surgkit.systems.camera.models.gru import ANCHOR_M, Config, Model, anchor_cue
-    from surgkit.systems.camera.train import gru_rows
-
-    # tool 2 creeps 0.4 mm per row along x; tool 1 sits at the origin
-    tools = torch.zeros(1, 6, 6, dtype=torch.float64)
-    tools[0, :, 3] = 0.4e-3 * torch.arange(6)
-    cue, a = anchor_cue(tools)
-    # 0, 0.4, 0.8, 1.2 (> 1 mm: the anchor moves to row 3), then 0.4, 0.8 from there
-    np.testing.assert_allclose(cue[0, :, 0].numpy(), [0.0, 0.4, 0.8, 1.2, 0.4, 0.8], atol=1e-9)
-    assert a[0, 0, 3].item() == pytest.approx(1.2e-3) and ANCHOR_M == 1e-3
-    # on a synthetic episode, a reset (cue > 1 mm) is exactly where the autocamera's count restarts:
-    # the teacher is still iff neither tool reset in the last 30 rows (and 30 rows have passed)
-    from surgkit.systems.camera.synth import make_episode
-
-    ep = make_episode("e", "autocamera", 3, 1, 123, 20.0)  # the simulator's tools: reaches and pauses
-    p1, p2 = ep.streams["psm1_tip_m"], ep.streams["psm2_tip_m"]
-    x = torch.tensor(np.concatenate([p1, p2], 1), dtype=torch.float64)[None]
-    reset = (anchor_cue(x)[0][0, :, 0] > 1.0).numpy()
-    t = AutoCamera()
-    t.start(p1[0], p2[0])
-    still = []
-    for k in range(len(p1)):
-        t.tick(*map(float, p1[k]), *map(float, p2[k]))
-        still.append(t._still1 >= t.stationary_ticks and t._still2 >= t.stationary_ticks)
-    since = np.array([k - (np.flatnonzero(reset[:k + 1])[-1] if reset[:k + 1].any() else 0) for k in range(len(p1))])
-    assert np.array_equal(np.array(still), since >= 30) and 0 < np.mean(still) < 1 and reset.any()
-    # the anchors are carried across chunks like camera_cue's means: two chunks equal one pass
-    torch.manual_seed(2)
-    net = Model(Config(input_frame="camera_anchor", out_axes="camera")).eval()
-    with torch.no_grad():
-        net.dense_4.weight.normal_(0, 0.3)
-    xr = torch.tensor(gru_rows(p1, p2, ep.streams["ecm_tip_m"]), dtype=torch.float32)[None, :200]
-    with torch.no_grad():
-        whole, _ = net.forward_seq_raw(xr)
-        a1, st = net.forward_seq_raw(xr[:, :71])
-        b1, _ = net.forward_seq_raw(xr[:, 71:], st)
-    torch.testing.assert_close(torch.cat([a1, b1], 1), whole, rtol=0, atol=1e-6)
-    f = net.features(xr)
-    torch.testing.assert_close(f[..., 8:9], anchor_cue(xr[..., 0:6])[0], rtol=0, atol=0)

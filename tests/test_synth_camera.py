@@ -6,8 +6,8 @@ import pytest
 from conftest import run_cli
 
 from surgkit.core.geometry import (CAMERA_DISTANCE_RANGE_M, DEFAULT_CAMERA, ECM_INSERTION_RANGE_M, KEYHOLE_M,
-                            look_rotation)
-from surgkit.systems.camera.policies.autocamera import MIN_VIEW_INSERTION_M, AutoCamera, radial_fraction_fast
+                            look_rotation, radial_fraction_fast)
+from surgkit.systems.camera.policies.autocamera import MIN_VIEW_INSERTION_M, AutoCamera
 from surgkit.systems.camera.policies.joystick import JoystickOperator
 from surgkit.data.format import SurgFile
 from surgkit.core.errors import SurgkitError

@@ -20,6 +20,7 @@ and the geometric projection agree (tests cross-check this).
 """
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 
 import numpy as np
@@ -81,15 +82,15 @@ class CameraModel:
         return front & (uv[..., 0] >= 0) & (uv[..., 0] < self.width_px) & (uv[..., 1] >= 0) & (uv[..., 1] < self.height_px)
 
     def radial_fraction(self, points_w: np.ndarray, cam_pos_w: np.ndarray, R_wc: np.ndarray) -> np.ndarray:
-        """Distance of the projection from the image centre as a fraction of the image width.
+        """Distance of the projection from the image centre as a fraction of the image width
+        (:func:`radial_fraction` along the optical axis, the rotation's third column).
 
         Depends only on the angle off the optical axis, so it is independent of the
         camera's roll; the autocamera's zoom zones are defined on it.
         """
-        pc = self.to_camera(points_w, cam_pos_w, R_wc)
-        z = np.maximum(pc[..., 2], 1e-9)
-        r_px = self.fx * np.hypot(pc[..., 0], pc[..., 1]) / z
-        return np.where(pc[..., 2] > 1e-6, r_px / self.width_px, np.inf)
+        axis = np.asarray(R_wc, float)[..., :, 2]
+        return radial_fraction(np.asarray(points_w, float), np.asarray(cam_pos_w, float), axis,
+                               self.fx / self.width_px)[..., 0]
 
     def half_width_tan(self) -> float:
         """tan of the half horizontal field of view."""
@@ -97,6 +98,50 @@ class CameraModel:
 
 
 DEFAULT_CAMERA = CameraModel()
+
+# A point at or behind this depth along the optical axis is out of the image: its radial fraction
+# is infinite (the autocamera's guard; the synthetic recordings and the trained networks use it).
+RADIAL_MIN_DEPTH_M = 1e-6
+
+
+def radial_fraction(points, cam, axis, fx_over_width: float):
+    """How far a point sits from the image centre, as a fraction of the image width.
+
+    The pinhole radius ``fx * lateral / depth`` in px over the width, for a camera at ``cam``
+    looking along the unit ``axis``; roll-independent, so no rotation is needed. A point at a
+    depth of :data:`RADIAL_MIN_DEPTH_M` or less reads ``inf``. numpy arrays or torch tensors
+    (the GRU's ``camera_zone`` feature, float32 with gradients), broadcast over leading axes.
+
+    :param points: (..., 3) points, world frame (m).
+    :param cam: (..., 3) camera centre (m).
+    :param axis: (..., 3) unit optical axis.
+    :param fx_over_width: focal length in px over the image width in px.
+    :returns: (..., 1) radial fractions.
+    """
+    fxw = float(fx_over_width)
+    v = points - cam
+    z = (v * axis).sum(-1, keepdims=True)
+    if isinstance(v, np.ndarray):
+        lat = np.linalg.norm(v - z * axis, axis=-1, keepdims=True)
+        return np.where(z > RADIAL_MIN_DEPTH_M, fxw * lat / np.maximum(z, RADIAL_MIN_DEPTH_M), np.inf)
+    import torch
+
+    lat = torch.linalg.norm(v - z * axis, dim=-1, keepdim=True)
+    return torch.where(z > RADIAL_MIN_DEPTH_M, fxw * lat / z.clamp_min(RADIAL_MIN_DEPTH_M),
+                       torch.full_like(z, math.inf))
+
+
+def radial_fraction_fast(px: float, py: float, pz: float, ex: float, ey: float, ez: float,
+                         ux: float, uy: float, uz: float, fx_over_width: float) -> float:
+    """:func:`radial_fraction` of one point on plain floats, for the per-tick loops (numpy's
+    overhead dominates on 3-vectors): point ``p``, camera ``e``, unit axis ``u``. Same formula
+    and guard (tested equal)."""
+    dx, dy, dz = px - ex, py - ey, pz - ez
+    z = dx * ux + dy * uy + dz * uz
+    if z <= RADIAL_MIN_DEPTH_M:
+        return math.inf
+    lx, ly, lz = dx - z * ux, dy - z * uy, dz - z * uz
+    return fx_over_width * math.sqrt(lx * lx + ly * ly + lz * lz) / z
 
 
 def unit(v: np.ndarray) -> np.ndarray:

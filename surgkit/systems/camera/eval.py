@@ -76,7 +76,7 @@ def gru_streaming_teacher_forced(model, ep) -> np.ndarray:
     """Streaming predictions with the recorded ECM history: one torch pass over the primed episode."""
     import torch
 
-    from surgkit.systems.camera.train import gru_rows
+    from surgkit.systems.camera.data import gru_rows
 
     rows = gru_rows(ep.psm1, ep.psm2, ep.ecm)
     w = model.cfg.window
@@ -93,7 +93,7 @@ def gru_windowed_teacher_forced(model, ep, frames: np.ndarray) -> np.ndarray:
     """Windowed (paper) predictions at ``frames``: each from a fresh 50-step window."""
     import torch
 
-    from surgkit.systems.camera.train import gru_rows
+    from surgkit.systems.camera.data import gru_rows
 
     rows = gru_rows(ep.psm1, ep.psm2, ep.ecm)
     w = model.cfg.window
@@ -134,24 +134,21 @@ def zoom_gate_steps(ep, run: np.ndarray) -> dict[str, np.ndarray] | None:
     array of [model step, teacher step]}`` for :data:`GATE_STATES`, or None where the episode
     cannot be labelled (not a synth autocamera episode with the default teacher).
     """
-    from surgkit.systems.camera.train import _implied_command, _keyhole, _teacher_rule, expert_context, expert_labels, gru_rows
+    from surgkit.systems.camera.data import gru_rows
+    from surgkit.systems.camera.teacher import (episode_keyhole, expert_context, expert_labels, implied_command,
+                                                teacher_rule, zone_fraction)
 
     try:
         ctx = expert_context(ep)
     except SurgkitError:
         return None
-    K = _keyhole(ep)
-    fxw, _, inner, outer, _, _ = _teacher_rule()
+    K = episode_keyhole(ep)
+    rule = teacher_rule()
+    inner, outer = rule.inner, rule.outer
     prev = np.concatenate([run[:1], run[:-1]])  # ecm(k-1): the history the model read at tick k
     prev2 = np.concatenate([prev[:1], prev[:-1]])
-    ins, d = _implied_command(prev[None], prev2[None], ctx[None, :, 6:7], K)
-    cam = K + ins[0] * d[0]
-    r = np.zeros(ep.n)
-    for p in (ep.psm1, ep.psm2):
-        v = p - cam
-        z = np.sum(v * d[0], 1)
-        lat = np.linalg.norm(v - z[:, None] * d[0], axis=1)
-        r = np.maximum(r, np.where(z > 1e-6, fxw * lat / np.maximum(z, 1e-6), np.inf))
+    ins, d = implied_command(prev[None], prev2[None], ctx[None, :, 6:7], K)
+    r = zone_fraction(K + ins[0] * d[0], d[0], ep.psm1, ep.psm2, rule)[:, 0]
     teacher = expert_labels(gru_rows(ep.psm1, ep.psm2, run)[None], ctx[None], K)[0]
     u = (prev - K) / np.linalg.norm(prev - K, axis=1, keepdims=True)
     steps = np.stack([np.sum((run - prev) * u, 1), np.sum((teacher - prev) * u, 1)], 1) * 1e3
@@ -181,7 +178,7 @@ def evaluate(checkpoint, data, split=None, episodes=None, json_out=None, plot=No
     from surgkit.systems.camera.policies.learned import DensePolicy, GRUPolicy
     from surgkit.data.format import open_file
     from surgkit.models import checkpoint as ckpt
-    from surgkit.systems.camera.train import load_episodes
+    from surgkit.systems.camera.data import load_episodes
 
     torch.set_num_threads(1)
     log = log or (lambda m: print(m, file=sys.stderr))

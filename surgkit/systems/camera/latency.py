@@ -49,7 +49,7 @@ def _stats(ns: list[int]) -> dict:
 def _obs_stream(data: str | Path | None, ticks: int, seed: int) -> tuple[np.ndarray, np.ndarray, np.ndarray, str]:
     if data is not None:
         from surgkit.data.format import open_file
-        from surgkit.systems.camera.train import load_episodes
+        from surgkit.systems.camera.data import load_episodes
 
         f = open_file(data)
         ids = f.split("test") if "test" in f.splits() else f.episode_ids()

@@ -28,6 +28,7 @@ import numpy as np
 from surgkit.core.geometry import DEFAULT_CAMERA, KEYHOLE_M, CameraModel
 from surgkit.systems.camera.policies.autocamera import VIEW_INSERTION_RANGE_M, AutoCamera, teacher_trace
 from surgkit.systems.camera.policies.joystick import JoystickOperator
+from surgkit.systems.camera.teacher import active_frames
 from surgkit.data.format import Episode, FileWriter
 from surgkit.data.streams import stream_attrs
 from surgkit.core.errors import SurgkitError
@@ -35,7 +36,6 @@ from surgkit.core.errors import SurgkitError
 RATE_HZ = 100.0
 N_SUBJECTS = 20
 SUBJECT_STYLE_SEED = 20_000  # subjects keep their style across files made with different --seed
-ACTIVE_STEP_M = 0.3e-3  # seed-000 issue: a frame is active when the command moved > 0.3 mm
 # Half the task board's extent in x, y (m), less a 1 cm margin: the closed-loop sim's board is
 # 0.20 x 0.16 m centred on the scene origin (surgkit.sim.config), and the tools work over it.
 BOARD_HALF_M = (0.09, 0.07)
@@ -242,15 +242,6 @@ def ecm_response(cmd: np.ndarray, rng: np.random.Generator, *, tau_s: float = 0.
     else:
         out = lowpass1(cmd, math.exp(-1.0 / (tau_s * rate_hz)), y0=cmd[0])
     return out + rng.normal(0.0, noise_m, cmd.shape)
-
-
-def active_frames(cmd: np.ndarray, insertion: np.ndarray) -> np.ndarray:
-    """1 where the noise-free command moved > 0.3 mm in the tick or the insertion changed."""
-    step = np.zeros(len(cmd))
-    step[1:] = np.linalg.norm(np.diff(cmd, axis=0), axis=1)
-    dins = np.zeros(len(cmd))
-    dins[1:] = np.abs(np.diff(insertion))
-    return ((step > ACTIVE_STEP_M) | (dins > 1e-6)).astype(np.int8)
 
 
 def make_episode(eid: str, operator: str, subject: int, trial: int, seed: int, seconds: float, *,

@@ -39,6 +39,8 @@ import numpy as np
 import torch
 from torch import nn
 
+from surgkit.core.geometry import DEFAULT_CAMERA, KEYHOLE_M, radial_fraction
+
 
 def _scope_axes(kz: "torch.Tensor"):
     """The endoscope's own axes as world unit vectors ``(x, y, z)`` and the insertion |kz|.
@@ -71,9 +73,10 @@ def _from_endoscope_axes(kz: "torch.Tensor", v: "torch.Tensor") -> "torch.Tensor
     return v[..., 0:1] * xa + v[..., 1:2] * ya + v[..., 2:3] * z
 
 
-CAMERA_FRAMES = ("camera_axes", "camera_ins", "camera_image", "camera_still", "camera_cue", "camera_anchor",
-                 "camera_zone")
-FRAMES = ("absolute", "camera") + CAMERA_FRAMES
+# the input frames: ``absolute`` (the rows as recorded, the paper's and the default) and
+# ``camera_zone`` (what the autocamera's rule reads, in the endoscope's own axes; the recipe's)
+CAMERA_FRAMES = ("camera_zone",)
+FRAMES = ("absolute",) + CAMERA_FRAMES
 
 
 @dataclass
@@ -85,13 +88,12 @@ class Config:
     :param hidden: units of dense/gru/gru_1 (Table 1: 128).
     :param residual: output is the change from the last ECM position (True) or absolute.
     :param out_scale_m: metres per unit of the head's output (residual: 1 mm).
-    :param input_frame: ``absolute``: the rows as they are (the paper's); ``camera``: each row
-        re-coded as the tools relative to the ECM and the ECM's last displacement (see the module doc).
-    :param out_axes: ``world``: the head's 3 outputs are world-axis coordinates; ``camera`` (with the
-        ``camera_axes``/``camera_ins``/``camera_image`` frames): they are the step in the same
-        endoscope axes the inputs are expressed in (at the last ECM position), rotated back to the
-        world before use. Those frames rotate the camera's world direction out of the inputs, so a
-        world-axis output would have to guess it.
+    :param input_frame: ``absolute``: the rows as they are (the paper's); ``camera_zone``: each row
+        re-coded as what the autocamera's rule reads (see :meth:`Model.features`).
+    :param out_axes: ``world``: the head's 3 outputs are world-axis coordinates; ``camera`` (with
+        ``camera_zone``): they are the step in the same endoscope axes the inputs are expressed in
+        (at the last ECM position), rotated back to the world before use. That frame rotates the
+        camera's world direction out of the inputs, so a world-axis output would have to guess it.
     """
 
     window: int = 50
@@ -103,21 +105,12 @@ class Config:
     out_axes: str = "world"
 
 
-REL_SCALE_M = 0.05  # camera frame: tool offsets from the ECM in units of 5 cm
-STEP_SCALE_M = 0.5e-3  # camera frame: the ECM's displacement per tick in units of 0.5 mm
-# camera_image frame: image-plane offsets as the autocamera's radial fraction (px / image width),
-# fx / width of the default endoscope (60 deg vertical fov, 640 x 480), in units of 0.2
-IMAGE_FX_OVER_W = 0.5 * 480 / 640 / 0.5773502691896257
-IMAGE_SCALE = 0.2
-IMAGE_MIN_DEPTH_M = 0.01
-SPEED_SCALE_M = 1e-3  # camera_image frame: the faster tool's displacement per tick in mm
-# camera_still frame: each tool's running mean (exponential, 10 ticks) and the stillness cue,
-# the larger of the two tools' distances from their means, in mm
+REL_SCALE_M = 0.05  # camera_zone frame: the tools' midpoint and the insertion in units of 5 cm
+STEP_SCALE_M = 0.5e-3  # camera_zone frame: the ECM's displacement per tick in units of 0.5 mm
+# camera_zone frame: the stillness cue, the larger of the two tools' distances from their running
+# means (exponential, 10 ticks), in mm
 STILL_ALPHA = 0.1
 STILL_SCALE_M = 1e-3
-# camera_anchor frame: each tool's anchor, where it last came to rest; it moves to the tool when the
-# tool gets farther than this from it (the published autocamera's stationarity test, ~1 mm)
-ANCHOR_M = 1e-3
 # camera_zone frame: the autocamera's zone measure (the farther tool's radial fraction, px / image
 # width) in units of its inner zone (0.1), capped so a tool behind the camera stays finite, and taken
 # at the camera pose the ECM history implies was commanded: the recorded tip lags the command through
@@ -126,6 +119,7 @@ ANCHOR_M = 1e-3
 # of the zone test at 10 cm
 ZONE_SCALE = 0.1
 ZONE_MAX = 1.0
+ZONE_FX_OVER_W = float(DEFAULT_CAMERA.fx / DEFAULT_CAMERA.width_px)  # the default endoscope's (60 deg, 640 x 480)
 SERVO_A = float(np.exp(-1.0 / (0.02 * 100.0)))
 # camera_zone frame at a cold start: the policies prime the GRU with copies of the first row, which
 # in the stillness slot would read as tools still for the whole window, while the autocamera counts
@@ -135,7 +129,7 @@ COLD_CUE_M = 2e-3
 
 
 def still_cue(tools: torch.Tensor, mean: torch.Tensor | None = None) -> tuple[torch.Tensor, torch.Tensor]:
-    """Stillness cue of the ``camera_still`` frame for tool rows (B, T, 6), and the last running mean.
+    """Stillness cue of the ``camera_zone`` frame for tool rows (B, T, 6), and the last running mean.
 
     ``c(t) = max_i |p_i(t) - m_i(t-1)|`` with ``m(t) = (1 - a) m(t-1) + a p(t)`` (a = STILL_ALPHA),
     starting from ``mean`` (B, 1, 6) or the first row. The autocamera zooms only when each tip has
@@ -153,29 +147,6 @@ def still_cue(tools: torch.Tensor, mean: torch.Tensor | None = None) -> tuple[to
     return torch.stack(out, 1) / STILL_SCALE_M, m  # (B, T, 1)
 
 
-def anchor_cue(tools: torch.Tensor, anchor: torch.Tensor | None = None) -> tuple[torch.Tensor, torch.Tensor]:
-    """Stillness cue of the ``camera_anchor`` frame for tool rows (B, T, 6), and the last anchors.
-
-    ``c(t) = max_i |p_i(t) - a_i(t-1)|``, where anchor ``a_i`` jumps to ``p_i(t)`` when tool i gets
-    farther than ANCHOR_M from it and stays put otherwise, starting from ``anchor`` (B, 1, 6) or the
-    first row. This is the distance the autocamera's stationarity test measures: a tool is still
-    while it stays within 1 mm of where it came to rest, so a reset shows as a cue above 1 (mm)
-    and "still for 0.3 s" as 30 rows without one. Counting those rows is left to the GRU: the cue
-    carries no timer, so the zoom's gate still needs the history the dense network lacks.
-    Returns (B, T, 1) in units of STILL_SCALE_M and the anchors after the last row (B, 1, 6).
-    """
-    a = tools[:, :1] if anchor is None else anchor
-    out = []
-    for t in range(tools.shape[1]):
-        p = tools[:, t:t + 1]
-        d1 = torch.linalg.norm(p[..., 0:3] - a[..., 0:3], dim=-1, keepdim=True)
-        d2 = torch.linalg.norm(p[..., 3:6] - a[..., 3:6], dim=-1, keepdim=True)
-        out.append(torch.maximum(d1, d2)[..., 0])
-        a = torch.cat([torch.where(d1 > ANCHOR_M, p[..., 0:3], a[..., 0:3]),
-                       torch.where(d2 > ANCHOR_M, p[..., 3:6], a[..., 3:6])], -1)
-    return torch.stack(out, 1) / STILL_SCALE_M, a  # (B, T, 1)
-
-
 def padding_rows(x: torch.Tensor) -> torch.Tensor:
     """(B, T, 1) bool: the rows of a sequence's start that are copies of its first row *and* are
     followed by another copy, i.e. the priming a policy puts before the first real row (49 copies
@@ -188,19 +159,13 @@ def padding_rows(x: torch.Tensor) -> torch.Tensor:
 
 def zone_measure(p1: torch.Tensor, p2: torch.Tensor, cam: torch.Tensor, keyhole: torch.Tensor) -> torch.Tensor:
     """The autocamera's zone measure for a camera at ``cam`` looking from ``keyhole`` through it:
-    the larger of the two tools' radial fractions (``radial_fraction_fast``: lateral offset over
-    depth, times fx / width), in units of ZONE_SCALE and capped at ZONE_MAX / ZONE_SCALE (a tool
-    at or behind the camera plane reads the cap). Shapes (..., 3) -> (..., 1)."""
+    the larger of the two tools' radial fractions (:func:`surgkit.core.geometry.radial_fraction`,
+    the teacher's own, guard included), in units of ZONE_SCALE and capped at ZONE_MAX / ZONE_SCALE
+    (a tool at or behind the camera reads the cap). Shapes (..., 3) -> (..., 1)."""
     u = cam - keyhole
     u = u / torch.linalg.norm(u, dim=-1, keepdim=True).clamp_min(1e-9)
-    r = None
-    for p in (p1, p2):
-        v = p - cam
-        z = (v * u).sum(-1, keepdim=True)
-        lat = torch.linalg.norm(v - z * u, dim=-1, keepdim=True)
-        ri = torch.where(z > IMAGE_MIN_DEPTH_M, IMAGE_FX_OVER_W * lat / z.clamp_min(IMAGE_MIN_DEPTH_M),
-                         torch.full_like(z, ZONE_MAX)).clamp_max(ZONE_MAX)
-        r = ri if r is None else torch.maximum(r, ri)
+    r = torch.maximum(radial_fraction(p1, cam, u, ZONE_FX_OVER_W).clamp_max(ZONE_MAX),
+                      radial_fraction(p2, cam, u, ZONE_FX_OVER_W).clamp_max(ZONE_MAX))
     return r / ZONE_SCALE
 
 
@@ -229,9 +194,8 @@ class Model(nn.Module):
         # identity unless trained with --normalize (buffers: not counted as parameters)
         self.register_buffer("in_mean", torch.zeros(cfg.n_features))
         self.register_buffer("in_std", torch.ones(cfg.n_features))
-        from surgkit.core.geometry import KEYHOLE_M
-
-        self._keyhole = torch.tensor(KEYHOLE_M, dtype=torch.float32)  # fixed scene geometry, not a weight
+        # fixed scene geometry, not a weight: a buffer so that it follows the model to its device
+        self.register_buffer("_keyhole", torch.tensor(KEYHOLE_M, dtype=torch.float32), persistent=False)
 
     def head(self, s: torch.Tensor) -> torch.Tensor:
         """gru_1 output (..., 128) -> raw head output (..., 3) (Table 1 dense_1..dense_4)."""
@@ -246,73 +210,32 @@ class Model(nn.Module):
 
     def _features(self, x: torch.Tensor, x_prev: torch.Tensor | None = None):
         """(features, carried) where ``carried`` (B, 1, 9 or 15) is what the next chunk's first row
-        needs: the last raw row, and for ``camera_still`` the tools' running means after it.
-        ``x_prev`` is the previous chunk's ``carried`` (None: the chunk starts a sequence)."""
+        needs: the last raw row, and for ``camera_zone`` the tools' running means after it.
+        ``x_prev`` is the previous chunk's ``carried`` (None: the chunk starts a sequence).
+
+        ``camera_zone`` is exactly what the autocamera's rule reads, nine numbers: the tools'
+        midpoint (its aim) and the insertion (the lever arm of a re-aim and the insertion clamp)
+        in the endoscope's axes, the zone measure (its zoom gate, per tool depth), the ECM's step
+        (the servo's state) and the stillness cue (its timers)."""
         if self.cfg.input_frame == "absolute":
             return x, x[:, -1:]
         prev = torch.cat([x[:, :1] if x_prev is None else x_prev[..., :9], x[:, :-1]], 1)
         e = x[..., 6:9]
         r1, r2, de = x[..., 0:3] - e, x[..., 3:6] - e, e - prev[..., 6:9]
-        # the stillness cues' carried state (running means or anchors) after the previous chunk
+        # the stillness cue's carried state (running means) after the previous chunk
         m0 = None if x_prev is None or x_prev.shape[-1] < 15 else x_prev[..., 9:15]
-        if self.cfg.input_frame == "camera_axes":
-            rot, _ = _endoscope_axes(e - self._keyhole)
-            r1, r2, de = rot(r1), rot(r2), rot(de)
-        elif self.cfg.input_frame == "camera_image":
-            # the autocamera's two gates made explicit: where the tools sit in the image (its zone
-            # test), how far the tools' midpoint is, how fast the faster tool moves (its
-            # stationarity timer), and the ECM's last step (the servo's state)
-            rot, _ = _endoscope_axes(e - self._keyhole)
-            c1, c2 = rot(r1), rot(r2)
-            img = []
-            for c in (c1, c2):
-                z = c[..., 2:3].clamp_min(IMAGE_MIN_DEPTH_M)
-                img.append(IMAGE_FX_OVER_W * c[..., :2] / z / IMAGE_SCALE)
-            zmid = 0.5 * (c1[..., 2:3] + c2[..., 2:3]) / REL_SCALE_M
-            v1 = torch.linalg.norm(x[..., 0:3] - prev[..., 0:3], dim=-1, keepdim=True)
-            v2 = torch.linalg.norm(x[..., 3:6] - prev[..., 3:6], dim=-1, keepdim=True)
-            speed = torch.maximum(v1, v2) / SPEED_SCALE_M
-            return torch.cat([img[0], img[1], zmid, speed, rot(de) / STEP_SCALE_M], -1), x[:, -1:]
-        elif self.cfg.input_frame == "camera_zone":
-            # exactly what the autocamera's rule reads, nine numbers: the tools' midpoint (its aim),
-            # the insertion (the lever arm of a re-aim and the insertion clamp), the zone measure
-            # (its zoom gate, per tool depth: camera_cue's mean depth flips 4 % of the gate decisions),
-            # the ECM's step (the servo's state) and the stillness cue (its timers)
-            rot, ins = _endoscope_axes(e - self._keyhole)
-            cue, m = still_cue(x[..., 0:6], m0)
-            if x_prev is None:
-                cue = torch.where(padding_rows(x), torch.full_like(cue, COLD_CUE_M / STILL_SCALE_M), cue)
-            zone = zone_measure(x[..., 0:3], x[..., 3:6], (e - SERVO_A * prev[..., 6:9]) / (1.0 - SERVO_A),
-                                self._keyhole)
-            f = torch.cat([rot(0.5 * (r1 + r2)) / REL_SCALE_M, ins / REL_SCALE_M, zone, rot(de) / STEP_SCALE_M, cue], -1)
-            return f, torch.cat([x[:, -1:], m], -1)
-        elif self.cfg.input_frame in ("camera_still", "camera_cue", "camera_anchor"):
-            rot, _ = _endoscope_axes(e - self._keyhole)
-            # the carried state after the last raw row: the running means, or the anchors
-            cue, m = (anchor_cue if self.cfg.input_frame == "camera_anchor" else still_cue)(x[..., 0:6], m0)
-            c1, c2 = rot(r1) / REL_SCALE_M, rot(r2) / REL_SCALE_M
-            if self.cfg.input_frame == "camera_still":
-                # camera_axes with the ECM's step along the scope (the zoom's echo, which a net that
-                # copies its history follows) replaced by the stillness cue (the zoom's real gate)
-                f = torch.cat([c1, c2, rot(de)[..., :2] / STEP_SCALE_M, cue], -1)
-            else:  # camera_cue, and camera_anchor with the anchor cue in the same slot
-                # camera_axes with the tools' depth difference folded into their mean depth, which
-                # frees the slot for the stillness cue: the ECM's full step (the servo's state, which
-                # the one-step score needs) and the cue (the zoom's gate) side by side
-                f = torch.cat([c1[..., :2], c2[..., :2], 0.5 * (c1[..., 2:3] + c2[..., 2:3]),
-                               rot(de) / STEP_SCALE_M, cue], -1)
-            return f, torch.cat([x[:, -1:], m], -1)
-        elif self.cfg.input_frame == "camera_ins":
-            # the same axes; midpoint (3), lateral half-separation (2), insertion (1), last step (3)
-            rot, ins = _endoscope_axes(e - self._keyhole)
-            mid, half = rot(0.5 * (r1 + r2)), rot(0.5 * (r1 - r2))
-            return torch.cat([mid / REL_SCALE_M, half[..., :2] / REL_SCALE_M, ins / REL_SCALE_M,
-                              rot(de) / STEP_SCALE_M], -1), x[:, -1:]
-        return torch.cat([r1 / REL_SCALE_M, r2 / REL_SCALE_M, de / STEP_SCALE_M], -1), x[:, -1:]
+        rot, ins = _endoscope_axes(e - self._keyhole)
+        cue, m = still_cue(x[..., 0:6], m0)
+        if x_prev is None:
+            cue = torch.where(padding_rows(x), torch.full_like(cue, COLD_CUE_M / STILL_SCALE_M), cue)
+        zone = zone_measure(x[..., 0:3], x[..., 3:6], (e - SERVO_A * prev[..., 6:9]) / (1.0 - SERVO_A),
+                            self._keyhole)
+        f = torch.cat([rot(0.5 * (r1 + r2)) / REL_SCALE_M, ins / REL_SCALE_M, zone, rot(de) / STEP_SCALE_M, cue], -1)
+        return f, torch.cat([x[:, -1:], m], -1)
 
     def inputs(self, x: torch.Tensor, x_prev: torch.Tensor | None = None):
-        """Normalised features, and what the next chunk needs (the last raw row; the ``camera``
-        frames' state, see :meth:`_features`)."""
+        """Normalised features, and what the next chunk needs (the last raw row; the ``camera_zone``
+        frame's state, see :meth:`_features`)."""
         f, carried = self._features(x, x_prev)
         return (f - self.in_mean) / self.in_std, carried
 

@@ -32,32 +32,60 @@ insertion), so it behaves the same in offline replay and in the MuJoCo closed lo
 from __future__ import annotations
 
 import math
+from dataclasses import dataclass
 from typing import Any
 
 import numpy as np
 
 from surgkit.core.geometry import (CAMERA_DISTANCE_RANGE_M, DEFAULT_CAMERA, ECM_INSERTION_RANGE_M, KEYHOLE_M,
-                      CameraModel)
+                                  CameraModel, radial_fraction_fast)
 
 # Smallest insertion the camera controllers command (m), inside the ECM's [0, 0.255] m.
 MIN_VIEW_INSERTION_M = 0.02
 VIEW_INSERTION_RANGE_M = (max(ECM_INSERTION_RANGE_M[0], MIN_VIEW_INSERTION_M), ECM_INSERTION_RANGE_M[1])
 
 
-def radial_fraction_fast(px: float, py: float, pz: float, ex: float, ey: float, ez: float,
-                         ux: float, uy: float, uz: float, fx_over_width: float) -> float:
-    """Scalar :meth:`CameraModel.radial_fraction` for a camera at ``e`` looking along unit ``u``.
+@dataclass(frozen=True)
+class ZoomRule:
+    """The autocamera's zoom gate and insertion clamps: one definition for the per-tick teacher
+    (:meth:`AutoCamera.tick`, plain floats) and its vectorised copy that labels training rows
+    (:func:`surgkit.systems.camera.teacher.teacher_insertion`, numpy arrays).
 
-    The per-tick loop cannot afford numpy's overhead on 3-vectors; this is the same
-    pinhole formula (radius in px / image width, roll-independent), cross-checked
-    against the CameraModel in the tests.
+    :param fx_over_width: the endoscope's focal length over its image width (both px).
+    :param zoom_step_m: insertion change per tick while zooming.
+    :param inner: zoom in while the farther tool's radial fraction is below this.
+    :param outer: zoom out while it is above this; in between, hold.
+    :param insertion_range_m: the commanded insertion's range.
+    :param distance_range_m: the camera-to-aim-point distance's range.
     """
-    dx, dy, dz = px - ex, py - ey, pz - ez
-    z = dx * ux + dy * uy + dz * uz
-    if z <= 1e-6:
-        return math.inf
-    lx, ly, lz = dx - z * ux, dy - z * uy, dz - z * uz
-    return fx_over_width * math.sqrt(lx * lx + ly * ly + lz * lz) / z
+
+    fx_over_width: float = float(DEFAULT_CAMERA.fx / DEFAULT_CAMERA.width_px)
+    zoom_step_m: float = 0.001
+    inner: float = 0.10
+    outer: float = 0.30
+    insertion_range_m: tuple[float, float] = VIEW_INSERTION_RANGE_M
+    distance_range_m: tuple[float, float] = CAMERA_DISTANCE_RANGE_M
+
+    def zoom(self, r, still):
+        """Insertion change of one tick: ``+zoom_step_m`` where both tools are ``still`` and the
+        farther one's radial fraction ``r`` is inside ``inner``, minus it beyond ``outer``, else 0.
+        Python scalars or numpy arrays (``still`` bool)."""
+        return self.zoom_step_m * ((still & (r < self.inner)) * 1.0 - (still & (r > self.outer)) * 1.0)
+
+    def clamp(self, ins, L):
+        """``ins`` held in the insertion range and the distance range from an aim point ``L`` from the
+        keyhole; where the two cannot both hold (aim point out of reach) the ECM's own range wins.
+        Python floats (the per-tick path) or numpy arrays, with the same arithmetic."""
+        ins_lo, ins_hi = self.insertion_range_m
+        d_lo, d_hi = self.distance_range_m
+        if isinstance(ins, np.ndarray) or isinstance(L, np.ndarray):
+            lo, hi = np.maximum(ins_lo, L - d_hi), np.minimum(ins_hi, L - d_lo)
+            bad = lo > hi
+            return np.minimum(np.maximum(ins, np.where(bad, ins_lo, lo)), np.where(bad, ins_hi, hi))
+        lo, hi = max(ins_lo, L - d_hi), min(ins_hi, L - d_lo)
+        if lo > hi:
+            lo, hi = ins_lo, ins_hi
+        return min(max(ins, lo), hi)
 
 
 class AutoCamera:
@@ -84,12 +112,9 @@ class AutoCamera:
         self.stationary_m = float(stationary_m)
         # 0.3 s at 100 Hz = 30 ticks; counted in ticks so the rule is exact at any rate
         self.stationary_ticks = int(round(stationary_s * rate_hz))
-        self.zoom_step_m = float(zoom_step_m)
-        self.inner, self.outer = float(inner), float(outer)
-        self.ins_lo, self.ins_hi = (float(v) for v in insertion_range_m)
-        self.d_lo, self.d_hi = (float(v) for v in distance_range_m)
+        self.rule = ZoomRule(float(camera.fx / camera.width_px), float(zoom_step_m), float(inner), float(outer),
+                             tuple(float(v) for v in insertion_range_m), tuple(float(v) for v in distance_range_m))
         self.init_distance_m = float(init_distance_m)
-        self._fxw = camera.fx / camera.width_px
         self.reset()
 
     def reset(self) -> None:
@@ -132,13 +157,6 @@ class AutoCamera:
         self._still1 = self._still2 = -1
         self._started = True
 
-    def _clamp(self, ins: float, L: float) -> float:
-        lo = max(self.ins_lo, L - self.d_hi)
-        hi = min(self.ins_hi, L - self.d_lo)
-        if lo > hi:  # aim point out of reach: the ECM's own range wins
-            lo, hi = self.ins_lo, self.ins_hi
-        return min(max(ins, lo), hi)
-
     def tick(self, x1: float, y1: float, z1: float, x2: float, y2: float, z2: float) -> tuple[float, float, float]:
         """One 10 ms tick on measured tool tips; returns the commanded ECM tip (x, y, z)."""
         kx, ky, kz = self.k
@@ -167,18 +185,17 @@ class AutoCamera:
 
         ins = self._ins
         self.zoom_dir = 0
+        rule = self.rule
         if self._still1 >= self.stationary_ticks and self._still2 >= self.stationary_ticks:
             ex, ey, ez = kx + ins * ux, ky + ins * uy, kz + ins * uz
-            r1 = radial_fraction_fast(x1, y1, z1, ex, ey, ez, ux, uy, uz, self._fxw)
-            r2 = radial_fraction_fast(x2, y2, z2, ex, ey, ez, ux, uy, uz, self._fxw)
-            r = max(r1, r2)
-            if r < self.inner:
-                self.zoom_dir = 1
-                ins += self.zoom_step_m
-            elif r > self.outer:
-                self.zoom_dir = -1
-                ins -= self.zoom_step_m
-        self._ins = ins = self._clamp(ins, L)
+            fxw = rule.fx_over_width
+            r = max(radial_fraction_fast(x1, y1, z1, ex, ey, ez, ux, uy, uz, fxw),
+                    radial_fraction_fast(x2, y2, z2, ex, ey, ez, ux, uy, uz, fxw))
+            dz = rule.zoom(r, True)
+            if dz:
+                self.zoom_dir = 1 if dz > 0 else -1
+                ins += dz
+        self._ins = ins = rule.clamp(ins, L)
         return kx + ins * ux, ky + ins * uy, kz + ins * uz
 
 
@@ -189,7 +206,7 @@ def teacher_trace(teacher: AutoCamera, p1: np.ndarray, p2: np.ndarray, ecm0: np.
     direction, ``aim`` (N, 3) aim point, ``reaim`` (N,) bool (the aim jumped to the midpoint
     this tick) and ``still`` (N,) bool (both tools stationary long enough to zoom). Aim, re-aim and stillness depend on the
     tools alone, never on the camera: that is what lets training ask "what would the
-    teacher do from *this* camera pose?" (:func:`surgkit.systems.camera.train.expert_labels`).
+    teacher do from *this* camera pose?" (:func:`surgkit.systems.camera.teacher.expert_labels`).
     """
     n = len(p1)
     teacher.reset()

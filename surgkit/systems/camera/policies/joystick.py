@@ -32,8 +32,8 @@ from typing import Any
 
 import numpy as np
 
-from surgkit.core.geometry import CAMERA_DISTANCE_RANGE_M, DEFAULT_CAMERA, KEYHOLE_M, CameraModel
-from surgkit.systems.camera.policies.autocamera import VIEW_INSERTION_RANGE_M, radial_fraction_fast
+from surgkit.core.geometry import CAMERA_DISTANCE_RANGE_M, DEFAULT_CAMERA, KEYHOLE_M, CameraModel, radial_fraction_fast
+from surgkit.systems.camera.policies.autocamera import VIEW_INSERTION_RANGE_M
 
 _IDLE, _WAIT, _BURST, _SETTLE, _LAPSE = range(5)
 

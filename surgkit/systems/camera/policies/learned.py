@@ -10,7 +10,7 @@ GRU modes:
 
 * ``streaming`` (default): carry both GRU states and run one step per tick with
   a hand-rolled float32 numpy cell (no torch call overhead). This is how the
-  network was trained (state carried over, see ``surgkit.systems.camera.train``).
+  network was trained (state carried over, see ``surgkit.systems.camera.batches``).
 * ``windowed``: keep the last 50 rows and re-run the whole window through torch
   each tick, as the paper did.
 
@@ -28,10 +28,9 @@ from typing import Any
 import numpy as np
 
 from surgkit.core.errors import SurgkitError
-from surgkit.core.geometry import ECM_INSERTION_RANGE_M, KEYHOLE_M
-from surgkit.systems.camera.models.gru import (CAMERA_FRAMES, IMAGE_FX_OVER_W, IMAGE_MIN_DEPTH_M, IMAGE_SCALE, REL_SCALE_M,  # noqa: E501
-                          SPEED_SCALE_M, STEP_SCALE_M, STILL_ALPHA, STILL_SCALE_M, ANCHOR_M, SERVO_A, ZONE_MAX,
-                          ZONE_SCALE, COLD_CUE_M)
+from surgkit.core.geometry import ECM_INSERTION_RANGE_M, KEYHOLE_M, radial_fraction_fast
+from surgkit.systems.camera.models.gru import (COLD_CUE_M, REL_SCALE_M, SERVO_A, STEP_SCALE_M, STILL_ALPHA,
+                                               STILL_SCALE_M, ZONE_FX_OVER_W, ZONE_MAX, ZONE_SCALE)
 
 
 def _obs_xyz(obs: dict, key: str) -> np.ndarray:
@@ -149,8 +148,7 @@ class GRUPolicy:
         self._keyhole = np.asarray(KEYHOLE_M, dtype=np.float64)
         self._ins_hi = float(ECM_INSERTION_RANGE_M[1])
         self._prev_e: tuple[float, float, float] | None = None
-        self._prev_t: tuple[float, ...] | None = None
-        self._mean_t: list[float] | None = None  # camera_still/cue: the tools' running means; camera_anchor: anchors
+        self._mean_t: list[float] | None = None  # camera_zone: the tools' running means
         self._axes_last: tuple | None = None
         self._started = False
         self.last: np.ndarray | None = None
@@ -165,95 +163,49 @@ class GRUPolicy:
         self._h0[:] = 0.0
         self._h1[:] = 0.0
         self._prev_e = None
-        self._prev_t = None
         self._mean_t = None
         self._started = False
         self.last = None
 
     def _features(self, x1, y1, z1, x2, y2, z2, ex, ey, ez) -> np.ndarray:
-        """The 9 inputs of one row in the model's input frame (see surgkit.systems.camera.models.gru.Model.features)."""
+        """The 9 inputs of one row in the model's input frame (:meth:`surgkit.systems.camera.models.gru.Model.features`
+        on plain floats)."""
         f = self._feat
         if self.frame == "absolute":
             f[:] = (x1, y1, z1, x2, y2, z2, ex, ey, ez)
             return f
+        # camera_zone
         px, py, pz = self._prev_e if self._prev_e is not None else (ex, ey, ez)
         self._prev_e = (ex, ey, ez)
-        q = self._prev_t if self._prev_t is not None else (x1, y1, z1, x2, y2, z2)
-        self._prev_t = (x1, y1, z1, x2, y2, z2)
         a = (x1 - ex, y1 - ey, z1 - ez)
         b = (x2 - ex, y2 - ey, z2 - ez)
         d = (ex - px, ey - py, ez - pz)
-        if self.frame in CAMERA_FRAMES:
-            nz, (ax, ay, az), (bx, by, bz), (zx, zy, zz) = self._axes(ex, ey, ez)
-            rot = lambda v: (v[0] * ax + v[1] * ay + v[2] * az, v[0] * bx + v[1] * by + v[2] * bz,  # noqa: E731
-                             v[0] * zx + v[1] * zy + v[2] * zz)
-            if self.frame == "camera_image":
-                c1, c2, d = rot(a), rot(b), rot(d)
-                k = IMAGE_FX_OVER_W / IMAGE_SCALE
-                z1c, z2c = max(c1[2], IMAGE_MIN_DEPTH_M), max(c2[2], IMAGE_MIN_DEPTH_M)
-                v = max(math.sqrt((x1 - q[0]) ** 2 + (y1 - q[1]) ** 2 + (z1 - q[2]) ** 2),
-                        math.sqrt((x2 - q[3]) ** 2 + (y2 - q[4]) ** 2 + (z2 - q[5]) ** 2)) / SPEED_SCALE_M
-                s = 1.0 / STEP_SCALE_M
-                f[:] = (k * c1[0] / z1c, k * c1[1] / z1c, k * c2[0] / z2c, k * c2[1] / z2c,
-                        0.5 * (c1[2] + c2[2]) / REL_SCALE_M, v, d[0] * s, d[1] * s, d[2] * s)
-                return f
-            if self.frame in ("camera_still", "camera_cue", "camera_anchor", "camera_zone"):
-                # surgkit.systems.camera.models.gru.still_cue / anchor_cue, on plain floats (_mean_t: means or anchors)
-                m = self._mean_t if self._mean_t is not None else [x1, y1, z1, x2, y2, z2]
-                t = (x1, y1, z1, x2, y2, z2)
-                dv = [t[i] - m[i] for i in range(6)]
-                n1, n2 = math.sqrt(dv[0] ** 2 + dv[1] ** 2 + dv[2] ** 2), math.sqrt(dv[3] ** 2 + dv[4] ** 2 + dv[5] ** 2)
-                cue = max(n1, n2)
-                if self.frame == "camera_anchor":
-                    self._mean_t = list(t[:3] if n1 > ANCHOR_M else m[:3]) + list(t[3:] if n2 > ANCHOR_M else m[3:])
-                else:
-                    self._mean_t = [m[i] + STILL_ALPHA * dv[i] for i in range(6)]
-                if self.frame == "camera_zone":
-                    m3 = rot((0.5 * (a[0] + b[0]), 0.5 * (a[1] + b[1]), 0.5 * (a[2] + b[2])))
-                    d, r, s = rot(d), 1.0 / REL_SCALE_M, 1.0 / STEP_SCALE_M
-                    zone = self._zone(x1, y1, z1, x2, y2, z2, (ex - SERVO_A * px) / (1.0 - SERVO_A),
-                                      (ey - SERVO_A * py) / (1.0 - SERVO_A), (ez - SERVO_A * pz) / (1.0 - SERVO_A))
-                    f[:] = (m3[0] * r, m3[1] * r, m3[2] * r, nz * r, zone, d[0] * s, d[1] * s, d[2] * s,
-                            cue / STILL_SCALE_M)
-                    return f
-                c1, c2, d = rot(a), rot(b), rot(d)
-                r, s = 1.0 / REL_SCALE_M, 1.0 / STEP_SCALE_M
-                if self.frame == "camera_still":
-                    f[:] = (c1[0] * r, c1[1] * r, c1[2] * r, c2[0] * r, c2[1] * r, c2[2] * r, d[0] * s, d[1] * s,
-                            cue / STILL_SCALE_M)
-                else:
-                    f[:] = (c1[0] * r, c1[1] * r, c2[0] * r, c2[1] * r, 0.5 * (c1[2] + c2[2]) * r, d[0] * s, d[1] * s,
-                            d[2] * s, cue / STILL_SCALE_M)
-                return f
-            if self.frame == "camera_ins":
-                m = rot((0.5 * (a[0] + b[0]), 0.5 * (a[1] + b[1]), 0.5 * (a[2] + b[2])))
-                h = rot((0.5 * (a[0] - b[0]), 0.5 * (a[1] - b[1]), 0.5 * (a[2] - b[2])))
-                d = rot(d)
-                r, s = 1.0 / REL_SCALE_M, 1.0 / STEP_SCALE_M
-                f[:] = (m[0] * r, m[1] * r, m[2] * r, h[0] * r, h[1] * r, nz * r, d[0] * s, d[1] * s, d[2] * s)
-                return f
-            a, b, d = rot(a), rot(b), rot(d)
-        r, s = 1.0 / REL_SCALE_M, 1.0 / STEP_SCALE_M
-        f[:] = (a[0] * r, a[1] * r, a[2] * r, b[0] * r, b[1] * r, b[2] * r, d[0] * s, d[1] * s, d[2] * s)
+        nz, (ax, ay, az), (bx, by, bz), (zx, zy, zz) = self._axes(ex, ey, ez)
+        rot = lambda v: (v[0] * ax + v[1] * ay + v[2] * az, v[0] * bx + v[1] * by + v[2] * bz,  # noqa: E731
+                         v[0] * zx + v[1] * zy + v[2] * zz)
+        # models.gru.still_cue on plain floats (_mean_t: the tools' running means)
+        m = self._mean_t if self._mean_t is not None else [x1, y1, z1, x2, y2, z2]
+        t = (x1, y1, z1, x2, y2, z2)
+        dv = [t[i] - m[i] for i in range(6)]
+        cue = max(math.sqrt(dv[0] ** 2 + dv[1] ** 2 + dv[2] ** 2), math.sqrt(dv[3] ** 2 + dv[4] ** 2 + dv[5] ** 2))
+        self._mean_t = [m[i] + STILL_ALPHA * dv[i] for i in range(6)]
+        m3 = rot((0.5 * (a[0] + b[0]), 0.5 * (a[1] + b[1]), 0.5 * (a[2] + b[2])))
+        d, r, s = rot(d), 1.0 / REL_SCALE_M, 1.0 / STEP_SCALE_M
+        zone = self._zone(x1, y1, z1, x2, y2, z2, (ex - SERVO_A * px) / (1.0 - SERVO_A),
+                          (ey - SERVO_A * py) / (1.0 - SERVO_A), (ez - SERVO_A * pz) / (1.0 - SERVO_A))
+        f[:] = (m3[0] * r, m3[1] * r, m3[2] * r, nz * r, zone, d[0] * s, d[1] * s, d[2] * s, cue / STILL_SCALE_M)
         return f
 
     def _zone(self, x1, y1, z1, x2, y2, z2, cx, cy, cz) -> float:
-        """``surgkit.systems.camera.models.gru.zone_measure`` on plain floats: the farther tool's radial fraction from a
-        camera at c looking from the keyhole, in units of ZONE_SCALE, capped at ZONE_MAX."""
+        """``surgkit.systems.camera.models.gru.zone_measure`` on plain floats: the farther tool's radial
+        fraction (:func:`surgkit.core.geometry.radial_fraction_fast`) from a camera at c looking from
+        the keyhole, in units of ZONE_SCALE, capped at ZONE_MAX."""
         ux, uy, uz = cx - self._kx, cy - self._ky, cz - self._kz
         n = math.sqrt(ux * ux + uy * uy + uz * uz) or 1e-9
         ux, uy, uz = ux / n, uy / n, uz / n
-        r = 0.0
-        for px, py, pz in ((x1, y1, z1), (x2, y2, z2)):
-            vx, vy, vz = px - cx, py - cy, pz - cz
-            z = vx * ux + vy * uy + vz * uz
-            if z > IMAGE_MIN_DEPTH_M:
-                lx, ly, lz = vx - z * ux, vy - z * uy, vz - z * uz
-                ri = min(IMAGE_FX_OVER_W * math.sqrt(lx * lx + ly * ly + lz * lz) / z, ZONE_MAX)
-            else:
-                ri = ZONE_MAX
-            r = max(r, ri)
-        return r / ZONE_SCALE
+        r1 = min(radial_fraction_fast(x1, y1, z1, cx, cy, cz, ux, uy, uz, ZONE_FX_OVER_W), ZONE_MAX)
+        r2 = min(radial_fraction_fast(x2, y2, z2, cx, cy, cz, ux, uy, uz, ZONE_FX_OVER_W), ZONE_MAX)
+        return max(0.0, r1, r2) / ZONE_SCALE
 
     def _axes(self, ex: float, ey: float, ez: float):
         """Insertion and the endoscope's axes (x, y, z world unit vectors) at ECM tip ``e``
