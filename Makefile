@@ -107,4 +107,4 @@ reproduce-camera: venv
 	$(SURGKIT) bench latency --checkpoint-dense $(CAM_RUNS)/dense --checkpoint-gru $(CAM_RUNS)/gru \
 		--data $(CAM_BENCH) --json-out data/reproduce_camera_latency.json --force
 	$(PY) -m surgkit.systems.camera.eval summary data data/.reproduce_camera_t0 data/reproduce_camera.json \
-		$(CAM_CONFIGS)/bars.toml
+		$(CAM_CONFIGS)/bars.toml $(CAM_RUNS)

@@ -38,11 +38,15 @@ def register(app: typer.Typer) -> None:
         plot: Optional[Path] = typer.Option(None, "--plot", help="Write the metric's plot (PNG) here; default next to --json-out."),
         fail_under: Optional[List[str]] = typer.Option(None, "--fail-under", help="METRIC=VALUE (dotted keys allowed); exit 1 if the metric is below VALUE. Repeatable or comma-separated."),
         seed: int = typer.Option(0, "--seed", help="Random seed for anything stochastic in evaluation."),
+        device: str = typer.Option("cpu", "--device", help="Where the model runs: cpu or cuda."),
         force: bool = typer.Option(False, "--force", help="Overwrite an existing --json-out or --plot (and the plot next to --json-out)."),
     ) -> None:
         """Score a trained checkpoint with a paper's metric and write JSON."""
+        from surgkit.core.device import resolve_device
+
         bars = parse_fail_under(fail_under)
         fn = evaluator(metric)
+        resolve_device(device)  # an unknown or absent device fails before any file is read
         if json_out is not None and str(json_out) != "-":
             from surgkit.core.fileio import check_output
 
@@ -52,6 +56,6 @@ def register(app: typer.Typer) -> None:
 
             check_output(plot, force)
         result = fn(checkpoint=checkpoint, data=data, split=split, episodes=episode,
-                    json_out=json_out, plot=plot, seed=seed)
+                    json_out=json_out, plot=plot, seed=seed, device=device)
         write_json(result, json_out, force=force)
         check_fail_under(result, bars)

@@ -82,9 +82,9 @@ def gru_streaming_teacher_forced(model, ep) -> np.ndarray:
     w = model.cfg.window
     rows = np.concatenate([np.repeat(rows[:1], w - 1, 0), rows], 0)
     with torch.inference_mode():
-        x = torch.from_numpy(rows.astype(np.float32))[None]
+        x = torch.from_numpy(rows.astype(np.float32))[None].to(next(model.parameters()).device)
         raw, _ = model.forward_seq_raw(x)
-        raw = raw[0, w - 1:].double().numpy()
+        raw = raw[0, w - 1:].double().cpu().numpy()
     d = raw * model.cfg.out_scale_m
     return ep.ecm_prev + d if model.cfg.residual else d
 
@@ -99,11 +99,12 @@ def gru_windowed_teacher_forced(model, ep, frames: np.ndarray) -> np.ndarray:
     w = model.cfg.window
     rows = np.concatenate([np.repeat(rows[:1], w - 1, 0), rows], 0).astype(np.float32)
     out = []
+    dev = next(model.parameters()).device
     with torch.inference_mode():
         for i in range(0, len(frames), 1024):
             f = frames[i:i + 1024]
             idx = f[:, None] + np.arange(w)[None, :]
-            raw = model.forward_seq_raw(torch.from_numpy(rows[idx]))[0][:, -1].double().numpy()
+            raw = model.forward_seq_raw(torch.from_numpy(rows[idx]).to(dev))[0][:, -1].double().cpu().numpy()
             out.append(raw)
     d = np.concatenate(out) * model.cfg.out_scale_m if out else np.zeros((0, 3))
     return ep.ecm_prev[frames] + d if model.cfg.residual else d
@@ -171,9 +172,15 @@ def _gate_summary(parts: list[dict[str, np.ndarray]]) -> dict:
 
 
 def evaluate(checkpoint, data, split=None, episodes=None, json_out=None, plot=None, seed=0, *,
-             rollout_episodes: int | None = None, log=None) -> dict:
-    """Score ``checkpoint`` on ``data`` (``split`` or ``episodes``; default every episode)."""
+             rollout_episodes: int | None = None, log=None, device: str = "cpu") -> dict:
+    """Score ``checkpoint`` on ``data`` (``split`` or ``episodes``; default every episode).
+
+    :param device: where the teacher-forced GRU passes run (``cpu`` or ``cuda``); the policies of the
+        rollouts and the dense net run in numpy on the CPU either way.
+    """
     import torch
+
+    from surgkit.core.device import resolve_device
 
     from surgkit.systems.camera.policies.learned import DensePolicy, GRUPolicy
     from surgkit.data.format import open_file
@@ -185,6 +192,7 @@ def evaluate(checkpoint, data, split=None, episodes=None, json_out=None, plot=No
     t0 = time.perf_counter()
     payload = ckpt.load(checkpoint, expect_model=("dense", "gru"))
     _, model = ckpt.build_model(payload)
+    model.to(resolve_device(device))
     name = payload["model"]
     f = open_file(data)
     if episodes:
@@ -336,10 +344,12 @@ def demo_step(out: Path, ckpt: Path, seed: int) -> dict:
 
 
 def reproduce_summary(data_dir: str | Path = "data", t0_file: str | Path | None = None,
-                      out: str | Path = "data/reproduce_camera.json", bars: str | Path | None = None) -> dict:
+                      out: str | Path = "data/reproduce_camera.json", bars: str | Path | None = None,
+                      run_dir: str | Path = "checkpoints/reproduce-camera") -> dict:
     """Collect the JSONs ``make reproduce-camera`` wrote into one report with its pass bars.
 
     :param bars: the bar manifest (default ``configs/camera/bars.toml``, see :mod:`surgkit.core.bars`).
+    :param run_dir: the folder holding the target's runs (``dense``, ``gru``, ``gru_stage1_seedS``, ...).
     """
     import json
 
@@ -357,7 +367,7 @@ def reproduce_summary(data_dir: str | Path = "data", t0_file: str | Path | None 
     dt, ds = load("reproduce_camera_dense_test.json"), load("reproduce_camera_dense_seed1.json")
     lat = load("reproduce_camera_latency.json")
     runs = {}
-    run_dir = Path("checkpoints/reproduce-camera")
+    run_dir = Path(run_dir)
     # dense, the GRU's stages and seeds (gru_stage1[_seedS], gru_seedS; whatever the recipe left), the kept gru
     extra = sorted(q.name for q in run_dir.glob("gru_*") if (q / "model.pt").exists())
     for name in ["dense", *extra, "gru"]:
@@ -401,7 +411,7 @@ def reproduce_summary(data_dir: str | Path = "data", t0_file: str | Path | None 
     return rep
 
 
-if __name__ == "__main__":  # python -m surgkit.systems.camera.eval summary DATA_DIR T0_FILE OUT [BARS]
+if __name__ == "__main__":  # python -m surgkit.systems.camera.eval summary DATA_DIR T0_FILE OUT [BARS [RUNS]]
     args = sys.argv[1:]
     if args[:1] == ["summary"]:
         try:

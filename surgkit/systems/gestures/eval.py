@@ -136,8 +136,12 @@ def post_process(raw: dict[str, np.ndarray], fusion: str, smooth_s: float, rate_
 def evaluate(checkpoint: str | Path, data: str | Path, split: str | None = None,
              episodes: Sequence[str] | None = None, json_out: str | Path | None = None,
              plot: str | Path | None = None, seed: int = 0, fusion: str | None = None,
-             smooth_s: float | None = None, variants: Sequence[tuple[str, float]] | None = None) -> dict:
-    """Score gesture checkpoints online on ``data``; see the module docstring for the JSON."""
+             smooth_s: float | None = None, variants: Sequence[tuple[str, float]] | None = None,
+             device: str = "cpu") -> dict:
+    """Score gesture checkpoints online on ``data``; see the module docstring for the JSON.
+
+    :param device: where the LSTMs run (``cpu`` or ``cuda``).
+    """
     import torch
 
     torch.set_num_threads(1)
@@ -170,7 +174,7 @@ def evaluate(checkpoint: str | Path, data: str | Path, split: str | None = None,
         if not eids:
             skipped.append(fold)
             continue
-        models = {k: load_model(p, k) for k, p in s["models"].items()}
+        models = {k: load_model(p, k, device=device) for k, p in s["models"].items()}
         rec = GestureRecognizer(models, fusion=fusion, smooth_s=smooth_s)
         rate = next(iter(models.values())).spec.rate_hz
         for k, m in models.items():

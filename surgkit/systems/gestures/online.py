@@ -97,7 +97,13 @@ class LoadedModel:
     path: str
 
 
-def load_model(path: str | Path, key: str | None = None) -> LoadedModel:
+def load_model(path: str | Path, key: str | None = None, device: str = "cpu") -> LoadedModel:
+    """One gesture LSTM checkpoint with its feature spec and label names.
+
+    :param key: the model's name in a set (default its folder's name, e.g. ``right``).
+    :param device: where the module runs (``cpu`` or ``cuda``).
+    """
+    from surgkit.core.device import resolve_device
     from surgkit.models import checkpoint as ckpt
 
     p = ckpt.load(path, expect_model="gesture_lstm")
@@ -105,6 +111,7 @@ def load_model(path: str | Path, key: str | None = None) -> LoadedModel:
     if "feature_spec" not in extra or "label_names" not in extra:
         raise SurgkitError("gesture checkpoint lacks its feature spec or label names", path=p["path"], field="extra")
     _, module = ckpt.build_model(p)
+    module.to(resolve_device(device))
     spec = G.FeatureSpec.from_dict(extra["feature_spec"])
     if key is None:
         key = Path(p["path"]).parent.name
@@ -161,6 +168,7 @@ class GestureRecognizer:
         rate = next(iter(self.models.values())).spec.rate_hz
         self.post = PostProcessor(fusion, smooth_s, rate)
         self.windows = {k: G.OnlineWindow(m.spec) for k, m in self.models.items()}
+        self.devices = {k: next(m.module.parameters()).device for k, m in self.models.items()}
         self.last_step_s = 0.0
 
     @classmethod
@@ -178,8 +186,8 @@ class GestureRecognizer:
         with self.torch.no_grad():
             for k, m in self.models.items():
                 w = self.windows[k].push(obs)
-                logits = m.module(self.torch.from_numpy(w[None]))
-                raw[k] = self.torch.softmax(logits, -1)[0].numpy().astype(np.float64)
+                x = self.torch.from_numpy(w[None]).to(self.devices[k])
+                raw[k] = self.torch.softmax(m.module(x), -1)[0].cpu().numpy().astype(np.float64)
         probs, fused = self.post(raw)
         out = {"raw_probs": raw, "probs": probs,
                "labels": {k: self.models[k].names[int(np.argmax(p))] for k, p in probs.items()},
