@@ -21,18 +21,17 @@ Layout::
 
 Units are SI. Pixel coordinates in annotations carry ``_px`` in their name.
 
-Files are opened lazily: :class:`SurgFile` holds a path and opens h5py only on
-first access *in the current process*, so an instance created before a
-DataLoader forks is safe to use inside the workers.
+This module writes that layout (:class:`FileWriter`, :func:`write_file`) and is the one
+import for the whole format: it re-exports the episode dataclasses
+(:mod:`surgkit.data.episode`), the lazy, fork-safe reader :class:`SurgFile`
+(:mod:`surgkit.data.surgfile`) and the attribute helpers (:mod:`surgkit.data.h5io`).
 """
 from __future__ import annotations
 
 import datetime as _dt
 import json
-import os
-from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, Iterable, Iterator, Sequence
+from typing import Any, Iterable, Sequence
 
 import h5py
 import numpy as np
@@ -40,74 +39,19 @@ import numpy as np
 from surgkit import __version__
 from surgkit.core.errors import SurgkitError
 from surgkit.core.fileio import atomic_path
+from surgkit.data.episode import (UNLABELLED, Annotations, Episode, ImageStream, check_episode_id,
+                                  check_unique_ids, duplicate_ids)
+from surgkit.data.h5io import (FORMAT_VERSION, KNOWN_FORMAT_VERSIONS, STR_DTYPE, decode_json_value, json_attr,
+                               open_h5, parse_format_version, read_attr)
+from surgkit.data.surgfile import SurgFile, open_file
 
-FORMAT_VERSION = 1
-UNLABELLED = -1
-STR_DTYPE = h5py.string_dtype("utf-8")
-
-
-@dataclass
-class ImageStream:
-    """Frames from one camera, in memory. ``rgb`` is (M, H, W, 3) uint8."""
-
-    rgb: np.ndarray
-    depth_m: np.ndarray | None = None
-    frame_index: np.ndarray | None = None  # index into the episode's time_s, -1 if none
-    time_s: np.ndarray | None = None
-    size_hw: np.ndarray | None = None  # (M, 2) valid size when frames are zero-padded
-    attrs: dict[str, Any] = field(default_factory=dict)
-    files: list[str] | None = None  # source file names, one per frame
-
-
-@dataclass
-class Annotations:
-    """Boxes and keypoints on the frames of one camera."""
-
-    camera: str = "main"
-    boxes_xyxy_px: np.ndarray | None = None  # (B, 4) float32
-    boxes_frame: np.ndarray | None = None  # (B,) int64 image index
-    boxes_class: np.ndarray | None = None  # (B,) int16 index into class_names
-    class_names: list[str] = field(default_factory=list)
-    keypoints_px: np.ndarray | None = None  # (M, K, 2)
-    keypoints_visible: np.ndarray | None = None  # (M, K) int8 (0 absent, 1 occluded, 2 visible)
-    keypoint_names: list[str] = field(default_factory=list)
-
-
-@dataclass
-class Episode:
-    """One recording: named streams on a time axis, plus optional labels, images, annotations.
-
-    :param id: episode id, unique in its file (an HDF5-safe name, no ``/``).
-    :param time_s: (N,) strictly increasing time in seconds.
-    :param streams: name -> (N,) or (N, D) float array, SI units.
-    :param stream_attrs: name -> {"unit": ..., "columns": [...]}.
-    :param labels: name -> (N,) integer codes, -1 for unlabelled.
-    :param label_names: name -> list of label names (code i is names[i]).
-    :param attrs: user, trial, source_file, rate_hz, frame, operator, task, ...
-    """
-
-    id: str
-    time_s: np.ndarray
-    streams: dict[str, np.ndarray] = field(default_factory=dict)
-    stream_attrs: dict[str, dict[str, Any]] = field(default_factory=dict)
-    labels: dict[str, np.ndarray] = field(default_factory=dict)
-    label_names: dict[str, list[str]] = field(default_factory=dict)
-    attrs: dict[str, Any] = field(default_factory=dict)
-    images: dict[str, ImageStream] = field(default_factory=dict)
-    annotations: Annotations | None = None
-
-    @property
-    def n(self) -> int:
-        return int(len(self.time_s))
-
-    def stream(self, name: str) -> np.ndarray:
-        try:
-            return self.streams[name]
-        except KeyError:
-            raise SurgkitError(
-                f"episode has no stream {name!r}; it has {sorted(self.streams)}",
-                path=self.attrs.get("source_file", self.id), field=name,
-            ) from None
+__all__ = [
+    "FORMAT_VERSION", "KNOWN_FORMAT_VERSIONS", "STR_DTYPE", "UNLABELLED",
+    "Annotations", "Episode", "ImageStream", "check_episode_id", "check_unique_ids", "duplicate_ids",
+    "decode_json_value", "json_attr", "open_h5", "parse_format_version", "read_attr",
+    "FileWriter", "write_annotations", "write_episode", "write_file", "write_images", "write_split",
+    "SurgFile", "open_file",
+]
 
 
 def _attr_value(v: Any) -> Any:
@@ -157,111 +101,6 @@ def _set_attr(obj: h5py.HLObject, name: str, value: Any) -> None:
             attr.write(np.array(value, dtype=dt), mtype=mtype)
         finally:
             attr.close()
-
-
-def read_attr(v: Any) -> Any:
-    """An HDF5 attribute value as Python: bytes decoded, numpy scalars as Python numbers."""
-    if isinstance(v, bytes):
-        v = v.decode()
-    if isinstance(v, np.generic):
-        v = v.item()
-    return v
-
-
-def json_attr(attrs: h5py.AttributeManager, key: str, default: Any = None) -> Any:
-    """``attrs[key]`` read and JSON-decoded where it holds a stored list or dict; ``default`` when absent."""
-    if key not in attrs:
-        return default
-    return decode_json_value(read_attr(attrs[key]))
-
-
-def decode_json_value(v: Any) -> Any:
-    """An attribute value as read (:meth:`SurgFile.episode_attrs`), with stored lists and dicts decoded."""
-    # Only lists and dicts are stored as JSON (see _attr_value); decoding any other string
-    # would turn a user "1" or a unit "1" into an int.
-    if isinstance(v, str) and v.lstrip()[:1] in ("[", "{"):
-        try:
-            return json.loads(v)
-        except json.JSONDecodeError:
-            return v
-    return v
-
-
-KNOWN_FORMAT_VERSIONS = (1,)
-
-
-def parse_format_version(v: Any) -> int | None:
-    """The integer value of a ``format_version`` attribute, or None when it is not an integer."""
-    v = read_attr(v)
-    if isinstance(v, bool):
-        return None
-    if isinstance(v, (int, np.integer)):
-        return int(v)
-    if isinstance(v, float) and v.is_integer():
-        return int(v)
-    if isinstance(v, str) and v.strip().isdigit():
-        return int(v.strip())
-    return None
-
-
-def _h5_reason(path: Path, e: OSError) -> str:
-    msg = str(e)
-    if path.stat().st_size == 0:
-        return "empty file"
-    if "truncated" in msg:
-        return "truncated file"
-    if "signature" in msg:
-        return "no HDF5 signature"
-    if "lock" in msg.lower():
-        return "file is locked by another process"
-    return e.__class__.__name__
-
-
-def open_h5(path: str | Path, mode: str = "r") -> h5py.File:
-    """Open ``path`` with h5py; a missing, empty, truncated or non-HDF5 file raises one clear SurgkitError."""
-    path = Path(path)
-    if not path.exists():
-        raise SurgkitError("no such file", path=path)
-    if path.is_dir():
-        raise SurgkitError("is a directory, expected an HDF5 file", path=path)
-    try:
-        return h5py.File(path, mode)
-    except OSError as e:
-        raise SurgkitError(f"not a readable HDF5 file ({_h5_reason(path, e)})", path=path) from None
-
-
-def check_episode_id(eid: str) -> str:
-    if not eid or "/" in eid or eid in (".", ".."):
-        raise SurgkitError(f"invalid episode id {eid!r} (must be non-empty, without '/')")
-    return eid
-
-
-def duplicate_ids(pairs: Iterable[tuple[str, Any]]) -> dict[str, list[Any]]:
-    """Episode ids given more than once, each with every source that gives it (in input order).
-
-    :param pairs: ``(episode id, source)`` for every episode, the source being e.g. its input file.
-    """
-    sources: dict[str, list[Any]] = {}
-    for eid, src in pairs:
-        sources.setdefault(eid, []).append(src)
-    return {eid: src for eid, src in sources.items() if len(src) > 1}
-
-
-def check_unique_ids(episodes: Iterable[Episode], sources: Sequence[Any] | None = None,
-                     hint: str = "rename one file") -> list[Episode]:
-    """``episodes`` as a list, after checking that no two share an id (before any file is written).
-
-    :param sources: where each episode came from (default its ``source_file`` attribute).
-    :param hint: what the user can do about a clash, appended to the message.
-    :raises SurgkitError: naming the id, both sources and the hint.
-    """
-    eps = list(episodes)
-    srcs = list(sources) if sources is not None else [ep.attrs.get("source_file") for ep in eps]
-    dup = duplicate_ids((ep.id, src) for ep, src in zip(eps, srcs))
-    if dup:
-        eid, (first, second, *_) = next(iter(dup.items()))
-        raise SurgkitError(f"episode id {eid!r} also comes from {first}; {hint}", path=second)
-    return eps
 
 
 class FileWriter:
@@ -420,199 +259,3 @@ def write_file(path: str | Path, episodes: Iterable[Episode], source_kind: str, 
         for name, ids in (splits or {}).items():
             w.set_split(name, ids)
     return Path(path)
-
-
-class SurgFile:
-    """Lazy, fork-safe reader of a surgkit HDF5 file.
-
-    The h5py handle is opened on first use in each process (checked by pid), so the
-    object can be built in the parent and pickled into DataLoader workers.
-    """
-
-    def __init__(self, path: str | Path):
-        self.path = Path(path)
-        if not self.path.exists():
-            raise SurgkitError("no such file", path=self.path)
-        self._h5: h5py.File | None = None
-        self._pid: int | None = None
-        # Per-process caches of opened groups/datasets: opening one costs ~0.1-0.4 ms in h5py,
-        # 30x more than slicing 50 rows, so window reads would be dominated by lookups.
-        self._nodes: dict[tuple[str, ...], Any] = {}
-
-    # -- pickling: never carry an open handle across processes
-    def __getstate__(self) -> dict:
-        return {"path": self.path}
-
-    def __setstate__(self, state: dict) -> None:
-        self.path = state["path"]
-        self._h5 = None
-        self._pid = None
-        self._nodes = {}
-
-    @property
-    def h5(self) -> h5py.File:
-        if self._h5 is None or self._pid != os.getpid():
-            h5 = open_h5(self.path, "r")
-            v = h5.attrs.get("format_version")
-            if v is None or "episodes" not in h5:
-                h5.close()
-                raise SurgkitError("not a surgkit file (no format_version attribute or /episodes)",
-                                   path=self.path, field="format_version")
-            version = parse_format_version(v)
-            if version is None or version not in KNOWN_FORMAT_VERSIONS:
-                h5.close()
-                shown = version if version is not None else repr(read_attr(v))
-                newer = version is not None and version > FORMAT_VERSION
-                raise SurgkitError(
-                    f"format_version {shown} is " + (f"newer than this surgkit ({FORMAT_VERSION})" if newer
-                                                     else f"unknown (known: {list(KNOWN_FORMAT_VERSIONS)})"),
-                    path=self.path, field="format_version")
-            self._h5 = h5
-            self._pid = os.getpid()
-            self._nodes = {}
-        return self._h5
-
-    def close(self) -> None:
-        if self._h5 is not None and self._pid == os.getpid():
-            self._h5.close()
-        self._h5 = None
-        self._nodes = {}
-
-    def __enter__(self) -> "SurgFile":
-        _ = self.h5
-        return self
-
-    def __exit__(self, *exc) -> None:
-        self.close()
-
-    # -- metadata
-    @property
-    def attrs(self) -> dict[str, Any]:
-        return {k: read_attr(v) for k, v in self.h5.attrs.items()}
-
-    @property
-    def format_version(self) -> int:
-        return int(parse_format_version(self.h5.attrs["format_version"]))
-
-    def episode_ids(self) -> list[str]:
-        return list(self.h5["episodes"].keys())
-
-    def group(self, eid: str) -> h5py.Group:
-        h5 = self.h5  # (re)opens in this process and resets the caches when needed
-        g = self._nodes.get((eid,))
-        if g is None:
-            try:
-                g = h5["episodes"][eid]
-            except KeyError:
-                raise SurgkitError(f"no episode {eid!r}", path=self.path, field="episode") from None
-            self._nodes[(eid,)] = g
-        return g
-
-    def _dataset(self, eid: str, kind: str, name: str) -> h5py.Dataset | None:
-        """``episodes/<eid>/<kind>/<name>`` opened once per process, or None when absent."""
-        g = self.group(eid)
-        key = (eid, kind, name)
-        d = self._nodes.get(key)
-        if d is None:
-            if kind not in g or name not in g[kind]:
-                return None
-            d = self._nodes[key] = g[kind][name]
-        return d
-
-    def episode_attrs(self, eid: str) -> dict[str, Any]:
-        return {k: read_attr(v) for k, v in self.group(eid).attrs.items()}
-
-    def n_frames(self, eid: str) -> int:
-        return int(self.group(eid)["time_s"].shape[0])
-
-    def stream_names(self, eid: str) -> list[str]:
-        g = self.group(eid)
-        return list(g["streams"].keys()) if "streams" in g else []
-
-    def label_names(self, eid: str, name: str) -> list[str]:
-        return list(json_attr(self.group(eid)["labels"][name].attrs, "names", []))
-
-    def time(self, eid: str) -> np.ndarray:
-        return self.group(eid)["time_s"][()]
-
-    def stream(self, eid: str, name: str, sl: slice | None = None) -> np.ndarray:
-        d = self._dataset(eid, "streams", name)
-        if d is None:
-            raise SurgkitError(f"episode {eid!r} has no stream {name!r}", path=self.path, field=name)
-        return d[sl] if sl is not None else d[()]
-
-    def labels(self, eid: str, name: str, sl: slice | None = None) -> np.ndarray:
-        d = self._dataset(eid, "labels", name)
-        if d is None:
-            raise SurgkitError(f"episode {eid!r} has no label stream {name!r}", path=self.path, field=name)
-        return d[sl] if sl is not None else d[()]
-
-    # -- splits
-    def splits(self) -> list[str]:
-        out: list[str] = []
-        if "mask" not in self.h5:
-            return out
-        self.h5["mask"].visititems(lambda n, o: out.append(n) if isinstance(o, h5py.Dataset) else None)
-        return sorted(out)
-
-    def split(self, name: str) -> list[str]:
-        """Episode ids of split ``name``. ``louo:U`` means ``louo/U/train``; ``louo:U/test`` its test set."""
-        key = name
-        if name.startswith("louo:"):
-            rest = name[len("louo:"):]
-            key = f"louo/{rest}" if "/" in rest else f"louo/{rest}/train"
-        if "mask" not in self.h5 or key not in self.h5["mask"]:
-            raise SurgkitError(f"no split {name!r}; the file has {self.splits()}", path=self.path, field="mask")
-        return [s.decode() if isinstance(s, bytes) else str(s) for s in self.h5["mask"][key][()]]
-
-    # -- whole episodes
-    def load_episode(self, eid: str, *, images: bool = True, streams: Sequence[str] | None = None) -> Episode:
-        g = self.group(eid)
-        ep = Episode(id=eid, time_s=g["time_s"][()], attrs=self.episode_attrs(eid))
-        if "streams" in g:
-            for name, d in g["streams"].items():
-                if streams is not None and name not in streams:
-                    continue
-                ep.streams[name] = d[()]
-                ep.stream_attrs[name] = {k: json_attr(d.attrs, k) for k in d.attrs}
-        if "labels" in g:
-            for name, d in g["labels"].items():
-                ep.labels[name] = d[()]
-                ep.label_names[name] = list(json_attr(d.attrs, "names", []))
-        if images and "images" in g:
-            for cam, ig in g["images"].items():
-                ep.images[cam] = ImageStream(
-                    rgb=ig["rgb"][()],
-                    depth_m=ig["depth_m"][()] if "depth_m" in ig else None,
-                    frame_index=ig["frame_index"][()] if "frame_index" in ig else None,
-                    time_s=ig["time_s"][()] if "time_s" in ig else None,
-                    size_hw=ig["size_hw"][()] if "size_hw" in ig else None,
-                    attrs={k: read_attr(v) for k, v in ig.attrs.items()},
-                    files=[f.decode() if isinstance(f, bytes) else f for f in ig["files"][()]] if "files" in ig else None,
-                )
-        if "annotations" in g:
-            ag = g["annotations"]
-            a = Annotations(camera=str(read_attr(ag.attrs.get("camera", "main"))),
-                            class_names=list(json_attr(ag.attrs, "class_names", [])),
-                            keypoint_names=list(json_attr(ag.attrs, "keypoint_names", [])))
-            if "boxes_xyxy_px" in ag:
-                a.boxes_xyxy_px = ag["boxes_xyxy_px"][()]
-                a.boxes_frame = ag["boxes_frame"][()]
-                a.boxes_class = ag["boxes_class"][()]
-            if "keypoints_px" in ag:
-                a.keypoints_px = ag["keypoints_px"][()]
-                a.keypoints_visible = ag["keypoints_visible"][()]
-            ep.annotations = a
-        return ep
-
-    def episodes(self, ids: Sequence[str] | None = None, **kw: Any) -> Iterator[Episode]:
-        for eid in (ids if ids is not None else self.episode_ids()):
-            yield self.load_episode(eid, **kw)
-
-
-def open_file(path: str | Path) -> SurgFile:
-    """Open a surgkit file lazily (validated on first access)."""
-    f = SurgFile(path)
-    _ = f.h5  # fail early with a clear message in the calling process
-    f.close()
-    return f

@@ -8,7 +8,6 @@ instead, because there is nothing to report on.
 """
 from __future__ import annotations
 
-from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from typing import Any
 
@@ -17,96 +16,29 @@ import numpy as np
 
 from surgkit.core.errors import SurgkitError
 from surgkit.data.format import KNOWN_FORMAT_VERSIONS, json_attr, open_h5, parse_format_version, read_attr
+from surgkit.data.validate_images import BOX_TOL_PX, DEPTH_BLOCK, check_annotations, check_images
+from surgkit.data.validate_report import Problem, Recorder, ValidationReport
+
+__all__ = ["BOX_TOL_PX", "DEPTH_BLOCK", "OUTLIER_REL", "REQUIRED_EPISODE_ATTRS", "REQUIRED_FILE_ATTRS",
+           "SPLIT_TRIPLE", "Problem", "ValidationReport", "validate_file"]
 
 REQUIRED_FILE_ATTRS = ("format_version", "source_kind")
 REQUIRED_EPISODE_ATTRS = ("user", "trial", "source_file", "rate_hz")
 SPLIT_TRIPLE = ("train", "valid", "test")
-# A box edge may sit exactly on the image border; allow float rounding only.
-BOX_TOL_PX = 1e-3
 # A step counts as an outlier when it is more than half a nominal period off (a
 # dropped frame, a doubled sample, a clock jump).
 OUTLIER_REL = 0.5
-DEPTH_BLOCK = 64  # frames read at a time when scanning depth maps
 
 
-@dataclass
-class Problem:
-    """One failed check. ``episode`` is None for file-level problems."""
+class _Checker(Recorder):
+    """The file, episode, time, stream, label and split checks; images and annotations are in
+    :mod:`surgkit.data.validate_images`."""
 
-    episode: str | None
-    field: str
-    message: str
-
-    def __str__(self) -> str:
-        where = f"episode {self.episode}: " if self.episode is not None else ""
-        return f"{where}{self.field}: {self.message}"
-
-
-@dataclass
-class ValidationReport:
-    """Result of :func:`validate_file`. ``ok`` is True when ``problems`` is empty."""
-
-    path: str
-    problems: list[Problem] = field(default_factory=list)
-    warnings: list[Problem] = field(default_factory=list)
-    episodes: int = 0
-    frames: int = 0
-    images: int = 0
-    boxes: int = 0
-    splits: int = 0
-    checks: list[str] = field(default_factory=list)
-
-    @property
-    def ok(self) -> bool:
-        return not self.problems
-
-    def to_dict(self) -> dict[str, Any]:
-        d = asdict(self)
-        d["ok"] = self.ok
-        return d
-
-    def summary(self) -> str:
-        state = "OK" if self.ok else f"FAILED ({len(self.problems)} problem{'s' * (len(self.problems) != 1)})"
-        return (f"{self.path}: {state}: {self.episodes} episodes, {self.frames} frames, "
-                f"{self.images} images, {self.boxes} boxes, {self.splits} splits"
-                + (f", {len(self.warnings)} warnings" if self.warnings else ""))
-
-    def format(self, max_lines: int = 50) -> str:
-        """A readable multi-line report (problems first, then warnings)."""
-        lines = [self.summary()]
-        for title, items in (("problems", self.problems), ("warnings", self.warnings)):
-            if not items:
-                continue
-            lines.append(f"{title}:")
-            for p in items[:max_lines]:
-                lines.append(f"  - {p}")
-            if len(items) > max_lines:
-                lines.append(f"  ... and {len(items) - max_lines} more")
-        return "\n".join(lines)
-
-
-class _Checker:
     def __init__(self, path: Path, h5: h5py.File, rate_tol: float, max_outlier_frac: float):
-        self.path = path
+        super().__init__(path)
         self.h5 = h5
         self.rate_tol = rate_tol
         self.max_outlier_frac = max_outlier_frac
-        self.report = ValidationReport(path=str(path))
-
-    def fail(self, episode: str | None, fld: str, msg: str) -> None:
-        self.report.problems.append(Problem(episode, fld, msg))
-
-    def warn(self, episode: str | None, fld: str, msg: str) -> None:
-        self.report.warnings.append(Problem(episode, fld, msg))
-
-    def read(self, ds: h5py.Dataset, eid: str | None, fld: str, sel: Any = ()) -> np.ndarray:
-        """Read a dataset; an unreadable chunk is unreadable input (SurgkitError, exit 2)."""
-        try:
-            return ds[sel]
-        except (OSError, ValueError, TypeError) as e:
-            where = f"episodes/{eid}/{fld}" if eid is not None else fld
-            raise SurgkitError(f"cannot read dataset ({' '.join(str(e).split())[:120]})",
-                               path=self.path, field=where) from None
 
     # -- file level -------------------------------------------------------------------------------
     def file_attrs(self) -> bool:
@@ -149,8 +81,8 @@ class _Checker:
             self.rate(eid, g, t)
         self.streams(eid, g, n)
         self.labels(eid, g, n)
-        cams = self.images(eid, g, n)
-        self.annotations(eid, g, cams)
+        cams = check_images(self, eid, g, n)
+        check_annotations(self, eid, g, cams)
 
     def time(self, eid: str, t: np.ndarray) -> bool:
         if t.ndim != 1:
@@ -204,16 +136,6 @@ class _Checker:
                                      f"{OUTLIER_REL:.0%} off the nominal {nominal * 1e3:.4g} ms (allowed "
                                      f"{self.max_outlier_frac:.2%}); first at index {i + 1} ({dt[i] * 1e3:.4g} ms)")
 
-    def _finite(self, eid: str, fld: str, a: np.ndarray) -> None:
-        if a.dtype.kind not in "fc":
-            return
-        bad = ~np.isfinite(a)
-        if bad.any():
-            idx = np.unravel_index(int(np.argmax(bad)), a.shape)
-            kind = "NaN" if np.isnan(a[idx]) else "inf"
-            where = f"row {idx[0]}" + (f", column {idx[1]}" if len(idx) > 1 else "")
-            self.fail(eid, fld, f"{int(bad.sum())} NaN/inf values, first {kind} at {where}")
-
     def streams(self, eid: str, g: h5py.Group, n: int) -> None:
         if "streams" not in g:
             self.warn(eid, "streams", "episode has no streams group")
@@ -235,7 +157,7 @@ class _Checker:
             width = int(np.prod(d.shape[1:])) if d.ndim > 1 else 1
             if isinstance(cols, list) and cols and len(cols) != width:
                 self.fail(eid, fld, f"'columns' attribute names {len(cols)} columns but the data has {width}")
-            self._finite(eid, fld, self.read(d, eid, fld))
+            self.finite(eid, fld, self.read(d, eid, fld))
 
     def labels(self, eid: str, g: h5py.Group, n: int) -> None:
         if "labels" not in g:
@@ -261,178 +183,6 @@ class _Checker:
                 i = int(np.argmax(bad))
                 self.fail(eid, fld, f"{int(bad.sum())} codes outside [-1, {len(names)}), first {int(codes[i])} "
                                     f"at frame {i} (names: {names})")
-
-    def images(self, eid: str, g: h5py.Group, n: int) -> dict[str, np.ndarray]:
-        """Check image streams; return camera -> (M, 2) valid sizes for the box checks."""
-        sizes: dict[str, np.ndarray] = {}
-        if "images" not in g:
-            return sizes
-        for cam, ig in g["images"].items():
-            base = f"images/{cam}"
-            if not isinstance(ig, h5py.Group) or "rgb" not in ig:
-                self.fail(eid, f"{base}/rgb", "missing")
-                continue
-            rgb = ig["rgb"]
-            if rgb.dtype != np.uint8 or rgb.ndim != 4 or rgb.shape[-1] != 3:
-                self.fail(eid, f"{base}/rgb", f"must be uint8 (M, H, W, 3), is {rgb.dtype} {rgb.shape}")
-                continue
-            m, h, w, _ = rgb.shape
-            self.report.images += m
-            if "frame_index" in ig:
-                fi = self.read(ig["frame_index"], eid, f"{base}/frame_index")
-                if fi.shape != (m,) or fi.dtype.kind not in "iu":
-                    self.fail(eid, f"{base}/frame_index", f"must be ({m},) integers, is {fi.dtype} {fi.shape}")
-                else:
-                    bad = (fi < -1) | (fi >= n)
-                    if bad.any():
-                        i = int(np.argmax(bad))
-                        self.fail(eid, f"{base}/frame_index", f"{int(bad.sum())} indices outside [-1, {n}), "
-                                                              f"first {int(fi[i])} at image {i}")
-            if "time_s" in ig:
-                ti = self.read(ig["time_s"], eid, f"{base}/time_s")
-                if ti.shape != (m,):
-                    self.fail(eid, f"{base}/time_s", f"has shape {ti.shape}, expected ({m},)")
-                else:
-                    self._finite(eid, f"{base}/time_s", ti)
-            size = np.tile([h, w], (m, 1))
-            if "size_hw" in ig:
-                s = self.read(ig["size_hw"], eid, f"{base}/size_hw")
-                if s.shape != (m, 2):
-                    self.fail(eid, f"{base}/size_hw", f"has shape {s.shape}, expected ({m}, 2)")
-                else:
-                    bad = (s[:, 0] < 1) | (s[:, 0] > h) | (s[:, 1] < 1) | (s[:, 1] > w)
-                    if bad.any():
-                        i = int(np.argmax(bad))
-                        self.fail(eid, f"{base}/size_hw", f"{int(bad.sum())} sizes outside the stored {h}x{w} "
-                                                          f"frame, first {s[i].tolist()} at image {i}")
-                    else:
-                        size = s
-            sizes[cam] = size
-            if "depth_m" in ig:
-                self.depth(eid, f"{base}/depth_m", ig["depth_m"], (m, h, w))
-        return sizes
-
-    def depth(self, eid: str, fld: str, d: h5py.Dataset, shape: tuple[int, int, int]) -> None:
-        if d.shape != shape:
-            self.fail(eid, fld, f"has shape {d.shape}, expected {shape} like rgb without channels")
-            return
-        if d.dtype.kind != "f":
-            self.fail(eid, fld, f"must be float metres, has dtype {d.dtype}")
-            return
-        n_bad = n_neg = 0
-        first = None
-        for s in range(0, shape[0], DEPTH_BLOCK):
-            block = self.read(d, eid, fld, np.s_[s:s + DEPTH_BLOCK])
-            bad = ~np.isfinite(block)
-            if bad.any() and first is None:
-                first = s + int(np.argwhere(bad)[0][0])
-            n_bad += int(bad.sum())
-            n_neg += int((block[~bad] < 0).sum())
-        if n_bad:
-            self.fail(eid, fld, f"{n_bad} NaN/inf depth values, first in image {first}")
-        if n_neg:
-            self.fail(eid, fld, f"{n_neg} negative depth values (metres must be >= 0)")
-
-    def annotations(self, eid: str, g: h5py.Group, sizes: dict[str, np.ndarray]) -> None:
-        if "annotations" not in g:
-            return
-        ag = g["annotations"]
-        cam = str(read_attr(ag.attrs.get("camera", "main")))
-        if "boxes_xyxy_px" in ag:
-            self.boxes(eid, ag, cam, sizes)
-        if "keypoints_px" in ag:
-            self.keypoints(eid, ag, cam, sizes)
-
-    def boxes(self, eid: str, ag: h5py.Group, cam: str, sizes: dict[str, np.ndarray]) -> None:
-        base = "annotations"
-        b = self.read(ag["boxes_xyxy_px"], eid, f"{base}/boxes_xyxy_px")
-        if b.ndim != 2 or b.shape[1] != 4:
-            self.fail(eid, f"{base}/boxes_xyxy_px", f"must be (B, 4), is {b.shape}")
-            return
-        nb = len(b)
-        self.report.boxes += nb
-        arrs = {}
-        for k in ("boxes_frame", "boxes_class"):
-            if k not in ag:
-                self.fail(eid, f"{base}/{k}", "missing (required with boxes_xyxy_px)")
-                return
-            a = self.read(ag[k], eid, f"{base}/{k}")
-            if a.shape != (nb,) or a.dtype.kind not in "iu":
-                self.fail(eid, f"{base}/{k}", f"must be ({nb},) integers, is {a.dtype} {a.shape}")
-                return
-            arrs[k] = a.astype(np.int64)
-        names = json_attr(ag.attrs, "class_names", [])
-        if not isinstance(names, list):
-            self.fail(eid, f"{base}/class_names", "attribute is not a JSON list")
-            names = []
-        cls = arrs["boxes_class"]
-        bad = (cls < 0) | (cls >= len(names))
-        if bad.any():
-            i = int(np.argmax(bad))
-            self.fail(eid, f"{base}/boxes_class", f"{int(bad.sum())} classes outside [0, {len(names)}), first "
-                                                  f"{int(cls[i])} at box {i}")
-        if not np.isfinite(b).all():
-            self._finite(eid, f"{base}/boxes_xyxy_px", b)
-            return
-        inv = (b[:, 2] < b[:, 0]) | (b[:, 3] < b[:, 1])
-        if inv.any():
-            i = int(np.argmax(inv))
-            self.fail(eid, f"{base}/boxes_xyxy_px", f"{int(inv.sum())} boxes with x2 < x1 or y2 < y1, first box "
-                                                    f"{i} {b[i].tolist()}")
-        if cam not in sizes:
-            if nb:
-                self.fail(eid, f"{base}/camera", f"boxes refer to camera {cam!r} but the episode has no such "
-                                                 f"images (has {sorted(sizes)})")
-            return
-        size = sizes[cam]
-        fr = arrs["boxes_frame"]
-        badf = (fr < 0) | (fr >= len(size))
-        if badf.any():
-            i = int(np.argmax(badf))
-            self.fail(eid, f"{base}/boxes_frame", f"{int(badf.sum())} image indices outside [0, {len(size)}), "
-                                                  f"first {int(fr[i])} at box {i}")
-        ok = ~badf
-        if not ok.any():
-            return
-        hw = size[np.where(ok, fr, 0)]
-        out = ok & ((b[:, 0] < -BOX_TOL_PX) | (b[:, 1] < -BOX_TOL_PX)
-                    | (b[:, 2] > hw[:, 1] + BOX_TOL_PX) | (b[:, 3] > hw[:, 0] + BOX_TOL_PX))
-        if out.any():
-            i = int(np.argmax(out))
-            self.fail(eid, f"{base}/boxes_xyxy_px", f"{int(out.sum())} boxes outside their image, first box {i} "
-                                                    f"{np.round(b[i], 2).tolist()} on image {int(fr[i])} of "
-                                                    f"size {int(hw[i, 1])}x{int(hw[i, 0])} (WxH)")
-
-    def keypoints(self, eid: str, ag: h5py.Group, cam: str, sizes: dict[str, np.ndarray]) -> None:
-        base = "annotations"
-        kp = self.read(ag["keypoints_px"], eid, f"{base}/keypoints_px")
-        if kp.ndim != 3 or kp.shape[2] != 2:
-            self.fail(eid, f"{base}/keypoints_px", f"must be (M, K, 2), is {kp.shape}")
-            return
-        if "keypoints_visible" not in ag:
-            self.fail(eid, f"{base}/keypoints_visible", "missing (required with keypoints_px)")
-            return
-        vis = self.read(ag["keypoints_visible"], eid, f"{base}/keypoints_visible")
-        if vis.shape != kp.shape[:2]:
-            self.fail(eid, f"{base}/keypoints_visible", f"has shape {vis.shape}, expected {kp.shape[:2]}")
-            return
-        badv = ~np.isin(vis, (0, 1, 2))
-        if badv.any():
-            self.fail(eid, f"{base}/keypoints_visible", f"{int(badv.sum())} values not in {{0, 1, 2}}")
-            return
-        if cam not in sizes or len(sizes[cam]) != kp.shape[0]:
-            have = len(sizes[cam]) if cam in sizes else 0
-            self.fail(eid, f"{base}/keypoints_px", f"{kp.shape[0]} keypoint rows but camera {cam!r} has {have} images")
-            return
-        hw = sizes[cam][:, None, :]
-        shown = vis > 0
-        with np.errstate(invalid="ignore"):
-            out = shown & ~((kp[..., 0] >= -BOX_TOL_PX) & (kp[..., 1] >= -BOX_TOL_PX)
-                            & (kp[..., 0] <= hw[..., 1] + BOX_TOL_PX) & (kp[..., 1] <= hw[..., 0] + BOX_TOL_PX))
-        if out.any():
-            i, k = (int(v) for v in np.argwhere(out)[0])
-            self.fail(eid, f"{base}/keypoints_px", f"{int(out.sum())} visible keypoints outside their image (or "
-                                                   f"non-finite), first image {i} keypoint {k} {kp[i, k].tolist()}")
 
     # -- splits -----------------------------------------------------------------------------------
     def splits(self, ids: set[str]) -> None:

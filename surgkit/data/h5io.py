@@ -1,0 +1,87 @@
+"""HDF5 primitives under the surgkit format: version constants, attribute decoding, opening a file.
+
+The writer (:mod:`surgkit.data.format`), the reader (:mod:`surgkit.data.surgfile`) and
+``surgkit data validate`` share these, so an attribute reads the same way everywhere.
+"""
+from __future__ import annotations
+
+import json
+from pathlib import Path
+from typing import Any
+
+import h5py
+import numpy as np
+
+from surgkit.core.errors import SurgkitError
+
+FORMAT_VERSION = 1
+KNOWN_FORMAT_VERSIONS = (1,)
+STR_DTYPE = h5py.string_dtype("utf-8")
+
+
+def read_attr(v: Any) -> Any:
+    """An HDF5 attribute value as Python: bytes decoded, numpy scalars as Python numbers."""
+    if isinstance(v, bytes):
+        v = v.decode()
+    if isinstance(v, np.generic):
+        v = v.item()
+    return v
+
+
+def json_attr(attrs: h5py.AttributeManager, key: str, default: Any = None) -> Any:
+    """``attrs[key]`` read and JSON-decoded where it holds a stored list or dict; ``default`` when absent."""
+    if key not in attrs:
+        return default
+    return decode_json_value(read_attr(attrs[key]))
+
+
+def decode_json_value(v: Any) -> Any:
+    """An attribute value as read (:meth:`SurgFile.episode_attrs`), with stored lists and dicts decoded."""
+    # Only lists and dicts are stored as JSON (see format._attr_value); decoding any other string
+    # would turn a user "1" or a unit "1" into an int.
+    if isinstance(v, str) and v.lstrip()[:1] in ("[", "{"):
+        try:
+            return json.loads(v)
+        except json.JSONDecodeError:
+            return v
+    return v
+
+
+def parse_format_version(v: Any) -> int | None:
+    """The integer value of a ``format_version`` attribute, or None when it is not an integer."""
+    v = read_attr(v)
+    if isinstance(v, bool):
+        return None
+    if isinstance(v, (int, np.integer)):
+        return int(v)
+    if isinstance(v, float) and v.is_integer():
+        return int(v)
+    if isinstance(v, str) and v.strip().isdigit():
+        return int(v.strip())
+    return None
+
+
+def _h5_reason(path: Path, e: OSError) -> str:
+    msg = str(e)
+    if path.stat().st_size == 0:
+        return "empty file"
+    if "truncated" in msg:
+        return "truncated file"
+    if "signature" in msg:
+        return "no HDF5 signature"
+    if "lock" in msg.lower():
+        return "file is locked by another process"
+    return e.__class__.__name__
+
+
+def open_h5(path: str | Path, mode: str = "r") -> h5py.File:
+    """Open ``path`` with h5py; a missing, empty, truncated or non-HDF5 file raises one clear SurgkitError."""
+    path = Path(path)
+    if not path.exists():
+        raise SurgkitError("no such file", path=path)
+    if path.is_dir():
+        raise SurgkitError("is a directory, expected an HDF5 file", path=path)
+    try:
+        return h5py.File(path, mode)
+    except OSError as e:
+        raise SurgkitError(f"not a readable HDF5 file ({_h5_reason(path, e)})", path=path) from None
