@@ -77,7 +77,6 @@ reproduce-camera: venv
 	date +%s > data/.reproduce_camera_t0
 	$(SURGKIT) synth camera -o $(CAM_BENCH) --minutes 170 --seed 0 --force > data/reproduce_camera_synth.json
 	$(SURGKIT) synth camera -o $(CAM_SEED1) --minutes 30 --seed 1 --force > data/reproduce_camera_synth_seed1.json
-	$(SURGKIT) train dense --config $(CAM_CONFIGS)/dense.toml --data $(CAM_BENCH) --out $(CAM_RUNS)/dense --seed 0 --force
 	# GRU stage 1: teacher forcing + one-step expert (DAgger) labels in the camera_zone frame (what the
 	# autocamera reads), kept by the validation free run; seeds 0 and 1 side by side, one core each
 	# (logs in $(CAM_RUNS)/*.log)
@@ -92,18 +91,22 @@ reproduce-camera: venv
 	  $(SURGKIT) train gru --config $(CAM_CONFIGS)/gru_stage2.toml --data $(CAM_BENCH) --out $(CAM_RUNS)/gru_seed$$s \
 	    --init-from $(CAM_RUNS)/gru_stage1_seed$$s --seed $$s --force > $(CAM_RUNS)/gru_seed$$s.log 2>&1 & pids="$$pids $$!"; \
 	done; for p in $$pids; do wait $$p || { tail -n 3 $(CAM_RUNS)/gru_seed*.log; exit 1; }; done
-	# keep the seed whose free run over the validation split's autocamera episodes stays closest to the
-	# recording (validation data only; the test episodes and the seed-1 file are not looked at)
+	# the dense net trains on one core while the other picks the GRU seed (its free run over the validation
+	# split's autocamera episodes; the test episodes and the seed-1 file are not looked at) and scores it
+	( $(SURGKIT) train dense --config $(CAM_CONFIGS)/dense.toml --data $(CAM_BENCH) --out $(CAM_RUNS)/dense --seed 0 \
+	    --force > $(CAM_RUNS)/dense.log 2>&1 && \
+	  $(SURGKIT) eval --metric euclid --checkpoint $(CAM_RUNS)/dense --data $(CAM_BENCH) --split test \
+	    --json-out data/reproduce_camera_dense_test.json --force && \
+	  $(SURGKIT) eval --metric euclid --checkpoint $(CAM_RUNS)/dense --data $(CAM_SEED1) \
+	    --json-out data/reproduce_camera_dense_seed1.json --force ) & dense=$$!; \
 	$(SURGKIT) train pick $(foreach s,$(CAM_SEEDS),$(CAM_RUNS)/gru_seed$(s)) --data $(CAM_BENCH) --out $(CAM_RUNS)/gru \
-		--json-out data/reproduce_camera_pick.json --force
-	$(SURGKIT) eval --metric euclid --checkpoint $(CAM_RUNS)/dense --data $(CAM_BENCH) --split test \
-		--json-out data/reproduce_camera_dense_test.json --force
-	$(SURGKIT) eval --metric euclid --checkpoint $(CAM_RUNS)/dense --data $(CAM_SEED1) \
-		--json-out data/reproduce_camera_dense_seed1.json --force
+	    --json-out data/reproduce_camera_pick.json --force && \
 	$(SURGKIT) eval --metric euclid --checkpoint $(CAM_RUNS)/gru --data $(CAM_BENCH) --split gru/test \
-		--json-out data/reproduce_camera_gru_test.json --force
+	    --json-out data/reproduce_camera_gru_test.json --force && \
 	$(SURGKIT) eval --metric euclid --checkpoint $(CAM_RUNS)/gru --data $(CAM_SEED1) \
-		--json-out data/reproduce_camera_gru_seed1.json --force
+	    --json-out data/reproduce_camera_gru_seed1.json --force; gru=$$?; \
+	wait $$dense || { tail -n 3 $(CAM_RUNS)/dense.log; exit 1; }; exit $$gru
+	# latency alone on the machine, so nothing else competes for its core
 	$(SURGKIT) bench latency --checkpoint-dense $(CAM_RUNS)/dense --checkpoint-gru $(CAM_RUNS)/gru \
 		--data $(CAM_BENCH) --json-out data/reproduce_camera_latency.json --force
 	$(PY) -m surgkit.systems.camera.eval summary data data/.reproduce_camera_t0 data/reproduce_camera.json \

@@ -454,6 +454,27 @@ def test_select_rollout_keeps_the_epoch_with_the_best_free_run(synth_file, tmp_p
         assert not (tmp_path / "bad" / "model.pt").exists()
 
 
+def test_select_from_skips_the_free_runs_of_epochs_that_cannot_be_kept(synth_file, tmp_path):
+    """With --select-from 3 the first two epochs train exactly as before (same losses) but are neither
+    scored by their free run nor kept; the kept epoch is the best free run from epoch 3 on."""
+    cfg = dict(lr=3e-3, batch_size=4, windows_per_epoch=400, valid_windows=200, rollout_p=0.0, segment_len=200,
+               normalize=True, epochs=4, select="rollout")
+    mc = {"input_frame": "camera_zone", "out_axes": "camera"}
+    full = train("gru", synth_file, tmp_path / "all", seed=4, cfg=TrainConfig(**cfg), model_config=mc)
+    late = train("gru", synth_file, tmp_path / "late", seed=4, cfg=TrainConfig(select_from=3, **cfg), model_config=mc)
+    ha = torch.load(tmp_path / "all" / "model.pt", weights_only=True)["train_state"]["history"]
+    hl = torch.load(tmp_path / "late" / "model.pt", weights_only=True)["train_state"]["history"]
+    assert [h["train_loss"] for h in hl] == [h["train_loss"] for h in ha]
+    assert [h["valid_loss"] for h in hl] == [h["valid_loss"] for h in ha]
+    assert ["valid_rollout_mm" in h for h in hl] == [False, False, True, True]
+    assert [h["valid_rollout_mm"] for h in hl[2:]] == [h["valid_rollout_mm"] for h in ha[2:]]
+    late_best = min((3, 4), key=lambda e: ha[e - 1]["valid_rollout_mm"])
+    assert late["best_epoch"] == late_best and full["best_epoch"] in (1, 2, 3, 4)
+    code, _, err = run_cli("train", "gru", "--data", synth_file, "--out", tmp_path / "bad", "--epochs", "2",
+                           "--select-from", "3")
+    assert code == 2 and "--select-from" in err and len(err.strip().splitlines()) == 1, err
+
+
 def test_best_scores_report_the_kept_epochs_loss_under_either_selection():
     from surgkit.systems.camera.train import best_scores
 

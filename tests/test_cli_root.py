@@ -37,7 +37,7 @@ def test_unknown_command_and_metric_exit_2():
 
 @pytest.mark.parametrize("args,needle", [
     (["train", "gru", "--data", "x.h5", "--out", "OUT", "--start-p", "1.5"], "'--start-p'"),
-    (["train", "gru", "--data", "x.h5", "--out", "OUT", "--select-episodes", "-1"], "'--select-episodes'"),
+    (["train", "gru", "--data", "x.h5", "--out", "OUT", "--select-from", "0"], "'--select-from'"),
     (["train", "gru", "--data", "x.h5", "--out", "OUT", "--no-such-flag"], "--no-such-flag"),
     (["train", "gru", "--out", "OUT"], "'--data'"),
     (["no-such-command"], "no-such-command"),

@@ -31,12 +31,12 @@ def camera_tables(model: str):
     return {"train": TrainConfig, "model": registry.get(model).Config}
 
 
-@pytest.mark.parametrize("model,name,old,old_model,cap", [
-    ("dense", "dense", OLD_DENSE, {}, 10.0),
-    ("gru", "gru_stage1", OLD_STAGE1, OLD_STAGE1_MODEL, 30.0),
-    ("gru", "gru_stage2", OLD_STAGE2, {}, 55.0),
+@pytest.mark.parametrize("model,name,old,old_model,cap,select_from", [
+    ("dense", "dense", OLD_DENSE, {}, 10.0, 1),
+    ("gru", "gru_stage1", OLD_STAGE1, OLD_STAGE1_MODEL, 30.0, 17),
+    ("gru", "gru_stage2", OLD_STAGE2, {}, 55.0, 25),
 ])
-def test_camera_recipes_hold_the_reproduction_flags(model, name, old, old_model, cap):
+def test_camera_recipes_hold_the_reproduction_flags(model, name, old, old_model, cap, select_from):
     from surgkit.systems.camera.train import TrainConfig
 
     rec = resolve(camera_tables(model), config=CAMERA / f"{name}.toml")
@@ -44,6 +44,9 @@ def test_camera_recipes_hold_the_reproduction_flags(model, name, old, old_model,
     want = asdict(TrainConfig(**old))
     assert got.pop("max_minutes") == cap  # a safety net for a machine 1.5x slower, not a budget
     want.pop("max_minutes")
+    # the one new key: only the last third of a stage can be kept, so only it is run free (training unchanged)
+    assert got.pop("select_from") == select_from
+    want.pop("select_from")
     assert got == want
     assert rec["model"] == old_model  # stage 2 takes its model options from --init-from
 

@@ -308,7 +308,7 @@ def train_recipe(model: str, recipe: str, data: Path, out: Path, seed: int, sets
 
 # the GRU demo's budget: the stage-1 recipe on a few epochs of small ones; the weight average
 # follows a few hundred steps instead of a thousand, which a 3-epoch run would not outgrow
-DEMO_GRU_BUDGET = ("epochs=3", "windows_per_epoch=12000", "valid_windows=6000", "ema=0.99")
+DEMO_GRU_BUDGET = ("epochs=3", "select_from=1", "windows_per_epoch=12000", "valid_windows=6000", "ema=0.99")
 
 
 def demo_step(out: Path, ckpt: Path, seed: int) -> dict:

@@ -58,7 +58,7 @@ def _camera_checkpoints(ckpt_dir: Path, work: Path, seed: int) -> tuple[dict[str
     small = work / "standin_checkpoints"
     # the recipes of `make reproduce-camera` (configs/camera), on small budgets
     for m, recipe, budget in (("dense", "dense", ["epochs=6", "windows_per_epoch=100000"]),
-                              ("gru", "gru_stage1", ["epochs=8", "windows_per_epoch=50000"])):
+                              ("gru", "gru_stage1", ["epochs=8", "select_from=1", "windows_per_epoch=50000"])):
         if not (small / m / "model.pt").exists():
             sets = [a for kv in [*budget, "valid_windows=2000"] for a in ("--set", kv)]
             _surgkit("train", m, "--config", str(recipe_path(f"camera/{recipe}.toml")), "--data", str(data),

@@ -75,6 +75,10 @@ class TrainConfig:
         validation episodes to their recorded ECM (:func:`free_rollout_mm`, eval's ``rollout``
         score on validation episodes). The loss mixes teacher-forced and leashed 6 s free runs;
         it does not see the drift a whole minute integrates.
+    :param select_from: the first epoch that may be kept; earlier epochs are trained and their
+        validation loss logged, but not scored or kept. With ``select='rollout'`` this skips the
+        free runs (a serial pass over every validation episode, about a fifth of an epoch) of the
+        epochs that are never kept: the recipe's free runs keep an epoch from the last third.
     :param max_minutes: a safety net, not a budget: when the next epoch would overrun this
         wall-clock limit the run stops, keeps its last checkpoint and fails (0: none).
     :param threads: torch CPU threads.
@@ -102,6 +106,7 @@ class TrainConfig:
     loss: Literal["mse", "euclid"] = "mse"
     ema: float = 0.0
     select: Literal["loss", "rollout"] = "loss"
+    select_from: int = 1
     max_minutes: float = 0.0
     threads: int = 1
     device: Literal["cpu", "cuda"] = "cpu"
@@ -140,6 +145,9 @@ def check_config(cfg: TrainConfig, model_name: str) -> None:
         raise SurgkitError(f"must be in [0, 1], got {cfg.start_p!r}", field="--start-p")
     if cfg.select not in ("loss", "rollout"):
         raise SurgkitError(f"must be 'loss' or 'rollout', got {cfg.select!r}", field="--select")
+    if not 1 <= cfg.select_from <= cfg.epochs:
+        raise SurgkitError(f"must be between 1 and --epochs ({cfg.epochs}), got {cfg.select_from!r}",
+                           field="--select-from")
     if cfg.select == "rollout" and model_name != "gru":
         raise SurgkitError("--select rollout scores a GRU's free run; the dense network has no ECM history",
                            field="--select")
@@ -310,8 +318,10 @@ def train(model_name: str, data: str | Path, out: str | Path, *, seed: int = 0, 
         tot, cnt, n_windows = task.train_epoch(opt, rng, epoch, n_target)
         t_train = time.perf_counter() - t0
         vl = valid_loss()
-        vr = valid_rollout() if cfg.select == "rollout" else None
-        improved = selector.update(vl if vr is None else vr, epoch, model.state_dict() if ema is None else ema.weights)
+        candidate = epoch >= cfg.select_from
+        vr = valid_rollout() if cfg.select == "rollout" and candidate else None
+        improved = candidate and selector.update(vl if cfg.select == "loss" else vr, epoch,
+                                                 model.state_dict() if ema is None else ema.weights)
         history.append({"epoch": epoch, "lr": lr_now, "train_loss": tot / max(cnt, 1), "valid_loss": vl,
                         "valid_mm": loss_mm(vl, cfg.loss), "windows_per_s": n_windows / t_train,
                         "seconds": time.perf_counter() - t0, **({} if vr is None else {"valid_rollout_mm": vr})})
