@@ -63,7 +63,7 @@ reproduce-closed-loop: venv
 	    --work data/closed_loop --out data/reproduce_closed_loop.json
 
 ## reproduce-camera: seed 000 end to end: >=1M-frame camera set, dense + GRU, euclid scores on the
-## test episodes and on a second seed's file, latency; writes data/reproduce_camera.json (< 45 min).
+## test episodes and on a second seed's file, latency; writes data/reproduce_camera.json (38-73 min on 2-core machines).
 ## The recipes are configs/camera/{dense,gru_stage1,gru_stage2}.toml (fixed epochs; their max_minutes is a
 ## safety net that fails the target) and the pass bars configs/camera/bars.toml
 .PHONY: reproduce-camera

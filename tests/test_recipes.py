@@ -34,7 +34,7 @@ def camera_tables(model: str):
 @pytest.mark.parametrize("model,name,old,old_model,cap,select_from", [
     ("dense", "dense", OLD_DENSE, {}, 10.0, 1),
     ("gru", "gru_stage1", OLD_STAGE1, OLD_STAGE1_MODEL, 30.0, 17),
-    ("gru", "gru_stage2", OLD_STAGE2, {}, 55.0, 25),
+    ("gru", "gru_stage2", OLD_STAGE2, {}, 80.0, 25),
 ])
 def test_camera_recipes_hold_the_reproduction_flags(model, name, old, old_model, cap, select_from):
     from surgkit.systems.camera.train import TrainConfig
