@@ -22,22 +22,12 @@ import numpy as np
 
 from surgkit.core.errors import SurgkitError
 from surgkit.data.format import open_file
-from surgkit.metrics import classification as C
 from surgkit.models import checkpoint as ckpt
 from surgkit.systems.gesture_linear import data as D
 from surgkit.systems.gesture_linear.train import MANIFEST, MODEL_NAME
 from surgkit.systems.gestures import features as G
+from surgkit.systems.gestures.eval import block  # the same frame-wise and segmental scores
 from surgkit.systems.gestures.online import FUSED_NAMES, fuse, fused_truth
-
-
-def block(trials: Sequence[tuple[np.ndarray, np.ndarray]], names: Sequence[str]) -> dict:
-    """Frame-wise and segmental scores of ``[(truth, prediction), ...]`` for one label set."""
-    yt = np.concatenate([t for t, _ in trials])
-    yp = np.concatenate([p for _, p in trials])
-    out = C.frame_scores(yt, yp, len(names))
-    out["labels"] = list(names)
-    out.update(C.segmental_scores(trials))
-    return out
 
 
 def model_paths(checkpoint: str | Path) -> dict[str, Path]:
