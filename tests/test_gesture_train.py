@@ -123,3 +123,15 @@ def test_user_errors_are_one_line_exit_2(synth, run, tmp_path):
     assert code == 2 and "corrupt" in err and len(err.strip().splitlines()) == 1
     code, o, err = run_cli("train", "gesture", "--data", tmp_path / "missing.h5", "--out", tmp_path / "y")
     assert code == 2 and "missing.h5" in err
+
+
+def test_joint_arm_on_per_arm_labels_is_a_one_line_error(tmp_path):
+    """--arm joint needs one gesture stream for both arms; a GRACE-style file has one per arm."""
+    from surgkit.systems.gestures.synth import write
+
+    data = tmp_path / "s.h5"
+    write(data, users=2, trials=1, seed=0)
+    code, out, err = run_cli("train", "gesture", "--data", data, "--out", tmp_path / "run", "--arm", "joint",
+                             "--epochs", "1")
+    assert code == 2 and out == "" and len(err.strip().splitlines()) == 1 and "'gesture'" in err, err
+    assert not (tmp_path / "run" / "gesture_run.json").exists()

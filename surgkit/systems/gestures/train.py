@@ -79,6 +79,9 @@ def model_keys(f: SurgFile, eids: Sequence[str], arm: str) -> dict[str, tuple[tu
     if arm == "both" and S.GESTURE in labels and not ({S.GESTURE_LEFT, S.GESTURE_RIGHT} & labels):
         arm = "joint"
     if arm == "joint":
+        if S.GESTURE not in labels:
+            raise SurgkitError(f"episode {eids[0]!r} has no label stream {S.GESTURE!r} for a joint model "
+                               "(per-arm labels train with --arm both)", path=f.path, field=S.GESTURE)
         return {"gesture": (S.ARMS, S.GESTURE)}
     sides = ["right", "left"] if arm == "both" else [arm]
     out = {}
