@@ -25,7 +25,8 @@ source is one class with one ``sample()``; none is a branch of the training loop
   the model's own feedback (:func:`~surgkit.systems.camera.rollouts.free_run_chunks`).
 
 :class:`Segments` are fitted by :func:`fit_segments` (TBPTT), :class:`ClosedLoop` batches by
-``free_run_chunks``; :func:`fit` picks the one a batch needs.
+``free_run_chunks``; :func:`fit` picks the one a batch needs. :class:`GRUBatches` draws an
+epoch's batches from the sources.
 """
 from __future__ import annotations
 
@@ -169,21 +170,33 @@ def _slices(n: int, bs: int):
 
 
 class GRUBatches:
-    """An epoch's batches: ``n`` segment starts drawn up front, then batch by batch, with
-    probability ``rollout_p`` once rollouts are live, the rollout source's sample, else the
-    teacher-forced one. Sampling is lazy: each batch is drawn after the previous one was fitted,
-    so a rollout runs the model as it is at that step.
+    """An epoch's batches: ``n`` segment starts drawn up front, then batch by batch, once rollouts
+    are live, a rollout batch of ``rollout_batch`` segments with probability ``p_batch``, else a
+    teacher-forced batch of ``batch_size``, until the epoch's segments are used. Sampling is lazy:
+    each batch is drawn after the previous one was fitted, so a rollout runs the model as it is
+    at that step.
+
+    A per-tick closed loop costs about the same for 16 segments as for 64 (its cost is the
+    per-op overhead of one row), so a rollout batch may be larger than a teacher-forced one:
+    an ``expert-run`` batch is then fitted at once, and a DAgger rollout is split into
+    ``batch_size`` fits after it. ``p_batch`` keeps the share of the
+    epoch's segments that rollouts take at ``rollout_p``, whatever the two sizes; with equal
+    sizes it is ``rollout_p`` and the draws are those of one batch size.
 
     :param rollout: the rollout source (None: teacher forcing only).
-    :param rollout_p: its share of batches.
+    :param rollout_p: its share of the epoch's segments.
     :param first_rollout_epoch: the first epoch with rollouts (2; 1 when fine-tuning).
+    :param rollout_batch: segments per rollout batch (0: ``batch_size``).
     """
 
     def __init__(self, spec: SegmentSpec, batch_size: int, rollout=None, rollout_p: float = 0.0,
-                 first_rollout_epoch: int = 2):
+                 first_rollout_epoch: int = 2, rollout_batch: int = 0):
         self.spec, self.batch_size = spec, batch_size
         self.teacher = TeacherForced(spec)
         self.rollout, self.rollout_p, self.first_rollout_epoch = rollout, rollout_p, first_rollout_epoch
+        self.rollout_batch = rollout_batch or batch_size
+        b, r, p = batch_size, self.rollout_batch, rollout_p
+        self.p_batch = p if r == b else p * b / (p * b + (1.0 - p) * r)
 
     def n_segments(self, n_targets: int, k_scored: int) -> int:
         return max(1, math.ceil(n_targets / k_scored))
@@ -191,11 +204,26 @@ class GRUBatches:
     def epoch(self, model, rng: np.random.Generator, epoch: int, n_segments: int) -> Iterator[Segments | ClosedLoop]:
         starts = self.spec.data.sample_starts(rng, n_segments, self.spec.seg, start_p=self.spec.start_p)
         live = self.rollout is not None and epoch >= self.first_rollout_epoch
-        for sl in _slices(n_segments, self.batch_size):
-            if live and rng.random() < self.rollout_p:
-                yield self.rollout.sample(model, rng, starts[sl])
+        i = 0
+        while i < n_segments:
+            if live and rng.random() < self.p_batch:
+                sl = slice(i, min(n_segments, i + self.rollout_batch))
+                got = self.rollout.sample(model, rng, starts[sl])
+                if isinstance(got, Segments) and len(got.x) > self.batch_size:
+                    yield from _split(got, self.batch_size)
+                else:
+                    yield got
             else:
+                sl = slice(i, min(n_segments, i + self.batch_size))
                 yield self.teacher.sample(model, rng, starts[sl])
+            i = sl.stop
+
+
+def _split(b: Segments, bs: int) -> Iterator[Segments]:
+    """A large rollout's rows as fits of ``bs`` segments each (their free run used the weights of
+    the step before the first of them)."""
+    for sl in _slices(len(b.x), bs):
+        yield Segments(b.x[sl], b.y[sl], None if b.w is None else b.w[sl])
 
 
 @dataclass

@@ -96,6 +96,25 @@ class DenseTask:
         return tot / cnt
 
 
+def episode_features(model, g: GRUData) -> list[np.ndarray]:
+    """Each episode's features (T, 9), in episode order. Episodes of equal length run as one
+    batch: the stillness cue is a per-row recursion, so a batch of 100 one-minute episodes
+    costs one 6,000-step loop instead of 100 (the rows are the same; so are the numbers)."""
+    import torch
+
+    by_len: dict[int, list[int]] = {}
+    for i, n in enumerate(g.ep_len):
+        by_len.setdefault(int(n), []).append(i)
+    out: list[np.ndarray | None] = [None] * len(g.ep_len)
+    with torch.no_grad():
+        for n, idx in by_len.items():
+            x = np.stack([g.rows[g.ep_start[i]:g.ep_start[i] + n] for i in idx])
+            f = model.features(torch.from_numpy(x)).numpy()
+            for j, i in enumerate(idx):
+                out[i] = f[j]
+    return out
+
+
 class GRUTask:
     """Segments with the state carried (see :mod:`surgkit.systems.camera.batches`).
 
@@ -122,9 +141,7 @@ class GRUTask:
         self.k_scored = int(self.scored.sum())
         self.norm: dict[str, list[float]] = {}
         if cfg.normalize:  # statistics of the features the layers see (after the input frame)
-            with torch.no_grad():
-                fts = np.concatenate([model.features(torch.from_numpy(self.gtr.rows[s0:s0 + n][None])).numpy()[0]
-                                      for s0, n in zip(self.gtr.ep_start, self.gtr.ep_len)])
+            fts = np.concatenate(episode_features(model, self.gtr))
             self.norm = {"in_mean": fts.mean(0).tolist(), "in_std": (fts.std(0) + 1e-6).tolist()}
         self.n_train_total = len(self.gtr.ends)
         leash = cfg.rollout_leash_mm * 1e-3
@@ -139,7 +156,8 @@ class GRUTask:
         else:
             self.rollout = DaggerGap(spec, leash, cfg.rollout_gain)
             self.valid_rollout = DaggerGap(vspec, leash, cfg.rollout_gain)
-        self.batches = GRUBatches(spec, cfg.batch_size, self.rollout, cfg.rollout_p, 1 if fine_tune else 2)
+        self.batches = GRUBatches(spec, cfg.batch_size, self.rollout, cfg.rollout_p, 1 if fine_tune else 2,
+                                  cfg.rollout_batch_size)
         self.fit_options = FitOptions(cfg.loss, cfg.tbptt, self.scored, w, keyhole, leash,
                                       cfg.rollout_noise_mm * 1e-3, cfg.rollout_weight)
 

@@ -47,8 +47,12 @@ class TrainConfig:
     :param segment_len: GRU segment length in rows (state carried through it).
     :param tbptt: GRU back-propagation chunk in rows (state detached between chunks); also the
         closed-loop chunk of ``expert-run``.
-    :param rollout_p: fraction of GRU batches (after the first epoch; from the first when
+    :param rollout_p: fraction of GRU segments (after the first epoch; from the first when
         fine-tuning) drawn from the rollout source (:mod:`surgkit.systems.camera.batches`).
+    :param rollout_batch_size: GRU segments per rollout batch (0: ``batch_size``). A closed loop
+        runs one row at a time, so its cost per tick hardly grows with the batch: 64 segments
+        cost about 1.3x what 16 do. ``expert-run`` fits such a batch at once; a DAgger rollout
+        is split into ``batch_size`` fits.
     :param rollout_gain: ``gap``: fraction of the gap to the recording the label closes per tick.
     :param rollout_leash_mm: the free run is kept within this distance of the recording (mm).
     :param rollout_label: the rollout source: ``gap`` (the recorded step plus ``rollout_gain`` of
@@ -96,6 +100,7 @@ class TrainConfig:
     segment_len: int = 600
     tbptt: int = 50
     rollout_p: float = 0.5
+    rollout_batch_size: int = 0
     rollout_gain: float = 0.1
     rollout_leash_mm: float = 3.0
     rollout_label: Literal["gap", "expert", "expert-run"] = "gap"
