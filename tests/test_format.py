@@ -28,13 +28,15 @@ def test_roundtrip(tmp_path):
     p = write_file(tmp_path / "a.h5", [_episode(), _episode("ep1", user="2")], "test",
                    splits={"train": ["ep0"], "louo/1/train": ["ep1"], "louo/1/test": ["ep0"]})
     f = open_file(p)
-    assert f.format_version == 1 and f.attrs["source_kind"] == "test"
+    assert f.format_version == 2 and f.attrs["source_kind"] == "test"
     assert f.episode_ids() == ["ep0", "ep1"]
     ep = f.load_episode("ep0")
     assert ep.n == 20 and ep.stream_attrs["psm1_tip_m"]["unit"] == "m"
     assert ep.label_names["gesture_right"] == ["NH", "NP"]
     assert (ep.labels["gesture_right"] == -1).sum() == 10
-    assert ep.images["main"].rgb.shape == (2, 8, 6, 3)
+    im = ep.images["main"]
+    assert len(im.rgb) == 2 and im.rgb[1].shape == (8, 6, 3) and im.kind == "stills"
+    np.testing.assert_array_equal(im.depth_m[0], np.ones((8, 6), np.float32))
     assert ep.annotations.class_names == ["tool"]
     assert f.split("train") == ["ep0"]
     assert f.split("louo:1") == ["ep1"] and f.split("louo:1/test") == ["ep0"]

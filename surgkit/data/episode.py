@@ -7,21 +7,55 @@ from typing import Any, Iterable, Sequence
 import numpy as np
 
 from surgkit.core.errors import SurgkitError
+from surgkit.data.camera_model import CameraGeometry
 
 UNLABELLED = -1
 
 
 @dataclass
 class ImageStream:
-    """Frames from one camera, in memory. ``rgb`` is (M, H, W, 3) uint8."""
+    """Still images from one camera, to write or as read.
 
-    rgb: np.ndarray
-    depth_m: np.ndarray | None = None
-    frame_index: np.ndarray | None = None  # index into the episode's time_s, -1 if none
+    A writer gives each image either as its encoded bytes (``encoded``: PNG or JPEG, stored
+    byte-identical) or as pixels (``rgb``: an (M, H, W, 3) uint8 array or a sequence of
+    (H, W, 3) arrays, each at its own size), which are encoded as ``image_encoding`` (PNG by
+    default, JPEG at ``jpeg_quality``).  When ``rgb`` is one padded array, ``size_hw`` gives
+    each image's valid top-left region and only that region is stored.
+
+    :meth:`SurgFile.load_episode` fills ``rgb``, ``encoded`` and ``depth_m`` with lazy
+    sequences that decode one image per index (``im.rgb[i]``), so loading an episode never
+    decodes every image at once.
+
+    :param depth_m: (M, H, W) float metres, or a sequence of (H, W); 0 = no depth.
+    :param frame_index: (M,) row of the episode's ``time_s`` per image, -1 if none.
+    :param time_s: (M,) image time in seconds.
+    :param size_hw: (M, 2) (height, width) of each image.
+    :param files: source file name of each image.
+    :param encoding: per-image encoding of ``encoded`` (default: read from the bytes).
+    :param geometry: the camera's :class:`~surgkit.data.camera_model.CameraGeometry`.
+    :param kind: ``stills`` (or ``video`` / ``dense`` as read from a file).
+    """
+
+    rgb: Any = None
+    depth_m: Any = None
+    frame_index: np.ndarray | None = None
     time_s: np.ndarray | None = None
-    size_hw: np.ndarray | None = None  # (M, 2) valid size when frames are zero-padded
+    size_hw: np.ndarray | None = None
     attrs: dict[str, Any] = field(default_factory=dict)
-    files: list[str] | None = None  # source file names, one per frame
+    files: list[str] | None = None
+    encoded: Sequence[bytes] | None = None
+    encoding: Sequence[str] | None = None
+    geometry: CameraGeometry | None = None
+    image_encoding: str = "png"
+    jpeg_quality: int | None = None
+    kind: str = "stills"
+
+    @property
+    def n(self) -> int:
+        """Number of images."""
+        if self.encoded is not None:
+            return len(self.encoded)
+        return len(self.rgb) if self.rgb is not None else 0
 
 
 @dataclass

@@ -1,17 +1,21 @@
-"""The surgkit HDF5 format, version 1 (see docs/FORMAT.md).
+"""The surgkit HDF5 format, version 2 (see docs/FORMAT.md).
 
 Layout::
 
-    /                          attrs: format_version=1, source_kind, surgkit_version, created_utc
+    /                          attrs: format_version=2, source_kind, surgkit_version, created_utc
     /episodes/<id>/            attrs: user, trial, source_file, rate_hz, frame, operator?, task?, ...
         time_s                 (N,) float64, strictly increasing, seconds
         streams/<name>         (N,) or (N, D) float; attrs: unit, columns (JSON list), frame?
         labels/<name>          (N,) int16 codes; attrs: names (JSON list); -1 = unlabelled
-        images/<camera>/rgb    (M, H, W, 3) uint8, chunked one frame per chunk, gzip
-        images/<camera>/depth_m    (M, H, W) float32, optional
-        images/<camera>/frame_index (M,) int64 index into time_s (or -1)
-        images/<camera>/time_s     (M,) float64
-        images/<camera>/size_hw    (M, 2) int32 valid image size when frames are padded
+        images/<camera>/       attrs: kind ("stills" | "video"), layout ("native" | "resized"), ...
+            encoded            (M,) vlen uint8: each still's PNG or JPEG bytes (a source file's, unchanged)
+            encoding           (M,) str "png" | "jpeg"
+            size_hw            (M, 2) int32 (height, width) of each image
+            frame_index        (M,) int64 index into time_s (or -1); time_s (M,) float64; files (M,) str
+            depth              (M,) vlen uint8 16-bit PNGs; attrs depth_unit_m, depth_max_m   [optional]
+            calibration/       K (3, 3), distortion (5,), T_frame_camera (4, 4)?; attrs width_px,
+                               height_px, model, source                                    [optional]
+            video, video_pts, video_key   one encoded container (kind "video", video_store.py)
         annotations/boxes_xyxy_px  (B, 4) float32, boxes_frame (B,) int64, boxes_class (B,) int16,
                                    attrs: class_names (JSON list), camera
         annotations/keypoints_px   (M, K, 2) float32, keypoints_visible (M, K) int8,
@@ -19,11 +23,14 @@ Layout::
     /mask/<split>              (E,) variable-length str: episode ids (like robomimic's mask/)
     /mask/louo/<user>/train, /mask/louo/<user>/test   leave-one-user-out folds
 
-Units are SI. Pixel coordinates in annotations carry ``_px`` in their name.
+Version-1 files (a padded ``rgb`` (M, H, W, 3) array per camera) still read; ``surgkit data
+upgrade`` converts them (:mod:`surgkit.data.upgrade`).  Units are SI.  Pixel coordinates in
+annotations carry ``_px`` in their name.
 
-This module writes that layout (:class:`FileWriter`, :func:`write_file`) and is the one
-import for the whole format: it re-exports the episode dataclasses
-(:mod:`surgkit.data.episode`), the lazy, fork-safe reader :class:`SurgFile`
+This module writes that layout (:class:`FileWriter`, :func:`write_file`; images one at a time
+with :class:`~surgkit.data.image_store.ImageWriter`) and is the one import for the whole
+format: it re-exports the episode dataclasses (:mod:`surgkit.data.episode`), the camera
+geometry (:mod:`surgkit.data.camera_model`), the lazy, fork-safe reader :class:`SurgFile`
 (:mod:`surgkit.data.surgfile`) and the attribute helpers (:mod:`surgkit.data.h5io`).
 """
 from __future__ import annotations
@@ -43,6 +50,9 @@ from surgkit.data.episode import (UNLABELLED, Annotations, Episode, ImageStream,
                                   check_unique_ids, duplicate_ids)
 from surgkit.data.h5io import (FORMAT_VERSION, KNOWN_FORMAT_VERSIONS, STR_DTYPE, decode_json_value, json_attr,
                                open_h5, parse_format_version, read_attr)
+from surgkit.data.camera_model import CameraGeometry
+from surgkit.data.image_codec import decode_image, encode_depth, encode_image
+from surgkit.data.image_store import ImageWriter
 from surgkit.data.surgfile import SurgFile, open_file
 
 __all__ = [
@@ -50,7 +60,7 @@ __all__ = [
     "Annotations", "Episode", "ImageStream", "check_episode_id", "check_unique_ids", "duplicate_ids",
     "decode_json_value", "json_attr", "open_h5", "parse_format_version", "read_attr",
     "FileWriter", "write_annotations", "write_episode", "write_file", "write_images", "write_split",
-    "SurgFile", "open_file",
+    "SurgFile", "open_file", "CameraGeometry", "ImageWriter", "decode_image", "encode_depth", "encode_image",
 ]
 
 
@@ -107,8 +117,9 @@ class FileWriter:
     """Write a surgkit HDF5 file episode by episode.
 
     Use as a context manager; the file appears at ``path`` only when the block exits
-    without error (atomic rename).  For long videos use
-    :func:`surgkit.data.readers.video.write_video_stream` to stream frames without holding them in memory.
+    without error (atomic rename).  To stream many images without holding them in memory,
+    add the episode without them and fill ``images/<camera>`` with an
+    :class:`~surgkit.data.image_store.ImageWriter` on the group :meth:`add_episode` returns.
 
     :param compression_level: gzip level (1-9) of streams, labels and images; ``0`` stores
         streams and labels uncompressed and contiguous (fastest to write and to slice).
@@ -143,9 +154,10 @@ class FileWriter:
         self.h5.close()
         return bool(self._ctx.__exit__(exc_type, exc, tb))
 
-    def add_episode(self, ep: Episode) -> None:
+    def add_episode(self, ep: Episode) -> h5py.Group:
+        """Write ``ep`` and return its group (``/episodes/<id>``)."""
         assert self.h5 is not None, "use FileWriter as a context manager"
-        write_episode(self.h5, ep, level=self.level)
+        return write_episode(self.h5, ep, level=self.level)
 
     def set_split(self, name: str, episode_ids: Sequence[str]) -> None:
         assert self.h5 is not None
@@ -201,28 +213,37 @@ def write_episode(h5: h5py.File, ep: Episode, level: int = 4) -> h5py.Group:
 
 
 def write_images(g: h5py.Group, camera: str, im: ImageStream, level: int = 4) -> h5py.Group:
-    rgb = np.asarray(im.rgb)
-    if rgb.dtype != np.uint8 or rgb.ndim != 4 or rgb.shape[-1] != 3:
-        raise SurgkitError(f"images must be uint8 (N,H,W,3), got {rgb.dtype} {rgb.shape}", field=camera)
-    ig = g.require_group("images").create_group(camera)
-    m, h, w, _ = rgb.shape
-    ig.create_dataset("rgb", data=rgb, chunks=(1, h, w, 3) if m else None,
-                      compression="gzip" if m else None, compression_opts=level if m else None)
-    if im.depth_m is not None:
-        depth = np.asarray(im.depth_m, dtype=np.float32)
-        ig.create_dataset("depth_m", data=depth, chunks=(1, h, w) if m else None,
-                          compression="gzip" if m else None, shuffle=bool(m))
-    fi = im.frame_index if im.frame_index is not None else np.full(m, -1, dtype=np.int64)
-    ig.create_dataset("frame_index", data=np.asarray(fi, dtype=np.int64))
-    if im.time_s is not None:
-        ig.create_dataset("time_s", data=np.asarray(im.time_s, dtype=np.float64))
-    size = im.size_hw if im.size_hw is not None else np.tile([h, w], (m, 1))
-    ig.create_dataset("size_hw", data=np.asarray(size, dtype=np.int32).reshape(m, 2))
-    if im.files is not None:
-        ig.create_dataset("files", data=np.array(im.files, dtype=object), dtype=STR_DTYPE)
-    for k, v in im.attrs.items():
-        ig.attrs[k] = _attr_value(v)
-    return ig
+    """Write ``im`` as the still-image camera ``images/<camera>`` of episode group ``g``.
+
+    Encoded bytes are stored as they are; pixel arrays are cropped to ``size_hw`` (when given)
+    and encoded as ``im.image_encoding``.  ``level`` is unused: encoded images do not shrink
+    under gzip.
+    """
+    n = im.n
+    w = ImageWriter(g, camera, encoding=im.image_encoding, quality=im.jpeg_quality, geometry=im.geometry,
+                    attrs=im.attrs)
+    for name, arr in (("frame_index", im.frame_index), ("time_s", im.time_s), ("size_hw", im.size_hw),
+                      ("files", im.files), ("encoding", im.encoding), ("depth_m", im.depth_m)):
+        if arr is not None and len(arr) != n:
+            raise SurgkitError(f"{name} has {len(arr)} entries for {n} images", field=f"images/{camera}/{name}")
+    for i in range(n):
+        size = tuple(int(v) for v in im.size_hw[i]) if im.size_hw is not None else None
+        depth = np.asarray(im.depth_m[i]) if im.depth_m is not None else None
+        kw = dict(frame_index=int(im.frame_index[i]) if im.frame_index is not None else -1,
+                  time_s=float(im.time_s[i]) if im.time_s is not None else None,
+                  file=im.files[i] if im.files is not None else None, where=f"images/{camera}[{i}]")
+        if im.encoded is not None:
+            w.add(data=bytes(im.encoded[i]), size_hw=size, depth_m=depth, **kw)
+            continue
+        rgb = np.asarray(im.rgb[i])
+        if size is not None:
+            if rgb.ndim < 2 or size[0] > rgb.shape[0] or size[1] > rgb.shape[1]:
+                raise SurgkitError(f"size_hw {list(size)} is larger than the {rgb.shape} image",
+                                   field=f"images/{camera}/size_hw[{i}]")
+            rgb = rgb[:size[0], :size[1]]
+            depth = depth[:size[0], :size[1]] if depth is not None else None
+        w.add(rgb=rgb, depth_m=depth, **kw)
+    return w.finish()
 
 
 def write_annotations(g: h5py.Group, a: Annotations, level: int = 4) -> h5py.Group:

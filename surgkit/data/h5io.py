@@ -14,8 +14,8 @@ import numpy as np
 
 from surgkit.core.errors import SurgkitError
 
-FORMAT_VERSION = 1
-KNOWN_FORMAT_VERSIONS = (1,)
+FORMAT_VERSION = 2
+KNOWN_FORMAT_VERSIONS = (1, 2)
 STR_DTYPE = h5py.string_dtype("utf-8")
 
 

@@ -14,6 +14,8 @@ import h5py
 import numpy as np
 
 from surgkit.core.errors import SurgkitError
+from surgkit.data import image_store
+from surgkit.data.camera_model import CameraGeometry
 from surgkit.data.episode import Annotations, Episode, ImageStream
 from surgkit.data.h5io import FORMAT_VERSION, KNOWN_FORMAT_VERSIONS, json_attr, open_h5, parse_format_version, read_attr
 
@@ -161,8 +163,108 @@ class SurgFile:
             raise SurgkitError(f"no split {name!r}; the file has {self.splits()}", path=self.path, field="mask")
         return [s.decode() if isinstance(s, bytes) else str(s) for s in self.h5["mask"][key][()]]
 
+    # -- images (per image; see surgkit.data.image_store for the layouts)
+    def cameras(self, eid: str) -> list[str]:
+        """Camera names of episode ``eid`` (``images/<camera>``), in stored order."""
+        g = self.group(eid)
+        return list(g["images"].keys()) if "images" in g else []
+
+    def camera_group(self, eid: str, camera: str) -> h5py.Group:
+        key = (eid, "images", camera)
+        ig = self._nodes.get(key)
+        if ig is None:
+            g = self.group(eid)
+            if "images" not in g or camera not in g["images"]:
+                raise SurgkitError(f"episode {eid!r} has no camera {camera!r}; it has {self.cameras(eid)}",
+                                   path=self.path, field="camera")
+            ig = self._nodes[key] = g["images"][camera]
+        return ig
+
+    def camera_kind(self, eid: str, camera: str) -> str:
+        """``stills``, ``video`` or ``dense`` (a version-1 padded array)."""
+        return image_store.camera_kind(self.camera_group(eid, camera))
+
+    def n_images(self, eid: str, camera: str) -> int:
+        return image_store.n_images(self.camera_group(eid, camera))
+
+    def image_sizes(self, eid: str, camera: str) -> np.ndarray:
+        """(M, 2) (height, width) of every image of ``camera``, as decoded."""
+        return image_store.image_sizes(self.camera_group(eid, camera))
+
+    def image(self, eid: str, camera: str, i: int) -> np.ndarray:
+        """Image ``i`` of ``camera`` as RGB uint8 (H, W, 3) at its own size (a still decoded, a video
+        frame decoded, or a version-1 frame cropped to its ``size_hw``)."""
+        ig = self.camera_group(eid, camera)
+        video = None
+        if image_store.camera_kind(ig) == "video":
+            key = (eid, "video", camera)
+            video = self._nodes.get(key)
+            if video is None:
+                from surgkit.data.video_store import VideoReader  # only video files need PyAV
+
+                video = self._nodes[key] = VideoReader(ig)
+        return image_store.read_image(ig, i, video=video)
+
+    def image_bytes(self, eid: str, camera: str, i: int) -> tuple[bytes, str]:
+        """The stored bytes of still ``i`` (the source file's, for an ingested folder) and ``png``/``jpeg``."""
+        return image_store.read_image_bytes(self.camera_group(eid, camera), i)
+
+    def depth(self, eid: str, camera: str, i: int) -> np.ndarray | None:
+        """Depth of image ``i`` as float32 metres (H, W), 0 where there is none; None without depth."""
+        return image_store.read_depth(self.camera_group(eid, camera), i)
+
+    def camera_geometry(self, eid: str, camera: str) -> CameraGeometry | None:
+        """The camera's intrinsics, distortion, extrinsics and depth unit, or None when not stored."""
+        return image_store.camera_geometry(self.camera_group(eid, camera))
+
+    def image_stream(self, eid: str, camera: str) -> ImageStream:
+        """An :class:`ImageStream` whose ``rgb`` (and ``encoded``, ``depth_m``) decode one image per index."""
+        ig = self.camera_group(eid, camera)
+        kind = image_store.camera_kind(ig)
+
+        def small(name: str) -> np.ndarray | None:
+            return ig[name][()] if name in ig else None
+
+        has_depth = "depth" in ig or "depth_m" in ig
+        return ImageStream(
+            rgb=image_store.StoredImages(self, eid, camera, "rgb"),
+            depth_m=image_store.StoredImages(self, eid, camera, "depth") if has_depth else None,
+            encoded=image_store.StoredImages(self, eid, camera, "encoded") if kind == "stills" else None,
+            encoding=[read_attr(e) for e in ig["encoding"][()]] if kind == "stills" else None,
+            frame_index=small("frame_index"), time_s=small("time_s"), size_hw=self.image_sizes(eid, camera),
+            attrs={k: read_attr(v) for k, v in ig.attrs.items()},
+            files=[read_attr(f) for f in ig["files"][()]] if "files" in ig else None,
+            geometry=self.camera_geometry(eid, camera), kind=kind)
+
+    def annotations(self, eid: str) -> Annotations | None:
+        """Boxes and keypoints of episode ``eid``, or None when it has none."""
+        g = self.group(eid)
+        if "annotations" not in g:
+            return None
+        ag = g["annotations"]
+        a = Annotations(camera=str(read_attr(ag.attrs.get("camera", "main"))),
+                        class_names=list(json_attr(ag.attrs, "class_names", [])),
+                        keypoint_names=list(json_attr(ag.attrs, "keypoint_names", [])))
+        if "boxes_xyxy_px" in ag:
+            a.boxes_xyxy_px = ag["boxes_xyxy_px"][()]
+            a.boxes_frame = ag["boxes_frame"][()]
+            a.boxes_class = ag["boxes_class"][()]
+        if "keypoints_px" in ag:
+            a.keypoints_px = ag["keypoints_px"][()]
+            a.keypoints_visible = ag["keypoints_visible"][()]
+        return a
+
     # -- whole episodes
     def load_episode(self, eid: str, *, images: bool = True, streams: Sequence[str] | None = None) -> Episode:
+        """Episode ``eid`` in memory: time, streams, labels and annotations are read now.
+
+        Images are not: each camera's :class:`ImageStream` holds lazy sequences that decode one
+        image per index (``ep.images[cam].rgb[i]``), so a large image episode loads in constant
+        memory.  For many images prefer :meth:`image` directly.
+
+        :param images: include the cameras (lazily); False leaves ``images`` empty.
+        :param streams: only these streams (default all).
+        """
         g = self.group(eid)
         ep = Episode(id=eid, time_s=g["time_s"][()], attrs=self.episode_attrs(eid))
         if "streams" in g:
@@ -175,30 +277,10 @@ class SurgFile:
             for name, d in g["labels"].items():
                 ep.labels[name] = d[()]
                 ep.label_names[name] = list(json_attr(d.attrs, "names", []))
-        if images and "images" in g:
-            for cam, ig in g["images"].items():
-                ep.images[cam] = ImageStream(
-                    rgb=ig["rgb"][()],
-                    depth_m=ig["depth_m"][()] if "depth_m" in ig else None,
-                    frame_index=ig["frame_index"][()] if "frame_index" in ig else None,
-                    time_s=ig["time_s"][()] if "time_s" in ig else None,
-                    size_hw=ig["size_hw"][()] if "size_hw" in ig else None,
-                    attrs={k: read_attr(v) for k, v in ig.attrs.items()},
-                    files=[f.decode() if isinstance(f, bytes) else f for f in ig["files"][()]] if "files" in ig else None,
-                )
-        if "annotations" in g:
-            ag = g["annotations"]
-            a = Annotations(camera=str(read_attr(ag.attrs.get("camera", "main"))),
-                            class_names=list(json_attr(ag.attrs, "class_names", [])),
-                            keypoint_names=list(json_attr(ag.attrs, "keypoint_names", [])))
-            if "boxes_xyxy_px" in ag:
-                a.boxes_xyxy_px = ag["boxes_xyxy_px"][()]
-                a.boxes_frame = ag["boxes_frame"][()]
-                a.boxes_class = ag["boxes_class"][()]
-            if "keypoints_px" in ag:
-                a.keypoints_px = ag["keypoints_px"][()]
-                a.keypoints_visible = ag["keypoints_visible"][()]
-            ep.annotations = a
+        if images:
+            for cam in self.cameras(eid):
+                ep.images[cam] = self.image_stream(eid, cam)
+        ep.annotations = self.annotations(eid)
         return ep
 
     def episodes(self, ids: Sequence[str] | None = None, **kw: Any) -> Iterator[Episode]:
