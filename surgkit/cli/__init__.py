@@ -13,6 +13,7 @@ import typer
 from surgkit import __version__
 from surgkit.cli import (bench_ingest, bench_video, data_cmds, data_preview, ingest_dvrk, ingest_tables,
                          ingest_video)
+from surgkit.cli import data_coco
 from surgkit.cli._common import run_cli
 from surgkit.cli.eval import register as register_eval
 from surgkit.models import registry
@@ -68,6 +69,7 @@ def _mount() -> None:
     g["data"].command("split")(data_cmds.split_cmd)
     g["data"].command("merge")(data_cmds.merge_cmd)
     g["data"].command("preview")(data_preview.data_preview)
+    g["data"].command("export-coco")(data_coco.export_coco_cmd)
     g["bench"].command("ingest")(bench_ingest.ingest_cmd)
     g["bench"].command("video")(bench_video.bench_video_cmd)
     for system in registry.systems():

@@ -55,7 +55,8 @@ def validate_cmd(
 def split_cmd(
     file: Path = typer.Argument(..., help="A surgkit HDF5 file; the splits are written into it (atomically)."),
     by: str = typer.Option(..., "--by", help="user (whole users per split, plus LOUO folds), episode "
-                                             "(stratified by user) or random."),
+                                             "(stratified by user), random, or image (the images inside "
+                                             "each image episode; written to image_mask/)."),
     ratios: str = typer.Option("0.7,0.2,0.1", "--ratios", help="train,valid,test (or train,test) ratios summing to 1."),
     seed: int = typer.Option(0, "--seed", help="Random seed; the same seed gives the same splits."),
     prefix: Optional[str] = typer.Option(None, "--prefix", help="Store splits as mask/<prefix>/train etc."),
@@ -65,6 +66,11 @@ def split_cmd(
     from surgkit.data.splits import split_file
 
     splits = split_file(file, by=by, ratios=ratios, seed=seed, prefix=prefix, force=force)
+    if by == "image":
+        for name, per in splits.items():
+            typer.echo(f"{name}: {sum(len(v) for v in per.values())} images in {len(per)} episode(s)")
+        typer.echo(f"wrote {len(splits)} image splits into {file} (image_mask/)")
+        return
     louo = [k for k in splits if "/louo/" in f"/{k}" and k.endswith("/test")]
     for name, ids in splits.items():
         if "/louo/" not in f"/{name}":

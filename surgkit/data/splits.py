@@ -13,9 +13,13 @@ Strategies (``by``):
 - ``episode``: episodes are split within each user (stratified), so every split
   sees every user in about the given proportions.
 - ``random``: episodes are shuffled together, ignoring users.
+- ``image``: the images *inside* each image episode are split (an image folder is one episode),
+  each episode on its own, so a 90/10 split of one folder works. These are stored as
+  ``image_mask/<name>/<episode id>`` (k,) int64 image indices, read by :func:`image_split`.
 """
 from __future__ import annotations
 
+import zlib
 from pathlib import Path
 from typing import Sequence
 
@@ -26,8 +30,9 @@ from surgkit.core.errors import SurgkitError
 from surgkit.core.fileio import atomic_path
 from surgkit.data.format import SurgFile, open_h5, read_attr, write_split
 
-STRATEGIES = ("user", "episode", "random")
+STRATEGIES = ("user", "episode", "random", "image")
 LOUO = "louo"
+IMAGE_MASK = "image_mask"
 
 
 def parse_ratios(text: str | Sequence[float]) -> tuple[float, ...]:
@@ -87,6 +92,8 @@ def make_splits(users: dict[str, str | None], by: str, ratios: Sequence[float], 
     With ``by='user'`` the result also holds ``louo/<user>/train`` and ``louo/<user>/test``.
     Deterministic for a given ``seed`` and set of episodes (input order does not matter).
     """
+    if by == "image":
+        raise SurgkitError("image splits assign images, not episodes: use make_image_splits", field="--by")
     if by not in STRATEGIES:
         raise SurgkitError(f"unknown split strategy {by!r}; use one of {list(STRATEGIES)}", field="--by")
     ratios = parse_ratios(ratios)
@@ -152,6 +159,8 @@ def split_file(path: str | Path, by: str, ratios: str | Sequence[float] = (0.7, 
         if not prefix or any(p in (".", "..") for p in prefix.split("/")):
             raise SurgkitError(f"invalid split prefix {prefix!r}", field="--prefix")
     pre = f"{prefix}/" if prefix else ""
+    if by == "image":
+        return split_images_file(path, ratios, seed=seed, pre=pre, force=force)
     with SurgFile(path) as f:
         users = {}
         for eid in f.episode_ids():
@@ -179,3 +188,104 @@ def split_file(path: str | Path, by: str, ratios: str | Sequence[float] = (0.7, 
                 m[name].attrs["ratios"] = ",".join(f"{r:g}" for r in ratios)
                 m[name].attrs["seed"] = int(seed)
     return splits
+
+
+# ---------------------------------------------------------------- image-level splits
+
+def make_image_splits(n_images: dict[str, int], ratios: Sequence[float], seed: int) -> dict[str, dict[str, np.ndarray]]:
+    """Pure image split logic: ``n_images`` maps episode id -> image count; returns split name ->
+    {episode id -> sorted image indices}.
+
+    Each episode is shuffled on its own (seeded by ``seed`` and its id), so an episode's split does
+    not change when other episodes are added to the file.
+    """
+    ratios = parse_ratios(ratios)
+    names = split_names(len(ratios))
+    out: dict[str, dict[str, np.ndarray]] = {n: {} for n in names}
+    for eid in sorted(n_images):
+        m = int(n_images[eid])
+        rng = np.random.default_rng([int(seed), zlib.crc32(eid.encode())])
+        order = rng.permutation(m)
+        s = 0
+        for name, k in zip(names, _counts(m, ratios)):
+            out[name][eid] = np.sort(order[s:s + k]).astype(np.int64)
+            s += k
+    return out
+
+
+def _image_counts(f: SurgFile) -> dict[str, int]:
+    from surgkit.data.coco import annotated_camera, episode_annotations, image_episodes, image_sizes
+
+    counts = {}
+    for eid in image_episodes(f):
+        if "images" not in f.group(eid):
+            continue
+        cam = annotated_camera(f, eid, episode_annotations(f, eid))
+        counts[eid] = len(image_sizes(f, eid, cam))
+    return counts
+
+
+def split_images_file(path: str | Path, ratios: str | Sequence[float] = (0.7, 0.2, 0.1), seed: int = 0,
+                      pre: str = "", force: bool = False) -> dict[str, dict[str, np.ndarray]]:
+    """Split the images of every image episode of ``path`` and write ``image_mask/<pre><name>/<eid>``.
+
+    :param pre: name prefix (``"fold1/"``), as ``--prefix`` gives it.
+    :returns: split name (with prefix) -> {episode id -> image indices}.
+    """
+    path = Path(path)
+    ratios = parse_ratios(ratios)
+    with SurgFile(path) as f:
+        counts = _image_counts(f)
+    if not counts:
+        raise SurgkitError("the file has no image episode to split by image", path=path, field="--by")
+    splits = {pre + k: v for k, v in make_image_splits(counts, ratios, seed).items()}
+    with open_h5(path) as h5:
+        clash = [n for n in splits if IMAGE_MASK in h5 and n in h5[IMAGE_MASK]]
+    if clash and not force:
+        raise SurgkitError(f"image split {clash[0]!r} already exists; pass --force to replace it", path=path,
+                           field=f"{IMAGE_MASK}/{clash[0]}")
+    with atomic_path(path, copy_existing=True) as tmp:
+        with h5py.File(tmp, "r+") as h5:
+            m = h5.require_group(IMAGE_MASK)
+            for name, per in splits.items():
+                if name in m:
+                    del m[name]
+                g = m.create_group(name)
+                for eid, idx in per.items():
+                    g.create_dataset(eid, data=np.asarray(idx, dtype=np.int64))
+                g.attrs["by"] = "image"
+                g.attrs["ratios"] = ",".join(f"{r:g}" for r in ratios)
+                g.attrs["seed"] = int(seed)
+    return splits
+
+
+def image_split_names(f: SurgFile) -> list[str]:
+    """Names of the image splits in the file (``image_mask/<name>`` groups holding index lists)."""
+    h5 = f.h5
+    if IMAGE_MASK not in h5:
+        return []
+    out: list[str] = []
+
+    def visit(name: str, obj) -> None:
+        if isinstance(obj, h5py.Group) and any(isinstance(v, h5py.Dataset) for v in obj.values()):
+            out.append(name)
+
+    h5[IMAGE_MASK].visititems(visit)
+    return sorted(out)
+
+
+def image_split(f: SurgFile | str | Path, name: str) -> dict[str, np.ndarray]:
+    """Image indices of image split ``name``: episode id -> (k,) int64, sorted.
+
+    :raises SurgkitError: when the file has no image split of that name.
+    """
+    if not isinstance(f, SurgFile):
+        with SurgFile(f) as sf:
+            return image_split(sf, name)
+    key = name.strip("/")
+    h5 = f.h5
+    if IMAGE_MASK not in h5 or key not in h5[IMAGE_MASK] or not isinstance(h5[IMAGE_MASK][key], h5py.Group):
+        raise SurgkitError(f"no image split {name!r}; the file has {image_split_names(f)}", path=f.path,
+                           field=f"{IMAGE_MASK}/{key}")
+    g = h5[IMAGE_MASK][key]
+    return {eid: np.asarray(d[()], dtype=np.int64) for eid, d in g.items() if isinstance(d, h5py.Dataset)}

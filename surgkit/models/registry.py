@@ -76,9 +76,20 @@ def models() -> dict[str, str]:
     return _merged("models")
 
 
+# Metrics of the shared layers, scored from a --predictions file with no system involved.
+SHARED_METRICS: dict[str, str] = {
+    "map": "surgkit.metrics.image_eval:evaluate_map",  # COCO box mAP (pycocotools) + seed 004's confusion
+    "pd": "surgkit.metrics.image_eval:evaluate_pd",    # seed 002 eq. 3: P^PD=n keypoint accuracy
+}
+
+
 def metrics() -> dict[str, str]:
-    """``--metric`` name -> ``"module:function"``, over every system."""
-    return _merged("metrics")
+    """``--metric`` name -> ``"module:function"``: :data:`SHARED_METRICS`, then every system's."""
+    merged = _merged("metrics")
+    clash = sorted(set(merged) & set(SHARED_METRICS))
+    if clash:
+        raise SurgkitError(f"metric {clash[0]!r} is both shared and registered by a system", field="SYSTEMS")
+    return {**SHARED_METRICS, **merged}
 
 
 def controllers() -> dict[str, str]:

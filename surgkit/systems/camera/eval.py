@@ -172,7 +172,7 @@ def _gate_summary(parts: list[dict[str, np.ndarray]]) -> dict:
 
 
 def evaluate(checkpoint, data, split=None, episodes=None, json_out=None, plot=None, seed=0, *,
-             rollout_episodes: int | None = None, log=None, device: str = "cpu") -> dict:
+             rollout_episodes: int | None = None, log=None, device: str = "cpu", **kwargs) -> dict:
     """Score ``checkpoint`` on ``data`` (``split`` or ``episodes``; default every episode).
 
     :param device: where the teacher-forced GRU passes run (``cpu`` or ``cuda``); the policies of the

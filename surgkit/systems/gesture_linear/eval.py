@@ -45,7 +45,7 @@ def model_paths(checkpoint: str | Path) -> dict[str, Path]:
 
 def evaluate(checkpoint: str | Path, data: str | Path, split: str | None = None,
              episodes: Sequence[str] | None = None, json_out: str | Path | None = None,
-             plot: str | Path | None = None, seed: int = 0, device: str = "cpu") -> dict[str, Any]:
+             plot: str | Path | None = None, seed: int = 0, device: str = "cpu", **kwargs) -> dict[str, Any]:
     """Score a gesture_linear run on ``data``; see the module docstring for the JSON.
 
     :param checkpoint: run directory (``gesture_linear_run.json``) or one model's checkpoint.

@@ -137,7 +137,7 @@ def evaluate(checkpoint: str | Path, data: str | Path, split: str | None = None,
              episodes: Sequence[str] | None = None, json_out: str | Path | None = None,
              plot: str | Path | None = None, seed: int = 0, fusion: str | None = None,
              smooth_s: float | None = None, variants: Sequence[tuple[str, float]] | None = None,
-             device: str = "cpu") -> dict:
+             device: str = "cpu", **kwargs) -> dict:
     """Score gesture checkpoints online on ``data``; see the module docstring for the JSON.
 
     :param device: where the LSTMs run (``cpu`` or ``cuda``).
