@@ -8,6 +8,7 @@ import pytest
 from conftest import run_cli
 
 from surgkit.data import Annotations, Episode, ImageStream, SurgFile, write_file
+from surgkit.data.camera_model import CameraGeometry
 from surgkit.data.info import info
 from surgkit.data.splits import make_splits, parse_ratios
 from surgkit.data.validate import validate_file
@@ -28,7 +29,8 @@ def _ep(eid="ep0", user="1", n=N, seed=0):
         labels={"gesture_right": lab}, label_names={"gesture_right": ["NH", "NP"]},
         attrs={"user": user, "trial": "1", "source_file": f"{eid}.csv", "rate_hz": 30.0},
         images={"main": ImageStream(rgb=np.zeros((3, 8, 10, 3), np.uint8), depth_m=np.ones((3, 8, 10)),
-                                    frame_index=np.array([0, 5, 9]), size_hw=np.array([[8, 10], [6, 10], [8, 9]]))},
+                                    frame_index=np.array([0, 5, 9]), size_hw=np.array([[8, 10], [6, 10], [8, 9]]),
+                                    geometry=CameraGeometry.from_fovy(60.0, 10, 8))},
         annotations=Annotations(camera="main", boxes_xyxy_px=np.array([[1, 1, 4, 4], [0, 0, 10, 6]]),
                                 boxes_frame=np.array([0, 1]), boxes_class=np.array([0, 0]), class_names=["tool"],
                                 keypoints_px=np.full((3, 1, 2), 2.0), keypoints_visible=np.full((3, 1), 2)),
@@ -89,12 +91,45 @@ def _mut_nan(p):
         d[...] = a
 
 
+def _png(a):
+    import cv2
+
+    return np.frombuffer(cv2.imencode(".png", a)[1].tobytes(), np.uint8)
+
+
 def _mut_depth(p):
+    with h5py.File(p, "r+") as h:  # an 8-bit PNG where a 16-bit depth map belongs
+        h["episodes/u2_1/images/main/depth"][2] = _png(np.zeros((8, 9), np.uint8))
+
+
+def _mut_depth_unit(p):
     with h5py.File(p, "r+") as h:
-        d = h["episodes/u2_1/images/main/depth_m"]
-        a = d[()]
-        a[2, 1, 1] = np.inf
-        d[...] = a
+        del h["episodes/u2_1/images/main/depth"].attrs["depth_unit_m"]
+
+
+def _mut_encoded(p):
+    with h5py.File(p, "r+") as h:
+        h["episodes/u2_1/images/main/encoded"][1] = np.frombuffer(b"\x89PNG\r\n\x1a\n broken", np.uint8)
+
+
+def _mut_image_size(p):
+    with h5py.File(p, "r+") as h:  # 7 rows where size_hw says the image is 8 x 9 (HxW)
+        h["episodes/u2_1/images/main/encoded"][2] = _png(np.zeros((7, 9, 3), np.uint8))
+
+
+def _mut_encoding(p):
+    with h5py.File(p, "r+") as h:
+        h["episodes/u2_1/images/main/encoding"][0] = "webp"
+
+
+def _mut_fx(p):
+    with h5py.File(p, "r+") as h:
+        h["episodes/u2_1/images/main/calibration/K"][0, 0] = -5.0
+
+
+def _mut_principal_point(p):
+    with h5py.File(p, "r+") as h:
+        h["episodes/u2_1/images/main/calibration/K"][1, 2] = 8.5  # the calibrated image is 8 px high
 
 
 def _mut_length(p):
@@ -149,7 +184,13 @@ def _mut_keypoint(p):
     (_mut_rate, "u2_1", "rate_hz"),
     (_mut_gap, "u2_1", "time_s"),
     (_mut_nan, "u2_1", "streams/psm1_tip_m"),
-    (_mut_depth, "u2_1", "images/main/depth_m"),
+    (_mut_depth, "u2_1", "images/main/depth"),
+    (_mut_depth_unit, "u2_1", "images/main/depth.depth_unit_m"),
+    (_mut_encoded, "u2_1", "images/main/encoded"),
+    (_mut_image_size, "u2_1", "images/main/encoded"),
+    (_mut_encoding, "u2_1", "images/main/encoding"),
+    (_mut_fx, "u2_1", "images/main/calibration/K"),
+    (_mut_principal_point, "u2_1", "images/main/calibration/K"),
     (_mut_length, "u2_1", "streams/tool_distance_m"),
     (_mut_label, "u2_1", "labels/gesture_right"),
     (_mut_box, "u2_1", "annotations/boxes_xyxy_px"),
@@ -169,6 +210,21 @@ def test_validate_each_check_fails(good, mutate, episode, field):
     assert code == 1
     assert field in out and "FAILED" in out
     _error_line(err, good, field)
+
+
+def test_validate_version_1(good):
+    from v1files import to_v1
+
+    to_v1(good)
+    rep = validate_file(good)
+    assert rep.ok and rep.images == 18, rep.format()
+    with h5py.File(good, "r+") as h:
+        d = h["episodes/u2_1/images/main/depth_m"]
+        a = d[()]
+        a[2, 1, 1] = np.inf
+        d[...] = a
+    rep = validate_file(good)
+    assert [(p.episode, p.field) for p in rep.problems] == [("u2_1", "images/main/depth_m")], rep.format()
 
 
 def test_validate_rate_tolerance_is_an_option(good):
@@ -237,7 +293,7 @@ def test_info_json_counts(good):
     code, out, err = run_cli("data", "info", good, "--json")
     assert code == 0, err
     d = json.loads(out)
-    assert d["format_version"] == 1 and d["n_episodes"] == 6
+    assert d["format_version"] == 2 and d["n_episodes"] == 6
     assert d["images"] == 18 and d["boxes"] == 12 and d["keypoints"] == 18
     assert d["splits"] == {"test": ["u2_1"], "train": ["u1_1"]}
     with SurgFile(good) as f:
@@ -253,8 +309,14 @@ def test_info_json_counts(good):
             x = f.stream(eid, "psm1_tip_m")
             np.testing.assert_allclose(ep["streams"]["psm1_tip_m"]["min"], x.min(0))
             np.testing.assert_allclose(ep["streams"]["psm1_tip_m"]["max"], x.max(0))
-            sizes = {(s["h"], s["w"]): s["count"] for s in ep["images"]["main"]["sizes"]}
+            cam = ep["images"]["main"]
+            sizes = {(s["h"], s["w"]): s["count"] for s in cam["sizes"]}
             assert sizes == {(8, 10): 1, (6, 10): 1, (8, 9): 1}
+            assert cam["kind"] == "stills" and cam["encodings"] == {"png": 3} and cam["depth_unit_m"] == 1e-4
+            fy = 4.0 / np.tan(np.radians(30.0))  # (H / 2) / tan(fovy / 2) with H = 8, fovy = 60 deg
+            assert cam["geometry"]["fx"] == pytest.approx(fy) and cam["geometry"]["fy"] == pytest.approx(fy)
+            assert (cam["geometry"]["cx"], cam["geometry"]["cy"]) == (5.0, 4.0)
+    assert d["cameras"]["main"]["kind"] == "stills" and d["cameras"]["main"]["encodings"] == {"png": 18}
     total = sum(sum(ep["label_counts"]["gesture_right"].values()) for ep in d["episodes"])
     assert sum(d["label_counts"]["gesture_right"].values()) == total
 

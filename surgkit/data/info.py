@@ -1,8 +1,8 @@
 """``surgkit data info``: what a surgkit file holds, as a dict (for pipelines) or a rich tree.
 
 The dict is the contract pipelines read (``surgkit data info FILE --json``); see
-docs/FORMAT.md for the keys.  Reading is lazy: only ``time_s``, label codes and
-stream values are read (for counts and ranges); image pixels never are.
+docs/FORMAT.md for the keys.  Reading is lazy: only ``time_s``, label codes,
+stream values and per-image tables (sizes, encodings) are read; no image is decoded.
 """
 from __future__ import annotations
 
@@ -13,6 +13,8 @@ import h5py
 import numpy as np
 
 from surgkit.core.errors import SurgkitError
+from surgkit.data import image_store
+from surgkit.data.camera_model import CameraGeometry
 from surgkit.data.format import SurgFile, json_attr, read_attr
 
 
@@ -58,6 +60,57 @@ def _stream_info(d: h5py.Dataset, path: Path, fld: str) -> dict[str, Any]:
         info["min"] = info["max"] = []
         info["nonfinite"] = 0
     return info
+
+
+def _geometry_info(g: CameraGeometry | None) -> dict[str, Any] | None:
+    if g is None:
+        return None
+    return {"width_px": g.width_px, "height_px": g.height_px, "fx": _num(g.fx), "fy": _num(g.fy),
+            "cx": _num(g.cx), "cy": _num(g.cy), "K": [[_num(v) for v in row] for row in g.K.tolist()],
+            "distortion": [_num(v) for v in g.distortion.tolist()], "model": g.model, "source": g.source,
+            "frame": g.frame, "T_frame_camera": g.T_frame_camera.tolist() if g.T_frame_camera is not None else None}
+
+
+def _camera_info(ig: h5py.Group, path: Path, fld: str) -> dict[str, Any] | None:
+    """One camera: kind, count, sizes, encodings, depth and geometry (no pixel is decoded)."""
+    try:
+        kind = image_store.camera_kind(ig)
+    except SurgkitError:
+        return None  # neither layout: `data validate` says what is wrong
+    if "size_hw" in ig:
+        s = _read(ig["size_hw"], path, f"{fld}/size_hw").reshape(-1, 2)
+    else:
+        s = image_store.image_sizes(ig)
+    m = int(len(s))
+    if kind == image_store.DENSE:
+        rgb = ig["rgb"]
+        stored = [int(rgb.shape[1]), int(rgb.shape[2])] if rgb.ndim >= 3 else [0, 0]
+        chunks, comp = (list(rgb.chunks) if rgb.chunks else None), rgb.compression
+        encodings = {"raw": m}
+    else:
+        stored = [int(s[:, 0].max()), int(s[:, 1].max())] if m else [0, 0]  # no padding: the largest image
+        chunks = comp = None
+        if kind == "stills" and "encoding" in ig:
+            vals, cnt = np.unique([str(read_attr(e)) for e in _read(ig["encoding"], path, f"{fld}/encoding")],
+                                  return_counts=True)
+            encodings = {str(v): int(c) for v, c in zip(vals, cnt)}
+        else:
+            encodings = {str(read_attr(ig.attrs.get("codec", "video"))): m}
+    uniq, cnt = np.unique(s, axis=0, return_counts=True) if m else (np.zeros((0, 2)), [])
+    out: dict[str, Any] = {
+        "count": m, "kind": kind, "stored_hw": stored, "depth": "depth" in ig or "depth_m" in ig,
+        "sizes": [{"h": int(u[0]), "w": int(u[1]), "count": int(c)} for u, c in zip(uniq, cnt)],
+        "chunks": chunks, "compression": comp, "encodings": encodings,
+        "depth_unit_m": image_store.depth_unit_m(ig),
+        "geometry": _geometry_info(image_store.camera_geometry(ig)),
+    }
+    if kind == "video" and "video" in ig:
+        out["video_bytes"] = int(ig["video"].shape[0])
+    if "align_rule" in ig.attrs or "fps" in ig.attrs:
+        from surgkit.data.readers.video import image_alignment  # attrs only; no cv2 import
+
+        out["alignment"] = image_alignment(ig)
+    return out
 
 
 def episode_info(f: SurgFile, eid: str) -> dict[str, Any]:
@@ -115,25 +168,10 @@ def episode_info(f: SurgFile, eid: str) -> dict[str, Any]:
                 ep.setdefault("invalid_label_codes", {})[name] = other
     if "images" in g:
         for cam, ig in g["images"].items():
-            if not isinstance(ig, h5py.Group) or "rgb" not in ig:
-                continue
-            rgb = ig["rgb"]
-            m = int(rgb.shape[0]) if rgb.ndim else 0
-            h, w = (int(rgb.shape[1]), int(rgb.shape[2])) if rgb.ndim >= 3 else (0, 0)
-            if "size_hw" in ig:
-                s = _read(ig["size_hw"], path, f"{base}/images/{cam}/size_hw").reshape(-1, 2)
-            else:
-                s = np.tile([h, w], (m, 1))
-            uniq, cnt = np.unique(s, axis=0, return_counts=True) if len(s) else (np.zeros((0, 2)), [])
-            ep["images"][cam] = {
-                "count": m, "stored_hw": [h, w], "depth": "depth_m" in ig,
-                "sizes": [{"h": int(u[0]), "w": int(u[1]), "count": int(c)} for u, c in zip(uniq, cnt)],
-                "chunks": list(rgb.chunks) if rgb.chunks else None, "compression": rgb.compression,
-            }
-            if "align_rule" in ig.attrs or "fps" in ig.attrs:
-                from surgkit.data.readers.video import image_alignment  # attrs only; no cv2 import
-
-                ep["images"][cam]["alignment"] = image_alignment(ig)
+            if isinstance(ig, h5py.Group):
+                ci = _camera_info(ig, path, f"{base}/images/{cam}")
+                if ci is not None:
+                    ep["images"][cam] = ci
     if "annotations" in g:
         ag = g["annotations"]
         if "boxes_xyxy_px" in ag:
@@ -158,7 +196,8 @@ def info(path: str | Path) -> dict[str, Any]:
     ``episodes`` (list of dicts with ``id``, ``frames``, ``duration_s``, ``rate_hz``,
     ``measured_rate_hz``, ``attrs``, ``streams`` {name: shape, dtype, unit, columns,
     min, max per column}, ``label_counts`` {label_stream: {label_name: frames}},
-    ``unlabelled`` {label_stream: frames}, ``images`` {camera: count, sizes},
+    ``unlabelled`` {label_stream: frames}, ``images`` {camera: count, kind, sizes,
+    encodings, depth, depth_unit_m, geometry (K, fx, fy, cx, cy, distortion, ...) or None},
     ``boxes``, ``keypoints``), totals ``n_episodes``, ``frames``, ``duration_s``,
     ``images``, ``boxes``, ``keypoints``, aggregated ``label_counts``, ``streams``
     and ``cameras``, and ``splits`` {name: [episode ids]}.
@@ -195,9 +234,16 @@ def info(path: str | Path) -> dict[str, Any]:
                 else:
                     a[key] = [x if y is None else y if x is None else fn(x, y) for x, y in zip(a[key], si[key])]
         for cam, ci in ep["images"].items():
-            c = cameras.setdefault(cam, {"count": 0, "sizes": {}, "depth": False})
+            c = cameras.setdefault(cam, {"count": 0, "sizes": {}, "depth": False, "kind": ci["kind"],
+                                         "encodings": {}, "geometry": ci["geometry"]})
             c["count"] += ci["count"]
             c["depth"] = c["depth"] or ci["depth"]
+            if c["kind"] != ci["kind"]:
+                c["kind"] = "mixed"
+            if c["geometry"] is None:
+                c["geometry"] = ci["geometry"]
+            for k, v in ci["encodings"].items():
+                c["encodings"][k] = c["encodings"].get(k, 0) + v
             for sz in ci["sizes"]:
                 key = f"{sz['h']}x{sz['w']}"
                 c["sizes"][key] = c["sizes"].get(key, 0) + sz["count"]
@@ -288,12 +334,16 @@ def render(d: dict[str, Any], console: Any = None, max_rows: int = 25) -> None:
 
     if d["cameras"]:
         it = Table(box=None, pad_edge=False, show_edge=False, header_style="bold")
-        for col in ("camera", "images", "depth", "sizes (HxW: count)"):
+        for col in ("camera", "kind", "images", "encoding", "depth", "sizes (HxW: count)", "K (fx fy cx cy, px)"):
             it.add_column(col)
         for cam, c in d["cameras"].items():
             sizes = sorted(c["sizes"].items(), key=lambda kv: -kv[1])
-            txt = ", ".join(f"{k}: {v}" for k, v in sizes[:6]) + (f", … (+{len(sizes) - 6})" if len(sizes) > 6 else "")
-            it.add_row(cam, str(c["count"]), "yes" if c["depth"] else "no", txt)
+            txt = ", ".join(f"{k}: {v}" for k, v in sizes[:4]) + (f", … (+{len(sizes) - 4})" if len(sizes) > 4 else "")
+            enc = ", ".join(f"{k} {v}" for k, v in c.get("encodings", {}).items()) or "-"
+            geo = c.get("geometry")
+            k_txt = (" ".join(_fmt(geo[k]) for k in ("fx", "fy", "cx", "cy")) + f" @{geo['width_px']}x{geo['height_px']}"
+                     if geo else "-")
+            it.add_row(cam, str(c.get("kind", "-")), str(c["count"]), enc, "yes" if c["depth"] else "no", txt, k_txt)
         root.add(f"[bold]images[/] ({d['images']}, {d['boxes']} boxes, {d['keypoints']} keypoints)").add(it)
 
     sp = d["splits"]

@@ -1,4 +1,4 @@
-"""``surgkit data validate``: check a surgkit HDF5 file against format version 1.
+"""``surgkit data validate``: check a surgkit HDF5 file against format versions 2 and 1.
 
 The checks mirror docs/FORMAT.md.  Every problem names the episode (or ``None``
 for file-level problems) and the field, so a reader's author can find the bad
@@ -242,7 +242,7 @@ class _Checker(Recorder):
 
 
 def validate_file(path: str | Path, rate_tol: float = 0.05, max_outlier_frac: float = 0.01) -> ValidationReport:
-    """Check ``path`` against the surgkit format v1 and return a :class:`ValidationReport`.
+    """Check ``path`` against the surgkit format (version 2, or 1) and return a :class:`ValidationReport`.
 
     :param rate_tol: allowed relative difference between the median time step and ``1 / rate_hz``.
     :param max_outlier_frac: allowed fraction of steps more than half a period off nominal.

@@ -1,10 +1,15 @@
-"""``surgkit data validate``: the image, depth, box and keypoint checks of one episode (docs/FORMAT.md)."""
+"""``surgkit data validate``: the image, depth, camera-geometry, box and keypoint checks of one episode
+(docs/FORMAT.md); version-2 stills and video, and version 1's padded arrays."""
 from __future__ import annotations
 
 import h5py
 import numpy as np
 
+from surgkit.core.errors import SurgkitError
+from surgkit.data.camera_model import CALIBRATION, read_geometry
 from surgkit.data.format import json_attr, read_attr
+from surgkit.data.image_codec import ENCODINGS, decode_depth_units, decode_image, sniff_encoding
+from surgkit.data.image_store import KINDS
 from surgkit.data.validate_report import Recorder
 
 # A box edge may sit exactly on the image border; allow float rounding only.
@@ -13,54 +18,223 @@ DEPTH_BLOCK = 64  # frames read at a time when scanning depth maps
 
 
 def check_images(rec: Recorder, eid: str, g: h5py.Group, n: int) -> dict[str, np.ndarray]:
-    """Check image streams; return camera -> (M, 2) valid sizes for the box checks."""
+    """Check every camera (v2 stills or video, or a v1 padded array); return camera -> (M, 2) image sizes
+    for the box and keypoint checks."""
     sizes: dict[str, np.ndarray] = {}
     if "images" not in g:
         return sizes
     for cam, ig in g["images"].items():
         base = f"images/{cam}"
-        if not isinstance(ig, h5py.Group) or "rgb" not in ig:
-            rec.fail(eid, f"{base}/rgb", "missing")
+        if not isinstance(ig, h5py.Group):
+            rec.fail(eid, base, "is not a group")
             continue
-        rgb = ig["rgb"]
-        if rgb.dtype != np.uint8 or rgb.ndim != 4 or rgb.shape[-1] != 3:
-            rec.fail(eid, f"{base}/rgb", f"must be uint8 (M, H, W, 3), is {rgb.dtype} {rgb.shape}")
+        kind = read_attr(ig.attrs.get("kind", ""))
+        if kind == "stills":
+            size = _stills(rec, eid, base, ig)
+        elif kind == "video":
+            size = _video(rec, eid, base, ig)
+        elif kind:
+            rec.fail(eid, f"{base}/kind", f"unknown kind {kind!r} (known: {list(KINDS)})")
             continue
-        m, h, w, _ = rgb.shape
+        elif "rgb" in ig:
+            size = _dense(rec, eid, base, ig)
+        else:
+            rec.fail(eid, f"{base}/rgb", "missing (and no 'kind' attribute of a version-2 camera)")
+            continue
+        if size is None:
+            continue
+        m = len(size)
         rec.report.images += m
-        if "frame_index" in ig:
-            fi = rec.read(ig["frame_index"], eid, f"{base}/frame_index")
-            if fi.shape != (m,) or fi.dtype.kind not in "iu":
-                rec.fail(eid, f"{base}/frame_index", f"must be ({m},) integers, is {fi.dtype} {fi.shape}")
-            else:
-                bad = (fi < -1) | (fi >= n)
-                if bad.any():
-                    i = int(np.argmax(bad))
-                    rec.fail(eid, f"{base}/frame_index", f"{int(bad.sum())} indices outside [-1, {n}), "
-                                                         f"first {int(fi[i])} at image {i}")
-        if "time_s" in ig:
-            ti = rec.read(ig["time_s"], eid, f"{base}/time_s")
-            if ti.shape != (m,):
-                rec.fail(eid, f"{base}/time_s", f"has shape {ti.shape}, expected ({m},)")
-            else:
-                rec.finite(eid, f"{base}/time_s", ti)
-        size = np.tile([h, w], (m, 1))
-        if "size_hw" in ig:
-            s = rec.read(ig["size_hw"], eid, f"{base}/size_hw")
-            if s.shape != (m, 2):
-                rec.fail(eid, f"{base}/size_hw", f"has shape {s.shape}, expected ({m}, 2)")
-            else:
-                bad = (s[:, 0] < 1) | (s[:, 0] > h) | (s[:, 1] < 1) | (s[:, 1] > w)
-                if bad.any():
-                    i = int(np.argmax(bad))
-                    rec.fail(eid, f"{base}/size_hw", f"{int(bad.sum())} sizes outside the stored {h}x{w} "
-                                                     f"frame, first {s[i].tolist()} at image {i}")
-                else:
-                    size = s
+        _index(rec, eid, base, ig, m, n)
         sizes[cam] = size
-        if "depth_m" in ig:
-            _depth(rec, eid, f"{base}/depth_m", ig["depth_m"], (m, h, w))
+        if CALIBRATION in ig:
+            _calibration(rec, eid, f"{base}/{CALIBRATION}", ig[CALIBRATION], size)
     return sizes
+
+
+def _index(rec: Recorder, eid: str, base: str, ig: h5py.Group, m: int, n: int) -> None:
+    if "frame_index" in ig:
+        fi = rec.read(ig["frame_index"], eid, f"{base}/frame_index")
+        if fi.shape != (m,) or fi.dtype.kind not in "iu":
+            rec.fail(eid, f"{base}/frame_index", f"must be ({m},) integers, is {fi.dtype} {fi.shape}")
+        else:
+            bad = (fi < -1) | (fi >= n)
+            if bad.any():
+                i = int(np.argmax(bad))
+                rec.fail(eid, f"{base}/frame_index", f"{int(bad.sum())} indices outside [-1, {n}), "
+                                                     f"first {int(fi[i])} at image {i}")
+    if "time_s" in ig:
+        ti = rec.read(ig["time_s"], eid, f"{base}/time_s")
+        if ti.shape != (m,):
+            rec.fail(eid, f"{base}/time_s", f"has shape {ti.shape}, expected ({m},)")
+        else:
+            rec.finite(eid, f"{base}/time_s", ti)
+    if "files" in ig and ig["files"].shape != (m,):
+        rec.fail(eid, f"{base}/files", f"has shape {ig['files'].shape}, expected ({m},)")
+
+
+def _size_hw(rec: Recorder, eid: str, base: str, ig: h5py.Group, m: int | None) -> np.ndarray | None:
+    if "size_hw" not in ig:
+        rec.fail(eid, f"{base}/size_hw", "missing")
+        return None
+    s = rec.read(ig["size_hw"], eid, f"{base}/size_hw")
+    if s.ndim != 2 or s.shape[1] != 2 or (m is not None and s.shape[0] != m) or s.dtype.kind not in "iu":
+        rec.fail(eid, f"{base}/size_hw", f"must be ({m if m is not None else 'M'}, 2) integers, is {s.dtype} {s.shape}")
+        return None
+    bad = (s < 1).any(axis=1)
+    if bad.any():
+        rec.fail(eid, f"{base}/size_hw", f"{int(bad.sum())} sizes below 1 px, first {s[int(np.argmax(bad))].tolist()}")
+        return None
+    return s.astype(np.int64)
+
+
+def _vlen_u8(rec: Recorder, eid: str, fld: str, d: object, m: int | None) -> bool:
+    if not isinstance(d, h5py.Dataset) or h5py.check_vlen_dtype(d.dtype) != np.dtype(np.uint8) or d.ndim != 1:
+        what = f"{d.dtype} {d.shape}" if isinstance(d, h5py.Dataset) else "not a dataset"
+        rec.fail(eid, fld, f"must be (M,) variable-length uint8 (one encoded image per entry), is {what}")
+        return False
+    if m is not None and d.shape[0] != m:
+        rec.fail(eid, fld, f"has {d.shape[0]} entries, size_hw has {m}")
+        return False
+    return True
+
+
+def _stills(rec: Recorder, eid: str, base: str, ig: h5py.Group) -> np.ndarray | None:
+    """Each entry decodes, to its size_hw, in the encoding it claims; depth likewise."""
+    if "encoded" not in ig:
+        rec.fail(eid, f"{base}/encoded", "missing")
+        return None
+    if not _vlen_u8(rec, eid, f"{base}/encoded", ig["encoded"], None):
+        return None
+    m = int(ig["encoded"].shape[0])
+    size = _size_hw(rec, eid, base, ig, m)
+    if size is None:
+        return None
+    if "encoding" not in ig or ig["encoding"].shape != (m,):
+        rec.fail(eid, f"{base}/encoding", f"missing or not ({m},) strings")
+        return None
+    encs = [read_attr(e) for e in rec.read(ig["encoding"], eid, f"{base}/encoding")]
+    unknown = [i for i, e in enumerate(encs) if e not in ENCODINGS]
+    if unknown:
+        rec.fail(eid, f"{base}/encoding", f"{len(unknown)} unknown encodings, first {encs[unknown[0]]!r} at image "
+                                          f"{unknown[0]} (known: {list(ENCODINGS)})")
+    bad: list[tuple[int, str]] = []
+    enc_ds = ig["encoded"]
+    for i in range(m):
+        data = rec.read(enc_ds, eid, f"{base}/encoded", i)
+        claimed = encs[i]
+        if sniff_encoding(data) != claimed and claimed in ENCODINGS:
+            bad.append((i, f"bytes are not {claimed} (they look like {sniff_encoding(data) or 'neither png nor jpeg'})"))
+            continue
+        try:
+            img = decode_image(data)
+        except SurgkitError:
+            bad.append((i, "does not decode"))
+            continue
+        if tuple(img.shape[:2]) != tuple(size[i]):
+            bad.append((i, f"decodes to {img.shape[1]}x{img.shape[0]} but size_hw says "
+                           f"{int(size[i, 1])}x{int(size[i, 0])} (WxH)"))
+    if bad:
+        rec.fail(eid, f"{base}/encoded", f"{len(bad)} of {m} images are bad, first image {bad[0][0]}: {bad[0][1]}")
+    if "depth" in ig:
+        _depth_v2(rec, eid, f"{base}/depth", ig["depth"], size)
+    return size
+
+
+def _depth_v2(rec: Recorder, eid: str, fld: str, d: h5py.Dataset, size: np.ndarray) -> None:
+    if not _vlen_u8(rec, eid, fld, d, len(size)):
+        return
+    unit = read_attr(d.attrs.get("depth_unit_m")) if "depth_unit_m" in d.attrs else None
+    if not isinstance(unit, (int, float)) or not (np.isfinite(unit) and unit > 0):
+        rec.fail(eid, f"{fld}.depth_unit_m", f"attribute missing or not a positive number of metres ({unit!r})")
+        return
+    dmax = read_attr(d.attrs.get("depth_max_m")) if "depth_max_m" in d.attrs else None
+    if not isinstance(dmax, (int, float)) or not np.isclose(dmax, 65535 * unit):
+        rec.fail(eid, f"{fld}.depth_max_m", f"attribute missing or not 65535 * depth_unit_m = {65535 * unit:g} "
+                                            f"({dmax!r})")
+    bad: list[tuple[int, str]] = []
+    for i in range(len(size)):
+        try:
+            q = decode_depth_units(rec.read(d, eid, fld, i))
+        except SurgkitError as e:
+            bad.append((i, e.args[0] if e.args else "does not decode"))
+            continue
+        if q.shape != tuple(size[i]):
+            bad.append((i, f"is {q.shape[1]}x{q.shape[0]} but the image is {int(size[i, 1])}x{int(size[i, 0])}"))
+    if bad:
+        rec.fail(eid, fld, f"{len(bad)} of {len(size)} depth maps are bad, first image {bad[0][0]}: {bad[0][1]}")
+
+
+def _video(rec: Recorder, eid: str, base: str, ig: h5py.Group) -> np.ndarray | None:
+    """The stored container and its per-frame tables; decoding is checked by the video module's tests."""
+    size = _size_hw(rec, eid, base, ig, None)
+    if size is None:
+        return None
+    m = len(size)
+    v = ig.get("video")
+    if not isinstance(v, h5py.Dataset) or v.dtype != np.uint8 or v.ndim != 1 or not v.shape[0]:
+        rec.fail(eid, f"{base}/video", "missing or not a non-empty (nbytes,) uint8 container")
+    for name, kinds in (("video_pts", "iu"), ("video_key", "bu")):
+        d = ig.get(name)
+        if not isinstance(d, h5py.Dataset) or d.shape != (m,) or d.dtype.kind not in kinds:
+            rec.fail(eid, f"{base}/{name}", f"missing or not ({m},) like size_hw")
+    if "time_base" not in ig.attrs and "video_pts" in ig and "time_base" not in ig["video_pts"].attrs:
+        rec.fail(eid, f"{base}/video_pts.time_base", "attribute missing (\"num/den\" seconds per pts unit)")
+    return size
+
+
+def _dense(rec: Recorder, eid: str, base: str, ig: h5py.Group) -> np.ndarray | None:
+    """Version 1: a padded (M, H, W, 3) array whose valid regions are size_hw."""
+    rgb = ig["rgb"]
+    if rgb.dtype != np.uint8 or rgb.ndim != 4 or rgb.shape[-1] != 3:
+        rec.fail(eid, f"{base}/rgb", f"must be uint8 (M, H, W, 3), is {rgb.dtype} {rgb.shape}")
+        return None
+    m, h, w, _ = rgb.shape
+    size = np.tile([h, w], (m, 1))
+    if "size_hw" in ig:
+        s = rec.read(ig["size_hw"], eid, f"{base}/size_hw")
+        if s.shape != (m, 2):
+            rec.fail(eid, f"{base}/size_hw", f"has shape {s.shape}, expected ({m}, 2)")
+        else:
+            bad = (s[:, 0] < 1) | (s[:, 0] > h) | (s[:, 1] < 1) | (s[:, 1] > w)
+            if bad.any():
+                i = int(np.argmax(bad))
+                rec.fail(eid, f"{base}/size_hw", f"{int(bad.sum())} sizes outside the stored {h}x{w} "
+                                                 f"frame, first {s[i].tolist()} at image {i}")
+            else:
+                size = s
+    if "depth_m" in ig:
+        _depth(rec, eid, f"{base}/depth_m", ig["depth_m"], (m, h, w))
+    return size
+
+
+def _calibration(rec: Recorder, eid: str, fld: str, c: object, size: np.ndarray) -> None:
+    """K finite with fx, fy > 0 and the principal point inside the image; distortion (5,); T rigid."""
+    if not isinstance(c, h5py.Group):
+        rec.fail(eid, fld, "is not a group")
+        return
+    for name, shape in (("K", (3, 3)), ("distortion", (5,)), ("T_frame_camera", (4, 4))):
+        if name not in c:
+            if name != "T_frame_camera":
+                rec.fail(eid, f"{fld}/{name}", "missing")
+                return
+            continue
+        d = c[name]
+        if not isinstance(d, h5py.Dataset) or d.shape != shape or d.dtype.kind != "f":
+            rec.fail(eid, f"{fld}/{name}", f"must be {shape} float, is "
+                                           f"{(d.dtype, d.shape) if isinstance(d, h5py.Dataset) else 'not a dataset'}")
+            return
+    for k in ("width_px", "height_px"):
+        if k not in c.attrs:
+            rec.fail(eid, f"{fld}.{k}", "attribute missing")
+            return
+    geom = read_geometry(c.parent)
+    for name, msg in geom.problems():  # type: ignore[union-attr]
+        rec.fail(eid, f"{fld}/{name}" if name in ("K", "distortion", "T_frame_camera") else f"{fld}.{name}", msg)
+    wh = (geom.height_px, geom.width_px)  # type: ignore[union-attr]
+    if len(size) and not (size == wh).all(axis=1).any():
+        rec.fail(eid, f"{fld}.width_px", f"calibration is for {wh[1]}x{wh[0]} but no image has that size "
+                                         f"(first image {int(size[0, 1])}x{int(size[0, 0])})")
 
 
 def _depth(rec: Recorder, eid: str, fld: str, d: h5py.Dataset, shape: tuple[int, int, int]) -> None:
