@@ -68,6 +68,7 @@ def _mount() -> None:
     g["data"].command("validate")(data_cmds.validate_cmd)
     g["data"].command("split")(data_cmds.split_cmd)
     g["data"].command("merge")(data_cmds.merge_cmd)
+    g["data"].command("upgrade")(data_cmds.upgrade_cmd)
     g["data"].command("preview")(data_preview.data_preview)
     g["data"].command("export-coco")(data_coco.export_coco_cmd)
     g["bench"].command("ingest")(bench_ingest.ingest_cmd)

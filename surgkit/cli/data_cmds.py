@@ -14,7 +14,8 @@ def info_cmd(
     as_json: bool = typer.Option(False, "--json", help="Print the summary as JSON on stdout (for pipelines)."),
     json_out: Optional[Path] = typer.Option(None, "--json-out", help="Also write the JSON summary to this file."),
 ) -> None:
-    """Print the tree, episodes, frames, durations, rates, label counts, stream ranges, images and splits."""
+    """Print the tree, episodes, frames, durations, rates, label counts, stream ranges, cameras (kind, encoding,
+    sizes, K) and splits."""
     from surgkit.data.info import info, render
     from surgkit.cli._common import write_json
 
@@ -27,6 +28,19 @@ def info_cmd(
         render(d)
 
 
+def upgrade_cmd(
+    file: Path = typer.Argument(..., help="A surgkit HDF5 file of format version 1."),
+    output: Path = typer.Option(..., "-o", "--output", help="The version-2 file to write."),
+    force: bool = typer.Option(False, "--force", help="Overwrite the output if it exists."),
+) -> None:
+    """Convert a version-1 file to format version 2 (each padded frame's valid region stored as PNG, depth as 16-bit PNG)."""
+    from surgkit.data.upgrade import upgrade_file
+
+    r = upgrade_file(file, output, force=force)
+    typer.echo(f"wrote {r['output']}: format version 2, {r['episodes']} episodes, {r['cameras']} cameras, "
+               f"{r['images']} images ({r['input_bytes'] / 1e6:.1f} MB -> {r['output_bytes'] / 1e6:.1f} MB)")
+
+
 def validate_cmd(
     file: Path = typer.Argument(..., help="A surgkit HDF5 file."),
     rate_tol: float = typer.Option(0.05, "--rate-tol",
@@ -35,7 +49,7 @@ def validate_cmd(
                                        help="Allowed fraction of time steps more than half a period off nominal."),
     json_out: Optional[Path] = typer.Option(None, "--json-out", help="Also write the report as JSON to this file."),
 ) -> None:
-    """Check a file against format v1. Exit 0 when it passes, 1 with a report when a check fails, 2 if unreadable."""
+    """Check a file against the format (version 2, or 1). Exit 0 when it passes, 1 with a report when a check fails, 2 if unreadable."""
     from surgkit.data.validate import validate_file
     from surgkit.cli._common import write_json
 
