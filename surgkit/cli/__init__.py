@@ -13,6 +13,7 @@ import typer
 from surgkit import __version__
 from surgkit.cli import (bench_ingest, bench_video, data_cmds, data_preview, ingest_dvrk, ingest_tables,
                          ingest_video)
+from surgkit.cli import bench_images
 from surgkit.cli import data_coco
 from surgkit.cli._common import run_cli
 from surgkit.cli.eval import register as register_eval
@@ -73,6 +74,7 @@ def _mount() -> None:
     g["data"].command("export-coco")(data_coco.export_coco_cmd)
     g["bench"].command("ingest")(bench_ingest.ingest_cmd)
     g["bench"].command("video")(bench_video.bench_video_cmd)
+    g["bench"].command("images")(bench_images.bench_images_cmd)
     for system in registry.systems():
         if system.cli:
             importlib.import_module(system.cli).register(g)
