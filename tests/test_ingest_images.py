@@ -9,7 +9,7 @@ import numpy as np
 import pytest
 from conftest import run_cli
 
-from surgkit.data.format import open_file
+from surgkit.data.format import SurgFile, open_file
 
 # name -> (height, width, extension); different sizes exercise the padding
 IMAGES = {"a_small": (30, 40, ".png"), "b_tall": (60, 50, ".png"), "c_wide": (45, 70, ".jpg")}
@@ -79,23 +79,33 @@ def _stored(out: Path):
     return f.load_episode("images")
 
 
-def _check_frames(ep, rgbs):
-    im = ep.images["main"]
+def _imread_rgb(path: Path) -> np.ndarray:
+    import cv2
+
+    return cv2.cvtColor(cv2.imread(str(path)), cv2.COLOR_BGR2RGB)
+
+
+def _check_frames(out: Path, folder: Path, rgbs):
+    """Each image is stored as its file's bytes, at its own size, and decodes like cv2.imread."""
+    f = SurgFile(out)
     names = sorted(f"{s}{e}" for s, (_, _, e) in IMAGES.items())
-    assert im.files == names
-    hmax = max(h for h, _, _ in IMAGES.values())
-    wmax = max(w for _, w, _ in IMAGES.values())
-    assert im.rgb.shape == (3, hmax, wmax, 3) and im.rgb.dtype == np.uint8
+    ep = f.load_episode("images")
+    im = ep.images["main"]
+    assert im.files == names and im.kind == "stills" and f.n_images("images", "main") == 3
     for i, fname in enumerate(names):
         stem = fname.rsplit(".", 1)[0]
         h, w, ext = IMAGES[stem]
-        assert tuple(im.size_hw[i]) == (h, w)
-        got = im.rgb[i, :h, :w]
+        assert tuple(f.image_sizes("images", "main")[i]) == (h, w)
+        data, enc = f.image_bytes("images", "main", i)
+        assert data == (folder / fname).read_bytes() and enc == {".png": "png", ".jpg": "jpeg"}[ext]
+        got = f.image("images", "main", i)
+        assert got.shape == (h, w, 3) and got.dtype == np.uint8
+        np.testing.assert_array_equal(got, _imread_rgb(folder / fname))
+        np.testing.assert_array_equal(im.rgb[i], got)
         if ext == ".png":
             np.testing.assert_array_equal(got, rgbs[stem])  # lossless: exact, and in RGB order
         else:
             assert np.abs(got[:, : w // 2 - 2].astype(int) - [255, 0, 0]).max() < 40  # red stays red
-        assert not im.rgb[i, h:].any() and not im.rgb[i, :, w:].any()  # zero padding
 
 
 def _expected_boxes(classes):
@@ -114,7 +124,7 @@ def test_voc_folder(tmp_path):
     code, stdout, stderr = run_cli("ingest", "images", tmp_path / "imgs", "--labels", "voc", "-o", out)
     assert code == 0, stderr
     ep = _stored(out)
-    _check_frames(ep, rgbs)
+    _check_frames(out, tmp_path / "imgs", rgbs)
     a = ep.annotations
     assert a.class_names == ["tool", "needle"]  # in order of appearance
     exp = _expected_boxes(a.class_names)
@@ -137,7 +147,11 @@ def test_coco_and_resize(tmp_path):
     assert code == 0, stderr
     ep = _stored(out)
     im, a = ep.images["main"], ep.annotations
-    assert im.rgb.shape == (3, 16, 32, 3) and (im.size_hw == [16, 32]).all()
+    assert len(im.rgb) == 3 and all(r.shape == (16, 32, 3) for r in im.rgb) and (im.size_hw == [16, 32]).all()
+    assert im.attrs["layout"] == "resized" and im.encoding == ["png"] * 3
+    with SurgFile(out) as f:
+        src = f.camera_group("images", "main")["source_size_hw"][()].tolist()
+    assert src == [[h, w] for h, w, _ in (IMAGES[n] for n in sorted(IMAGES))]
     assert a.class_names == ["needle", "tool"]  # COCO category id order: 3, 7
     names = sorted(f"{s}{e}" for s, (_, _, e) in IMAGES.items())
     for k, (frame, cls, box) in enumerate(_expected_boxes(a.class_names)):
@@ -146,7 +160,8 @@ def test_coco_and_resize(tmp_path):
         assert a.boxes_frame[k] == frame and a.boxes_class[k] == cls
         np.testing.assert_allclose(a.boxes_xyxy_px[k], np.array(box) * scale, rtol=1e-6)
     # the left half of every picture is red, whatever its size
-    assert (im.rgb[:, :, :12, 0] > 200).all() and (im.rgb[:, :, :12, 1:] < 60).all()
+    rgb = np.stack(list(im.rgb))
+    assert (rgb[:, :, :12, 0] > 200).all() and (rgb[:, :, :12, 1:] < 60).all()
 
 
 def test_keypoints_and_depth(tmp_path):
@@ -172,9 +187,18 @@ def test_keypoints_and_depth(tmp_path):
     assert a.keypoints_px.shape == (3, 2, 2)
     np.testing.assert_allclose(a.keypoints_px[0], [[1.5, 2.0], [39, 29]])
     np.testing.assert_array_equal(a.keypoints_visible, [[2, 0], [2, 0], [0, 0]])  # 0/1 -> absent/visible
-    np.testing.assert_allclose(im.depth_m[0, :30, :40], mm / 1000.0, rtol=1e-6)  # mm -> m
-    np.testing.assert_allclose(im.depth_m[1, :60, :50], 0.25)
-    assert not im.depth_m[0, 30:].any()
+    np.testing.assert_allclose(im.depth_m[0], mm / 1000.0, rtol=1e-6)  # mm -> m, exact in 0.1 mm units
+    np.testing.assert_allclose(im.depth_m[1], 0.25)
+    lin = np.linspace(0, 1, 45 * 70, dtype=np.float32).reshape(45, 70)
+    assert np.abs(im.depth_m[2] - lin).max() <= 0.5e-4 + 1e-7  # stored to the nearest 0.1 mm
+    with SurgFile(out) as f:
+        d = f.camera_group("images", "main")["depth"]
+        assert d.attrs["depth_unit_m"] == 1e-4 and d.attrs["depth_max_m"] == pytest.approx(6.5535)
+    # a depth beyond what 16 bits of 0.1 mm hold is refused, not clipped
+    np.save(dd / "b_tall.npy", np.full((60, 50), 7.0, dtype=np.float32))
+    _refused(["ingest", "images", tmp_path / "imgs", "--labels", "keypoints", "--ann", kp, "--depth-dir", dd,
+              "-o", tmp_path / "kp2.h5"], tmp_path / "kp2.h5", "b_tall.npy", "6.5535 m")
+    np.save(dd / "b_tall.npy", np.full((60, 50), 0.25, dtype=np.float32))
     # negative depth and a depth map of the wrong size are refused
     np.save(dd / "c_wide.npy", np.full((45, 70), -0.1, dtype=np.float32))
     _refused(["ingest", "images", tmp_path / "imgs", "--labels", "keypoints", "--ann", kp, "--depth-dir", dd,
@@ -242,7 +266,61 @@ def test_bad_input(tmp_path):
     code, _, stderr = run_cli("ingest", "images", imgs, "--labels", "voc", "-o", out)
     assert code == 2 and "--force" in stderr and out.read_bytes() == b"old"
     assert run_cli("ingest", "images", imgs, "--labels", "voc", "-o", out, "--force")[0] == 0
-    assert _stored(out).images["main"].rgb.shape[0] == 3
+    assert len(_stored(out).images["main"].rgb) == 3
+
+
+def _png_header(w: int, h: int) -> bytes:
+    """A PNG that declares w x h pixels and holds none (a decompression bomb's header)."""
+    import struct
+    import zlib
+
+    def chunk(kind: bytes, body: bytes) -> bytes:
+        return struct.pack(">I", len(body)) + kind + body + struct.pack(">I", zlib.crc32(kind + body))
+
+    return b"\x89PNG\r\n\x1a\n" + chunk(b"IHDR", struct.pack(">IIBBBBB", w, h, 8, 2, 0, 0, 0)) + chunk(b"IEND", b"")
+
+
+def test_refuses_bombs_and_links_out_of_the_folder(tmp_path):
+    imgs = tmp_path / "imgs"
+    write_images(imgs)
+    out = tmp_path / "o.h5"
+    (imgs / "z_bomb.png").write_bytes(_png_header(20000, 20000))
+    _refused(["ingest", "images", imgs, "--labels", "none", "-o", out], out, "z_bomb.png", "20000x20000",
+             "decompression bomb")
+    (imgs / "z_bomb.png").unlink()
+    outside = tmp_path / "elsewhere.png"
+    (imgs / "a_small.png").rename(outside)
+    (imgs / "a_small.png").symlink_to(outside)
+    _refused(["ingest", "images", imgs, "--labels", "none", "-o", out], out, "a_small.png", "outside the folder")
+    (imgs / "a_small.png").unlink()
+    (imgs / "a_small.png").symlink_to(imgs / "b_tall.png")  # a link inside the folder is fine
+    assert run_cli("ingest", "images", imgs, "--labels", "none", "-o", out)[0] == 0
+
+
+def test_other_formats_as_png_and_exif_orientation(tmp_path):
+    import cv2
+    from PIL import Image
+
+    imgs = tmp_path / "imgs"
+    imgs.mkdir()
+    rgb = make_rgb(20, 30, 5)
+    assert cv2.imwrite(str(imgs / "a.bmp"), rgb[:, :, ::-1])
+    exif = Image.Exif()
+    exif[0x0112] = 6  # "rotate 90 degrees clockwise to display": OpenCV applies it when decoding
+    Image.fromarray(rgb).save(imgs / "b.jpg", exif=exif.tobytes(), quality=90)
+    out = tmp_path / "o.h5"
+    code, stdout, stderr = run_cli("ingest", "images", imgs, "--labels", "none", "-o", out)
+    assert code == 0, stderr
+    assert "(1 jpeg, 1 png)" in stdout
+    f = SurgFile(out)
+    assert f.image_bytes("images", "main", 0)[1] == "png"
+    np.testing.assert_array_equal(f.image("images", "main", 0), rgb)  # BMP -> PNG, losslessly
+    assert f.image_bytes("images", "main", 1)[0] == (imgs / "b.jpg").read_bytes()
+    assert f.image_sizes("images", "main").tolist() == [[20, 30], [30, 20]]
+    np.testing.assert_array_equal(f.image("images", "main", 1), _imread_rgb(imgs / "b.jpg"))
+    from surgkit.data.validate import validate_file
+
+    assert validate_file(out).ok
 
 
 def test_real_voc_raccoon(realdata, tmp_path):
@@ -252,14 +330,17 @@ def test_real_voc_raccoon(realdata, tmp_path):
     out = tmp_path / "raccoon.h5"
     code, stdout, stderr = run_cli("ingest", "images", root / "images", "--labels", "voc", "-o", out)
     assert code == 0, stderr
-    n_img = len(list((root / "images").glob("*.jpg")))
+    files = sorted((root / "images").glob("*.jpg"))
     n_obj = sum(len(re.findall(r"<object>", p.read_text())) for p in (root / "annotations").glob("*.xml"))
     f = open_file(out)
-    g = f.group("images")
-    assert g["images/main/rgb"].shape[0] == n_img == 60
-    assert g["annotations/boxes_xyxy_px"].shape == (n_obj, 4)
-    chunks = g["images/main/rgb"].chunks
-    assert chunks[0] == 1 and g["images/main/rgb"].compression == "gzip"
+    assert f.n_images("images", "main") == len(files) == 60
+    assert f.group("images")["annotations/boxes_xyxy_px"].shape == (n_obj, 4)
+    folder_bytes = sum(p.stat().st_size for p in files)
+    assert out.stat().st_size <= 1.1 * folder_bytes, (out.stat().st_size, folder_bytes)
+    for i, p in enumerate(files):
+        assert f.image_bytes("images", "main", i)[0] == p.read_bytes()
+    for i in (0, 17, 59):  # decoding all 60 is the measurement; three keep the test short
+        np.testing.assert_array_equal(f.image("images", "main", i), _imread_rgb(files[i]))
     validate = pytest.importorskip("surgkit.data.validate")
     report = validate.validate_file(out)
     assert report.ok, report.format()

@@ -53,13 +53,13 @@ def images(
     out: Path = typer.Option(..., "-o", "--out", help="Output surgkit HDF5 file."),
     ann: Optional[Path] = typer.Option(None, "--ann", help="COCO JSON, VOC XML folder, or keypoint CSV (defaults: FOLDER/annotations.json, XMLs beside the images or in ../Annotations, FOLDER/keypoints.csv)."),
     depth_dir: Optional[Path] = typer.Option(None, "--depth-dir", help="Folder of depth maps matched by file stem: 16-bit PNG in mm or .npy in m."),
-    size: Optional[str] = typer.Option(None, "--size", help="Resize every image to WxH (boxes and keypoints scaled); default pads to the largest size."),
+    size: Optional[str] = typer.Option(None, "--size", help="Resize every image to WxH and store it as PNG (boxes and keypoints scaled); default keeps each file's bytes and size."),
     classes: Optional[str] = typer.Option(None, "--classes", help="Comma-separated class names; any other class is an error (default: classes as found)."),
     episode: str = typer.Option("images", "--episode", help="Episode id."),
     allow_nan: bool = typer.Option(False, "--allow-nan", help="Accept NaN keypoints (unlabelled) and non-finite depth (stored as 0)."),
     force: bool = typer.Option(False, "--force", help="Overwrite an existing output file."),
 ) -> None:
-    """Read a labelled image folder (stored as RGB) with boxes or keypoints and optional depth."""
+    """Read a labelled image folder with boxes or keypoints and optional depth; JPEG/PNG files are stored byte-identical, image by image."""
     from surgkit.data.readers.images import ingest_images
 
     cls = [c.strip() for c in classes.split(",") if c.strip()] if classes else None
@@ -67,6 +67,8 @@ def images(
                       classes=cls, episode_id=episode, allow_nan=allow_nan)
     h, w = r["stored_hw"]
     extra = f", {r['keypoints_labelled']} labelled keypoints" if r["keypoints_labelled"] else ""
-    typer.echo(f"{r['id']}: {r['images']} images stored at {w}x{h}, {r['boxes']} boxes, "
+    sizes = f"at {w}x{h}" if r["sizes"] == 1 else f"at their own sizes ({r['sizes']} sizes, up to {w}x{h})"
+    enc = ", ".join(f"{n} {k}" for k, n in r["encodings"].items())
+    typer.echo(f"{r['id']}: {r['images']} images ({enc}) stored {sizes}, {r['boxes']} boxes, "
                f"classes {r['classes']}{extra}{', with depth' if r['depth'] else ''}")
     typer.echo(f"wrote {out}")

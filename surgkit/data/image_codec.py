@@ -66,7 +66,8 @@ def header_size_hw(src: Any, where: Any = None, max_pixels: int = MAX_IMAGE_PIXE
             try:
                 with Image.open(fh) as im:
                     w, h = im.size
-                    orient = im.getexif().get(0x0112, 1)
+                    # PNG's getexif() decodes the whole image to look for a late eXIf chunk: skip it
+                    orient = (im.getexif().get(0x0112, 1) if im.format != "PNG" and w * h <= max_pixels else 1)
             finally:
                 Image.MAX_IMAGE_PIXELS = saved
     except (OSError, ValueError, SyntaxError, Image.DecompressionBombError) as e:

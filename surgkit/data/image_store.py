@@ -80,12 +80,13 @@ class ImageWriter:
 
     def add(self, *, data: bytes | None = None, rgb: np.ndarray | None = None, size_hw: Sequence[int] | None = None,
             depth_m: np.ndarray | None = None, file: str | None = None, frame_index: int = -1,
-            time_s: float | None = None, where: Any = None) -> int:
+            time_s: float | None = None, where: Any = None, depth_where: Any = None) -> int:
         """Add one image: its encoded PNG/JPEG ``data`` (stored as given), or ``rgb`` pixels (encoded).
 
         :param size_hw: the image's (height, width) when the caller already read it from the header.
         :param depth_m: (H, W) depth in metres for this image (given for all images or none).
         :param where: the source file, named in errors.
+        :param depth_where: the depth map's source file, named in depth errors (default ``where``).
         :returns: the image's index.
         """
         where = where if where is not None else file
@@ -112,7 +113,8 @@ class ImageWriter:
                     raise SurgkitError("depth given for this image but not for the earlier ones", path=where)
                 self.depth = self.g.create_dataset("depth", shape=(0,), maxshape=(None,), dtype=_VLEN_U8,
                                                    chunks=(self.chunk,))
-            self._append(self.depth, np.frombuffer(encode_depth(d, self.unit, where), dtype=np.uint8))
+            dw = depth_where if depth_where is not None else where
+            self._append(self.depth, np.frombuffer(encode_depth(d, self.unit, dw), dtype=np.uint8))
         elif self.depth is not None:
             raise SurgkitError("no depth given for this image but for the earlier ones", path=where)
         self._append(self.enc, buf)
