@@ -129,6 +129,16 @@ def _timeline(cv2, codes: np.ndarray, width: int, height: int = 8) -> np.ndarray
     return strip
 
 
+class _Frames:
+    """``frames[j]``: frame j of one camera as RGB, read through :meth:`SurgFile.image`."""
+
+    def __init__(self, f: SurgFile, episode: str, camera: str):
+        self.f, self.episode, self.camera = f, episode, camera
+
+    def __getitem__(self, j: int) -> np.ndarray:
+        return self.f.image(self.episode, self.camera, int(j))
+
+
 class _Renderer:
     def __init__(self, f: SurgFile, episode: str, camera: str | None):
         self.cv2 = cv2 = import_cv2()
@@ -155,8 +165,9 @@ class _Renderer:
         self.kin_rate = rate if rate > 0 else 30.0
         if camera is not None:
             ig = g["images"][camera]
-            self.rgb = ig["rgb"]
-            self.n = int(self.rgb.shape[0])
+            # any camera layout (stills, video, version 1), decoded one frame at a time
+            self.rgb = _Frames(f, episode, camera)
+            self.n = f.n_images(episode, camera)
             self.frame_index = ig["frame_index"][()] if "frame_index" in ig else np.full(self.n, -1)
             if "time_s" in ig:
                 self.t = ig["time_s"][()]
@@ -166,7 +177,7 @@ class _Renderer:
             if not fps > 0 and self.n > 1 and np.isfinite(self.t).all():
                 fps = 1.0 / float(np.median(np.diff(self.t)))
             self.fps = fps if fps > 0 else self.kin_rate
-            h, w = self.rgb.shape[1:3]
+            h, w = (int(v) for v in f.image_sizes(episode, camera)[0]) if self.n else (480, 640)
         else:
             if not self.tips:
                 raise SurgkitError(f"episode {episode!r} has neither video nor tip streams "
