@@ -51,16 +51,12 @@ def pick_episode(f: SurgFile, episode: str | None, what: str = "image") -> str:
 
 def episode_annotations(f: SurgFile, eid: str):
     """The episode's :class:`~surgkit.data.episode.Annotations`, or None."""
-    reader = getattr(f, "annotations", None)
-    if callable(reader):
-        return reader(eid)
-    return f.load_episode(eid, images=False).annotations
+    return f.annotations(eid)
 
 
 def annotated_camera(f: SurgFile, eid: str, ann=None) -> str:
     """The camera the episode's annotations refer to (else its first camera)."""
-    g = f.group(eid)
-    cams = list(g["images"].keys()) if "images" in g else []
+    cams = f.cameras(eid)
     cam = ann.camera if ann is not None else (cams[0] if cams else None)
     if cam is None or cam not in cams:
         raise SurgkitError(f"episode {eid!r} has no images of camera {cam!r} (cameras: {cams})", path=f.path,
@@ -70,18 +66,12 @@ def annotated_camera(f: SurgFile, eid: str, ann=None) -> str:
 
 def image_sizes(f: SurgFile, eid: str, cam: str) -> np.ndarray:
     """(M, 2) native (height, width) of every image of ``cam``."""
-    reader = getattr(f, "image_sizes", None)
-    if callable(reader):
-        return np.asarray(reader(eid, cam)).reshape(-1, 2)
-    ig = f.group(eid)["images"][cam]
-    if "size_hw" not in ig:
-        raise SurgkitError("images have no size_hw", path=f.path, field=f"episodes/{eid}/images/{cam}/size_hw")
-    return np.asarray(ig["size_hw"][()]).reshape(-1, 2)
+    return np.asarray(f.image_sizes(eid, cam)).reshape(-1, 2)
 
 
 def image_files(f: SurgFile, eid: str, cam: str, m: int) -> list[str]:
     """Source file name of each of the ``m`` images (``<index:06d>.png`` where none is stored)."""
-    ig = f.group(eid)["images"][cam]
+    ig = f.camera_group(eid, cam)
     if "files" in ig and len(ig["files"]) == m:
         return [str(read_attr(s)) for s in ig["files"][()]]
     return [f"{i:06d}.png" for i in range(m)]

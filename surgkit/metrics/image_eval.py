@@ -132,27 +132,6 @@ def _fmt(v: float | None) -> str:
     return "n/a" if v is None else f"{v:.3f}"
 
 
-def _depth_reader(f: SurgFile, eid: str, cam: str):
-    """``i -> (H, W) float32 metres | None`` for the camera's depth maps, or None when it has none."""
-    reader = getattr(f, "depth", None)
-    if callable(reader):
-        return lambda i: reader(eid, cam, i)
-    ig = f.group(eid)["images"][cam]
-    if "depth_m" not in ig:  # a version-1 file: dense float32 depth, padded like its frames
-        return None
-    sizes = image_sizes(f, eid, cam)
-    return lambda i: ig["depth_m"][i][: int(sizes[i, 0]), : int(sizes[i, 1])]
-
-
-def _geometry(f: SurgFile, eid: str, cam: str):
-    reader = getattr(f, "camera_geometry", None)
-    if callable(reader):
-        return reader(eid, cam)
-    from surgkit.data.camera_model import read_geometry
-
-    return read_geometry(f.group(eid)["images"][cam])
-
-
 def _depth_at(depth: np.ndarray, u: float, v: float) -> float:
     """Depth of the pixel holding continuous point (u, v) (pixel i spans [i, i+1)); NaN if none."""
     if not (np.isfinite(u) and np.isfinite(v)):
@@ -173,18 +152,17 @@ def lift_keypoints(f: SurgFile, eid: str, cam: str, gt_xy: np.ndarray, lab: np.n
 
     :returns: ``(gt_xyz (N, 3), pred_xyz (N, 3) with NaN rows)``, or None without depth or K.
     """
-    geom = _geometry(f, eid, cam)
-    depth_of = _depth_reader(f, eid, cam)
-    if geom is None or depth_of is None:
+    geom = f.camera_geometry(eid, cam)
+    if geom is None:
         return None
     sizes = image_sizes(f, eid, cam)
     gts, preds = [], []
     for i in images:
         if not lab[i].any() or tuple(sizes[i]) != (geom.height_px, geom.width_px):
             continue
-        depth = depth_of(int(i))
+        depth = f.depth(eid, cam, int(i))
         if depth is None:
-            continue
+            return None  # the camera has no depth maps
         for j in np.flatnonzero(lab[i]):
             zg = _depth_at(depth, *gt_xy[i, j])
             if np.isnan(zg):
