@@ -115,3 +115,22 @@ def test_camera_geometry_distortion_matches_opencv():
     np.testing.assert_allclose(g.backproject(ref[:, 0], ref[:, 1], pts[:, 2]), pts, atol=1e-6)
     assert g.problems() == []
     assert CameraGeometry(640, 480, [[500, 0, 700], [0, 500, 240], [0, 0, 1]]).problems()[0][0] == "K"
+
+
+def test_upgrade_a_merge_of_both_versions(tmp_path):
+    p1, images, _ = _v1_file(tmp_path)
+    rng = np.random.default_rng(9)
+    v2 = write_file(tmp_path / "v2in.h5", [Episode(
+        id="new", time_s=np.arange(3) / 10.0, attrs={"user": "2", "trial": "1", "source_file": "y", "rate_hz": 10.0},
+        images={"left": ImageStream(rgb=rng.integers(0, 256, (1, 5, 6, 3), dtype=np.uint8))})], "test")
+    merged = tmp_path / "m.h5"
+    assert run_cli("data", "merge", p1, v2, "-o", merged)[0] == 0
+    f = SurgFile(merged)
+    assert f.camera_kind("ep", "left") == "dense" and f.camera_kind("new", "left") == "stills"
+    np.testing.assert_array_equal(f.image("ep", "left", 2), images[2])  # read by layout, not by version
+    out = tmp_path / "m2.h5"
+    assert run_cli("data", "upgrade", merged, "-o", out)[0] == 0
+    g = SurgFile(out)
+    assert g.camera_kind("ep", "left") == "stills" and g.camera_kind("new", "left") == "stills"
+    np.testing.assert_array_equal(g.image("ep", "left", 2), images[2])
+    assert g.image_bytes("new", "left", 0) == f.image_bytes("new", "left", 0)

@@ -50,12 +50,23 @@ def _upgrade_camera(src: h5py.Group, ep_dst: h5py.Group, cam: str, where: str) -
     return m
 
 
+def _has_dense(h5: h5py.File) -> bool:
+    for g in h5["episodes"].values():
+        if isinstance(g, h5py.Group) and isinstance(g.get("images"), h5py.Group):
+            if any(isinstance(ig, h5py.Group) and camera_kind(ig) == DENSE for ig in g["images"].values()):
+                return True
+    return False
+
+
 def upgrade_file(path: str | Path, out: str | Path, *, force: bool = False) -> dict[str, Any]:
     """Convert the version-1 file ``path`` to a version-2 file ``out``.
 
     :param force: replace an existing ``out``.
     :returns: counts (``episodes``, ``cameras``, ``images``) and both file sizes in bytes.
-    :raises SurgkitError: when ``path`` is not a version-1 surgkit file, or ``out`` exists.
+    A version-2 file that still holds version-1 cameras (a merge of both versions) is
+    upgraded too; one without any is refused.
+
+    :raises SurgkitError: when ``path`` has nothing to upgrade or is not a surgkit file, or ``out`` exists.
     """
     path, out = Path(path), Path(out)
     check_output(out, force)
@@ -65,17 +76,18 @@ def upgrade_file(path: str | Path, out: str | Path, *, force: bool = False) -> d
         if v is None or "episodes" not in src:
             raise SurgkitError("not a surgkit file (no format_version attribute or /episodes)", path=path,
                                field="format_version")
-        if v == FORMAT_VERSION:
+        # a merge of version-1 and version-2 files says version 2 but may hold version-1 cameras
+        if v == FORMAT_VERSION and not _has_dense(src):
             raise SurgkitError(f"already format version {FORMAT_VERSION}; nothing to upgrade", path=path,
                                field="format_version")
-        if v != 1:
+        if v not in (1, FORMAT_VERSION):
             raise SurgkitError(f"format_version {v} cannot be upgraded (only version 1)", path=path,
                                field="format_version")
         with atomic_path(out, force=force) as tmp, h5py.File(tmp, "w") as dst:
             for k, val in src.attrs.items():
                 dst.attrs[k] = val
             dst.attrs["format_version"] = FORMAT_VERSION
-            dst.attrs["upgraded_from"] = f"format_version 1: {path.name}"
+            dst.attrs["upgraded_from"] = f"format_version {v}: {path.name}"
             dst.attrs["upgraded_utc"] = _dt.datetime.now(_dt.timezone.utc).isoformat(timespec="seconds")
             for name, obj in src.items():
                 if name != "episodes":
