@@ -25,9 +25,8 @@ import numpy as np
 from surgkit.core.errors import SurgkitError
 from surgkit.data.camera_model import CameraGeometry, read_geometry, write_geometry
 from surgkit.data.h5io import STR_DTYPE, read_attr
-from surgkit.data.image_codec import (DEFAULT_JPEG_QUALITY, DEPTH_MAX_M, DEPTH_UNIT_M, ENCODINGS,  # noqa: F401
-                                      MAX_IMAGE_PIXELS, decode_depth, decode_image, encode_depth, encode_image,
-                                      header_size_hw, sniff_encoding)
+from surgkit.data.image_codec import (DEFAULT_JPEG_QUALITY, DEPTH_UNIT_M, ENCODINGS, decode_depth, decode_image,
+                                      encode_depth, encode_image, header_size_hw, sniff_encoding)
 
 KINDS = ("stills", "video")
 DENSE = "dense"  # version 1's padded (M, H, W, 3) array
