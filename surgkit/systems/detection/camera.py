@@ -81,6 +81,7 @@ class SceneCamera:
                                f"({e.__class__.__name__}: {e}); try MUJOCO_GL=osmesa") from None
         self.option = mujoco.MjvOption()  # default groups: world, arm, objects; not the chessboard
         self.option.geomgroup[GROUP_BOARD] = 0
+        self._overview = None
         self.board_option = mujoco.MjvOption()
         for g in range(len(self.board_option.geomgroup)):
             self.board_option.geomgroup[g] = int(g == GROUP_BOARD)
@@ -166,6 +167,17 @@ class SceneCamera:
 
     def close(self) -> None:
         self.renderer.close()
+        if self._overview is not None:
+            self._overview.close()
+
+    def overview(self, width: int = 640, height: int = 480) -> np.ndarray:
+        """(H, W, 3) uint8 view of the whole scene from the fixed ``overview`` camera (for people)."""
+        if self._overview is None or (self._overview.width, self._overview.height) != (width, height):
+            if self._overview is not None:
+                self._overview.close()
+            self._overview = self._mj.Renderer(self.scene.model, height=height, width=width)
+        self._overview.update_scene(self.scene.data, camera="overview", scene_option=self.option)
+        return self._overview.render().copy()
 
     def __enter__(self) -> "SceneCamera":
         return self

@@ -122,7 +122,7 @@ def build_xml(cfg: ConveyorConfig | None = None, arm: Scara | None = None) -> st
     bx, bw, bl, bt = cfg.belt_x_m, cfg.belt_width_m, cfg.belt_length_m, cfg.belt_top_m
     bodies, welds = _objects_xml(cfg)
     n_sq = cfg.board_squares
-    off = max(640, cfg.width_px), max(480, cfg.height_px)
+    off = max(1280, cfg.width_px), max(960, cfg.height_px)  # room for overview stills and videos
     return f"""<mujoco model="surgkit_conveyor">
   <compiler angle="radian"/>
   <option timestep="{cfg.timestep_s:.9g}" integrator="implicitfast" cone="elliptic" impratio="5"/>
@@ -159,6 +159,8 @@ def build_xml(cfg: ConveyorConfig | None = None, arm: Scara | None = None) -> st
     <light name="key" directional="true" pos="0.45 0 2" dir="0 0 -1" diffuse="0.55 0.55 0.55" specular="0.1 0.1 0.1"/>
     <light name="fill" pos="0.8 0.6 1.2" dir="-0.3 -0.4 -1" diffuse="0.25 0.25 0.25" specular="0 0 0" attenuation="1 0 0"/>
     <geom name="floor" type="plane" size="3 3 0.1" material="floor" class="world"/>
+    <body name="overview_target" pos="0.35 0 0.15"/>
+    <camera name="overview" pos="1.25 -0.85 0.85" mode="targetbody" target="overview_target" fovy="50"/>
     <geom name="base_plate" type="cylinder" size="0.11 0.01" pos="0 0 0.01" class="arm"/>
     <geom name="rail_left" type="box" size="{_f(0.015, bl / 2, 0.02)}" pos="{_f(bx - bw / 2 - 0.02, 0, bt + 0.005)}" class="world" rgba="0.55 0.57 0.6 1"/>
     <geom name="rail_right" type="box" size="{_f(0.015, bl / 2, 0.02)}" pos="{_f(bx + bw / 2 + 0.02, 0, bt + 0.005)}" class="world" rgba="0.55 0.57 0.6 1"/>
