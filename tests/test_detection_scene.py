@@ -138,3 +138,16 @@ def test_calibrate_estimates_k(tmp_path):
     assert json.loads(out.read_text())["K_true"] == rep["K_true"]
     with pytest.raises(Exception, match="exists"):
         calibrate(views=3, seed=1, json_out=out)
+
+
+def test_belt_carries_objects(scene):
+    scene.reset()
+    wheel = next(o for o in scene.objects if o.kind == "wheel")
+    scene.place(wheel.index, (scene.cfg.belt_x_m, 0.0, scene.cfg.belt_top_m + 0.001), 0.0)
+    scene.settle(0.3)
+    y0 = float(scene.data.xpos[wheel.body][1])
+    scene.run_belt(0.1)
+    scene.settle(1.0)
+    moved = float(scene.data.xpos[wheel.body][1]) - y0
+    assert 0.08 < moved < 0.101  # 0.1 m/s for 1 s, less the belt's short run-up
+    scene.run_belt(0.0)
