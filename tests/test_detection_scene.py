@@ -50,8 +50,7 @@ def test_depth_backprojects_onto_the_belt_and_optical_axis_pixel(scene, cam):
     assert (seg < 0).all()  # every object parked out of view
     v, u = np.mgrid[40:88, 40:88]
     p = backproject(geom, u, v, depth[40:88, 40:88], q=q)
-    # the belt's top, from depth through K (eq. 5) and H^-1 (eq. 7); the half-pixel of the principal
-    # point moves a point by under 1 mm here, not its height
+    # the belt's top, from depth through K (eq. 5) and H^-1 (eq. 7)
     assert np.allclose(p[..., 2], scene.cfg.belt_top_m, atol=2e-4)
     # MuJoCo's optical axis meets the image between its two middle pixels (index 63.5 of 0..127):
     # a ball centred on the axis is rendered symmetric about that point
@@ -60,8 +59,8 @@ def test_depth_backprojects_onto_the_belt_and_optical_axis_pixel(scene, cam):
     scene.place(ball.index, centre - [0, 0, 0.030], 0.0)
     scene.forward()
     ys, xs = np.nonzero(cam.segmentation() == ball.index)
-    assert xs.mean() == pytest.approx((scene.cfg.width_px - 1) / 2, abs=1e-9)
-    assert ys.mean() == pytest.approx((scene.cfg.height_px - 1) / 2, abs=1e-9)
+    assert xs.mean() == pytest.approx((scene.cfg.width_px - 1) / 2, abs=1e-9) == geom.cx
+    assert ys.mean() == pytest.approx((scene.cfg.height_px - 1) / 2, abs=1e-9) == geom.cy
     assert geom.K[0, 0] == pytest.approx((128 / 2) / np.tan(np.radians(59.5) / 2))
 
 

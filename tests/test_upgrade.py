@@ -88,17 +88,21 @@ def test_upgrade_refuses_depth_beyond_16_bits(tmp_path):
 
 def test_camera_geometry_from_fovy_projects_like_mujoco():
     from surgkit.core.geometry import CameraModel
-    from surgkit.data.camera_model import CameraGeometry
+    from surgkit.data.camera_model import CameraGeometry, box_centre_px
 
     g = CameraGeometry.from_fovy(60.0, 640, 480)
-    ref = CameraModel(640, 480, 60.0)  # the camera simulator's own pinhole
-    np.testing.assert_allclose(g.K, ref.K)
+    # the camera simulator's pinhole counts pixel edges (its centre is W / 2); K counts pixel centres
+    ref = CameraModel(640, 480, 60.0)
+    np.testing.assert_allclose(g.K[:2, :2], ref.K[:2, :2])
+    assert (g.cx, g.cy) == (319.5, 239.5)
     assert g.fy == pytest.approx(240.0 / np.tan(np.radians(30.0)))
     pts = np.array([[0.01, -0.02, 0.1], [0.0, 0.0, 0.5]])
     uv = g.project(pts)
     uv_ref, _ = ref.project(pts, np.zeros(3), np.eye(3))
-    np.testing.assert_allclose(uv, uv_ref)
+    np.testing.assert_allclose(uv, uv_ref - 0.5)
     np.testing.assert_allclose(g.backproject(uv[:, 0], uv[:, 1], pts[:, 2]), pts, atol=1e-12)
+    # a box around pixel (row 10, column 20) alone, in COCO's edges, is centred on that pixel in K's terms
+    np.testing.assert_allclose(box_centre_px(np.array([20.0, 10.0, 21.0, 11.0])), [20.0, 10.0])
 
 
 def test_camera_geometry_distortion_matches_opencv():

@@ -11,7 +11,11 @@ A camera's geometry lives in ``images/<camera>/calibration/`` (docs/FORMAT.md):
 
 The camera frame is OpenCV's: +z along the optical axis, +x to the image right, +y to
 the image bottom, so ``u = fx * x / z + cx`` and ``v = fy * y / z + cy`` (before
-distortion).
+distortion). Pixel coordinates are OpenCV's too: the centre of pixel ``(row i, column j)``
+is ``(u, v) = (j, i)``, as ``calibrateCamera``, corner detectors and array indices have them,
+so a depth map's pixel back-projects from its indices. Boxes (COCO's convention) count
+pixel edges instead: pixel ``j`` spans ``[j, j + 1]``, so a box centre is half a pixel to the
+right of and below the same point in K's coordinates (:func:`box_centre_px`).
 """
 from __future__ import annotations
 
@@ -26,6 +30,13 @@ from surgkit.core.errors import SurgkitError
 
 CALIBRATION = "calibration"
 MODELS = ("pinhole",)
+
+
+def box_centre_px(boxes_xyxy: np.ndarray) -> np.ndarray:
+    """Centres (..., 2) of boxes (..., 4) given in pixel edges (COCO), in K's pixel-centre
+    coordinates: the mean of the edges, less half a pixel."""
+    b = np.asarray(boxes_xyxy, dtype=np.float64)
+    return np.stack([(b[..., 0] + b[..., 2]) / 2.0 - 0.5, (b[..., 1] + b[..., 3]) / 2.0 - 0.5], -1)
 
 
 @dataclass
@@ -81,8 +92,10 @@ class CameraGeometry:
         """The exact pinhole of a MuJoCo camera rendered at ``width`` x ``height``.
 
         MuJoCo's ``fovy`` is the full vertical field of view; its pixels are square and its
-        principal point is the image centre, so ``fy = (H / 2) / tan(fovy / 2)``, ``fx = fy``,
-        ``cx = W / 2``, ``cy = H / 2``, and there is no distortion.
+        optical axis meets the image at its centre, between the two middle pixels, so
+        ``fy = (H / 2) / tan(fovy / 2)``, ``fx = fy``, ``cx = (W - 1) / 2``, ``cy = (H - 1) / 2``
+        (pixel centres at integers) and there is no distortion. A sphere on the axis renders
+        symmetric about that point (tested).
 
         :param kw: further fields (``T_frame_camera``, ``frame``, ``depth_unit_m``).
         """
@@ -91,7 +104,7 @@ class CameraGeometry:
         if width < 1 or height < 1:
             raise SurgkitError(f"image size must be positive, got {width}x{height}", field="size")
         fy = (height / 2.0) / math.tan(math.radians(fovy_deg) / 2.0)
-        K = np.array([[fy, 0.0, width / 2.0], [0.0, fy, height / 2.0], [0.0, 0.0, 1.0]])
+        K = np.array([[fy, 0.0, (width - 1) / 2.0], [0.0, fy, (height - 1) / 2.0], [0.0, 0.0, 1.0]])
         kw.setdefault("source", "mujoco fovy")
         return cls(width_px=width, height_px=height, K=K, **kw)
 

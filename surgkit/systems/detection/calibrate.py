@@ -120,11 +120,6 @@ def calibrate(views: int = 25, seed: int = 0, json_out: str | Path | None = None
         rms, K, dist, _, _ = cv2.calibrateCamera(obj_pts, img_pts, size, None, None, flags=flags)
     Kt = geom.K
     err = _k_error(K, Kt)
-    # MuJoCo's optical axis meets the image between its two middle pixels: at (W - 1) / 2 when pixel
-    # centres sit at integers, as OpenCV's corners and array indices have them (W / 2 at pixel edges)
-    Kc = Kt.copy()
-    Kc[0, 2], Kc[1, 2] = (cfg.width_px - 1) / 2.0, (cfg.height_px - 1) / 2.0
-    err_c = _k_error(K, Kc)
     report = {
         "n_views": int(views), "n_found": len(obj_pts), "seed": int(seed),
         "board": {"side_m": cfg.board_m, "squares": cfg.board_squares, "inner_corners": [n, n],
@@ -134,8 +129,6 @@ def calibrate(views: int = 25, seed: int = 0, json_out: str | Path | None = None
         "distortion_estimated": np.ravel(dist).tolist(), "rms_reprojection_px": float(rms),
         "n_used": len(obj_pts), "distortion_fitted": bool(distortion),
         "error_px": err, "max_abs_error_px": max(abs(v) for v in err.values()),
-        "K_true_integer_pixel_centres": Kc.tolist(), "error_px_integer_pixel_centres": err_c,
-        "max_abs_error_px_integer_pixel_centres": max(abs(v) for v in err_c.values()),
         "wall_s": round(time.perf_counter() - t0, 2),
     }
     if save_views is not None and shown:
