@@ -75,6 +75,7 @@ def _mount() -> None:
     g["bench"].command("ingest")(bench_ingest.ingest_cmd)
     g["bench"].command("video")(bench_video.bench_video_cmd)
     g["bench"].command("images")(bench_images.bench_images_cmd)
+    g["root"] = app  # a system may add a top-level command (``surgkit calibrate``)
     for system in registry.systems():
         if system.cli:
             importlib.import_module(system.cli).register(g)

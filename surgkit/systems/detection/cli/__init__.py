@@ -7,8 +7,6 @@ from surgkit.systems.detection.cli import calibrate, synth
 
 
 def register(groups: dict[str, typer.Typer]) -> None:
-    """Mount ``synth conveyor`` and ``calibrate`` (a top-level command when the root offers
-    itself as ``groups["root"]``, else ``sim calibrate``)."""
+    """Mount ``synth conveyor`` and the top-level ``calibrate`` (``groups["root"]`` is the root command)."""
     groups["synth"].command("conveyor")(synth.conveyor)
-    root = groups.get("root")
-    (root if root is not None else groups["sim"]).command("calibrate")(calibrate.calibrate_cmd)
+    groups["root"].command("calibrate")(calibrate.calibrate_cmd)
