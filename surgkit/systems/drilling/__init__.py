@@ -1,0 +1,15 @@
+"""Seed 003: eggshell drilling in MuJoCo, a cranial window cut by a 1 mm burr seen by a side camera.
+
+The simulator (shell depth map eroded by the burr, seeded disturbances, exact success criteria),
+the scripted expert and its demonstrations (``synth drilling``), and the closed loop on seeded
+test shells (``sim drilling``).  Its controllers are its own table
+(:data:`surgkit.systems.drilling.closed_loop.CONTROLLERS`), not the shared registry's, whose
+controllers drive the endoscope in ``sim camera``.  See docs/DRILLING.md.
+"""
+from surgkit.models.registry import System
+
+SYSTEM = System(
+    name="drilling",
+    title="seed 003: eggshell drilling simulator, scripted helical expert and its demonstrations",
+    cli="surgkit.systems.drilling.cli",
+)
