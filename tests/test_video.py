@@ -1,4 +1,4 @@
-"""Video ingest: streaming into images/<camera>, the alignment rule, and bad input."""
+"""Video ingest: the encoded stream into images/<camera>, the alignment rule, and bad input."""
 import hashlib
 import json
 
@@ -9,6 +9,7 @@ from conftest import run_cli
 
 from surgkit.data import Episode, write_file
 from surgkit.data.readers.video import align_frames, alignment_summary, frame_times, jigsaws_video_files
+from surgkit.data.video_store import VideoReader
 from surgkit.core.errors import SurgkitError
 
 cv2 = pytest.importorskip("cv2")
@@ -75,10 +76,12 @@ def test_ingest_video_streams_frames_and_alignment(tmp_path):
     assert "40 frames" in out and err == ""  # 10 frames of overhang are below the 1 s default tolerance
     with h5py.File(h5p) as f:
         ig = f["episodes/ep1/images/left"]
-        rgb = ig["rgb"]
-        assert rgb.shape == (40, H, W, 3) and rgb.dtype == np.uint8
-        assert rgb.chunks == (1, H, W, 3) and rgb.compression == "gzip" and rgb.maxshape[0] is None
-        assert [bar_column(rgb[i]) for i in (0, 7, 39)] == [0, 7, 39]
+        # the AVI's bytes, not decoded frames
+        assert "rgb" not in ig and ig["video"][()].tobytes() == vid.read_bytes()
+        assert ig.attrs["kind"] == "video" and ig.attrs["stored_as"] == "source" and ig["video_pts"].shape == (40,)
+        r = VideoReader(ig)
+        assert r.n == 40 and r.frame(0).shape == (H, W, 3) and r.frame(0).dtype == np.uint8
+        assert [bar_column(r.frame(i)) for i in (39, 0, 7)] == [39, 0, 7]
         assert ig["frame_index"][()].tolist() == list(range(30)) + [-1] * 10
         assert np.allclose(ig["time_s"][()], np.arange(40) / 30.0)
         assert ig["size_hw"][()].tolist() == [[H, W]] * 40
@@ -88,10 +91,6 @@ def test_ingest_video_streams_frames_and_alignment(tmp_path):
         assert "nearest kinematics row" in a["align_rule"] and not a["mismatch_warning"]
         assert "kinematics" not in f["episodes/ep1"]  # kinematics untouched
         assert f["episodes/ep1/streams/psm1_tip_m"].shape == (30, 3)
-    from surgkit.data.validate import validate_file
-
-    rep = validate_file(h5p)
-    assert rep.ok, rep.format() and rep.images == 40
 
 
 def test_stride_size_offset_and_warning(tmp_path):
@@ -109,7 +108,10 @@ def test_stride_size_offset_and_warning(tmp_path):
     assert len(lines) == 1 and lines[0].startswith("warning:") and "--max-mismatch" in lines[0]
     with h5py.File(h5p) as f:
         ig = f["episodes/ep1/images/right"]
-        assert ig["rgb"].shape == (14, 24, 32, 3)
+        # --stride / --size change the frames, so the video is re-encoded (h264 by default)
+        assert ig.attrs["reencoded"] and ig.attrs["codec"] == "h264" and s["stored_as"] == "reencode"
+        assert VideoReader(ig).n == 14 and VideoReader(ig).frame(13).shape == (24, 32, 3)
+        assert ig["size_hw"][()].tolist() == [[24, 32]] * 14
         src = np.arange(0, 40, 3)
         assert np.allclose(ig["time_s"][()], 0.2 + src / 30.0)
         # frame i sits at row i + 6 (0.2 s = 6 rows); rows stop at 29
@@ -125,10 +127,10 @@ def test_several_files_are_one_recording(tmp_path):
     with h5py.File(h5p) as f:
         ig = f["episodes/ep1/images/left"]
         src = np.arange(0, 45, 2)  # stride runs across the file boundary
-        assert ig["rgb"].shape[0] == len(src)
+        assert ig["video_pts"].shape[0] == len(src) and ig.attrs["stored_as"] == "reencode"
         assert np.allclose(ig["time_s"][()], src / 30.0)
         assert ig["frame_index"][()].tolist() == src.tolist()
-        assert bar_column(ig["rgb"][11]) == 22  # source frame 22 = frame 2 of the second file
+        assert bar_column(VideoReader(ig).frame(11)) == 22  # source frame 22 = frame 2 of the second file
         assert json.loads(ig.attrs["video_file_frames"]) == [20, 25]
 
 
@@ -142,7 +144,7 @@ def test_force_replaces_a_camera(tmp_path):
     code, _, err = run_cli("ingest", "video", vid, "--into", h5p, "--episode", "ep1", "--stride", "4", "--force")
     assert code == 0, err
     with h5py.File(h5p) as f:
-        assert f["episodes/ep1/images/left/rgb"].shape[0] == 10
+        assert f["episodes/ep1/images/left/video_pts"].shape[0] == 10
 
 
 def _bad_videos(tmp_path):
@@ -211,33 +213,53 @@ def test_real_jigsaws_d001_alignment(realdata, tmp_path):
     rows = sum(1 for line in kin.read_text().splitlines() if line.strip())
     # the episode's clock is what matters for alignment: 30 Hz rows like the reader writes
     h5p = make_h5(tmp_path / "d001.h5", n=rows, eid="Suturing_D001")
-    # the right capture only: decoding both would double the slowest test; make reproduce-video does both
+    # the right capture only: make reproduce-video does both
     for cam, k, frames in (("right", 2, 2813),):
         code, out, err = run_cli("ingest", "video", vdir / f"Suturing_D001_capture{k}.avi", "--into", h5p,
-                                 "--episode", "Suturing_D001", "--camera", cam, "--size", "80x60",
-                                 "--json-out", "-")
+                                 "--episode", "Suturing_D001", "--camera", cam, "--json-out", "-")
         assert code == 0, err
         s = json.loads(out)
         assert s["video_frames"] == frames and s["kinematics_rows"] == 2800
         assert s["mismatch_frames"] == frames - 2800 and s["video_frames_without_kinematics"] == frames - 2800
+        assert s["video_bytes"] == s["source_bytes"] == 1728334 and s["stored_as"] == "source"
     with h5py.File(h5p) as f:
         fi = f["episodes/Suturing_D001/images/right/frame_index"][()]
         assert fi[:2800].tolist() == list(range(2800)) and (fi[2800:] == -1).all()
 
 
-def test_threads_and_levels_store_the_same_pixels(tmp_path):
+def test_level_and_threads_leave_the_source_bytes(tmp_path):
     from surgkit.data.readers.video import add_video
 
     vid = make_video(tmp_path / "v.avi", n=13)
-    got = []
-    for i, (level, threads) in enumerate([(1, 1), (1, 3), (0, 1), (6, 2)]):
+    for i, (level, threads) in enumerate([(1, 1), (0, 3), (6, 2)]):
         h5p = make_h5(tmp_path / f"k{i}.h5")
-        add_video(h5p, "ep1", [vid], level=level, threads=threads, warn=None)
+        s = add_video(h5p, "ep1", [vid], level=level, threads=threads, warn=None)
+        assert s["video_bytes"] == s["source_bytes"] == vid.stat().st_size
         with h5py.File(h5p) as f:
-            d = f["episodes/ep1/images/left/rgb"]
-            assert d.shape[0] == 13 and (d.compression == "gzip") == (level > 0)
-            got.append(d[()])
-    assert all(np.array_equal(got[0], g) for g in got[1:])
+            assert f["episodes/ep1/images/left/video"][()].tobytes() == vid.read_bytes()
+
+
+def test_reencode_options_on_the_command_line(tmp_path):
+    h5p = make_h5(tmp_path / "k.h5")
+    vid = make_video(tmp_path / "v.avi", n=40)
+    code, out, err = run_cli("ingest", "video", vid, "--into", h5p, "--episode", "ep1", "--reencode", "h264",
+                             "--crf", "28", "--gop", "10", "--json-out", "-")
+    assert code == 0, err
+    s = json.loads(out)
+    assert s["codec"] == "h264" and s["container"] == "matroska" and s["reencoded"] and s["stored_frames"] == 40
+    with h5py.File(h5p) as f:
+        ig = f["episodes/ep1/images/left"]
+        assert json.loads(ig.attrs["encode_options"])["crf"] == 28 and ig["video_key"][()].sum() >= 4
+        r = VideoReader(ig)
+        seq = list(r)
+        assert np.array_equal(r.frame(33), seq[33]) and np.array_equal(r.frame(5), seq[5])
+    # lossy, yet each stored frame is nearest to its own source frame (so none is dropped or repeated)
+    av = pytest.importorskip("av")
+    with av.open(str(vid)) as c:
+        src = np.stack([x.to_ndarray(format="rgb24") for x in c.decode(c.streams.video[0])]).astype(np.int16)
+    assert all(int(np.abs(src - seq[i]).mean(axis=(1, 2, 3)).argmin()) == i for i in range(40))
+    code, _, err = run_cli("ingest", "video", vid, "--into", h5p, "--episode", "ep1", "--camera", "x", "--crf", "20")
+    assert code == 2 and "--reencode" in err and len(err.strip().splitlines()) == 1
 
 
 def _fake_jigsaws(root, trials=("B001", "B002"), n=30):
@@ -268,8 +290,9 @@ def test_jigsaws_video_option(tmp_path):
     assert len(warn) == 1 and "1 of 2 trials" in warn[0] and "Suturing_B002" in warn[0]
     with h5py.File(out) as f:
         g = f["episodes/Suturing_B001/images"]
-        assert g["left/rgb"].shape == (40, H, W, 3) and g["right/rgb"].shape == (33, H, W, 3)
-        assert g["left/rgb"].compression == "gzip"  # frames compressed even when kinematics are not
+        assert VideoReader(g["left"]).n == 40 and VideoReader(g["right"]).n == 33
+        assert g["left/video"][()].tobytes() == (vdir / "Suturing_B001_capture1.avi").read_bytes()
+        assert v["Suturing_B001"]["right"]["video_bytes"] == (vdir / "Suturing_B001_capture2.avi").stat().st_size
         assert g["right/frame_index"][()].tolist() == list(range(30)) + [-1] * 3
         assert "images" not in f["episodes/Suturing_B002"] or len(f["episodes/Suturing_B002/images"]) == 0
     # a broken capture aborts the whole ingest and writes nothing

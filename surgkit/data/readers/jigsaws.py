@@ -333,7 +333,9 @@ def read_trial(kin_file: Path, *, task: str, transcription: Path | None, meta: d
 
 def ingest_jigsaws(root: str | Path, out: str | Path, *, task: str = "Suturing", force: bool = False,
                    allow_nan: bool = False, trials: Sequence[str] | None = None, labelled_only: bool = False,
-                   video_dir: str | Path | None = None, compression_level: int = 0) -> dict:
+                   video_dir: str | Path | None = None, compression_level: int = 0,
+                   video_reencode: str | None = None, video_crf: int | None = None,
+                   video_gop: int | None = None) -> dict:
     """Ingest every JIGSAWS trial of ``task`` under ``root`` into one surgkit file.
 
     :param root: JIGSAWS root, a task folder, or a flat folder like ``other_tasks/``.
@@ -341,7 +343,11 @@ def ingest_jigsaws(root: str | Path, out: str | Path, *, task: str = "Suturing",
     :param trials: only these ids (``Suturing_B002`` or ``B002``); default all.
     :param labelled_only: skip trials that have no transcription.
     :param video_dir: folder of ``<trial>_capture1.avi`` (left) / ``_capture2.avi`` (right) videos to
-        stream into each episode's ``images/left|right`` (see docs/VIDEO.md).
+        store into each episode's ``images/left|right`` as encoded video (see docs/VIDEO.md).
+    :param video_reencode: re-encode the videos with this codec (``h264``, ``hevc``, ``av1``, ``ffv1``)
+        instead of keeping the AVI's bytes.
+    :param video_crf: the encoder's constant rate factor (default per codec).
+    :param video_gop: keyframe interval in frames of the re-encode (default 30).
     :param compression_level: gzip level of the HDF5 datasets; the default 0 stores the
         kinematics uncompressed (gzip shrinks noisy float64 only ~20 % but takes longer than
         parsing the text, which would break the ingest benchmark's 1.5x-of-parse goal).
@@ -389,9 +395,10 @@ def ingest_jigsaws(root: str | Path, out: str | Path, *, task: str = "Suturing",
             if video_dir is not None:
                 from surgkit.data.readers.video import attach_jigsaws_video
 
-                # Kinematics default to level 0 (uncompressed); frames never should be (~2.6 GB a trial).
+                # The AVIs' encoded streams are stored (about their own size), never decoded frames.
                 summaries[-1]["video"] = attach_jigsaws_video(w.h5["episodes"][ep.id], video_dir, ep.id, warnings,
-                                                              level=max(1, compression_level))
+                                                              reencode=video_reencode, crf=video_crf,
+                                                              gop=video_gop)
     if video_dir is not None:
         from surgkit.data.readers.video import video_coverage_warnings
 

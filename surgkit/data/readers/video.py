@@ -1,8 +1,8 @@
 """Endoscope video as an image stream of an episode, in sync with its kinematics.
 
-Frames are decoded with OpenCV one at a time and appended, a few at a time, to a
-resizable HDF5 dataset chunked one frame per chunk (gzip), so memory stays bounded
-whatever the length of the video.  See docs/VIDEO.md.
+The video is stored encoded, as the source's bytes (or a remux / re-encode when
+asked), with a frame -> time map and a frame -> kinematics-row map beside it
+(:mod:`surgkit.data.video_store`); frames are decoded on read.  See docs/VIDEO.md.
 
 Alignment rule (explicit so that every consumer agrees on it)::
 
@@ -22,12 +22,9 @@ from __future__ import annotations
 import json
 import os
 import sys
-import zlib
-from collections import deque
-from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any, Callable, Iterator, Sequence
+from typing import Any, Callable, Sequence
 
 import h5py
 import numpy as np
@@ -37,9 +34,6 @@ from surgkit.core.fileio import atomic_path
 
 ALIGN_RULE = ("t(i) = time_s[0] + offset_s + i/fps; frame_index(i) = nearest kinematics row, "
               "-1 when farther than half a kinematics period")
-# A header frame count may be an estimate for some containers; allow this much slack
-# before calling a file truncated.
-_TRUNCATION_SLACK = 0.01
 
 
 def import_cv2():
@@ -62,79 +56,17 @@ class VideoInfo:
     frames_reported: int
 
 
-def _open(path: Path):
-    cv2 = import_cv2()
-    if not path.is_file():
-        raise SurgkitError("no such video file", path=path)
-    cap = cv2.VideoCapture(str(path), cv2.CAP_FFMPEG)
-    if not cap.isOpened():
-        cap.release()
-        raise SurgkitError("not a readable video (OpenCV/FFmpeg cannot open it; truncated or not a video?)",
-                           path=path)
-    info = VideoInfo(path=path, fps=float(cap.get(cv2.CAP_PROP_FPS) or 0.0),
-                     width=int(cap.get(cv2.CAP_PROP_FRAME_WIDTH) or 0),
-                     height=int(cap.get(cv2.CAP_PROP_FRAME_HEIGHT) or 0),
-                     frames_reported=max(0, int(cap.get(cv2.CAP_PROP_FRAME_COUNT) or 0)))
-    if not (info.fps > 0 and np.isfinite(info.fps)):
-        cap.release()
-        raise SurgkitError(f"video reports no frame rate ({info.fps})", path=path, field="fps")
-    return cap, info
-
-
 def probe_video(path: str | Path) -> VideoInfo:
-    """Open ``path`` and return its :class:`VideoInfo` (raises :class:`SurgkitError` if unreadable)."""
-    cap, info = _open(Path(path))
-    cap.release()
-    return info
+    """Open ``path`` with PyAV and return its :class:`VideoInfo` (raises :class:`SurgkitError` if unreadable)."""
+    from surgkit.data import video_codec as vc
 
-
-class VideoFrames:
-    """Iterate ``(frame_number, rgb)`` over frames ``i`` with ``i % stride == phase``, decoding one at a time.
-
-    ``rgb`` is (H, W, 3) uint8 in RGB order, resized to ``size_wh`` when given.  After
-    the last frame ``decoded`` holds the number of frames in the file, and the count is
-    checked against the container's header: zero frames, or clearly fewer than
-    announced, raise :class:`SurgkitError` (truncated file).
-    """
-
-    def __init__(self, path: str | Path, *, stride: int = 1, size_wh: tuple[int, int] | None = None,
-                 phase: int = 0):
-        if stride < 1:
-            raise SurgkitError(f"stride must be >= 1, got {stride}", field="--stride")
-        self.path = Path(path)
-        self.stride, self.size_wh, self.phase = stride, size_wh, phase % stride
-        self.decoded = 0
-
-    def __iter__(self) -> Iterator[tuple[int, np.ndarray]]:
-        cv2 = import_cv2()
-        cap, info = _open(self.path)
-        n = 0
-        try:
-            while True:
-                # grab() without retrieve() skips the colour conversion of frames we drop
-                if not cap.grab():
-                    break
-                if n % self.stride == self.phase:
-                    ok, bgr = cap.retrieve()
-                    if not ok or bgr is None:
-                        break
-                    if self.size_wh is not None and (bgr.shape[1], bgr.shape[0]) != self.size_wh:
-                        shrink = self.size_wh[0] < bgr.shape[1]
-                        bgr = cv2.resize(bgr, self.size_wh,
-                                         interpolation=cv2.INTER_AREA if shrink else cv2.INTER_LINEAR)
-                    n += 1
-                    self.decoded = n
-                    yield n - 1, cv2.cvtColor(bgr, cv2.COLOR_BGR2RGB)
-                else:
-                    n += 1
-                    self.decoded = n
-        finally:
-            cap.release()
-        if n == 0:
-            raise SurgkitError("video has zero decodable frames", path=self.path, field="frames")
-        if info.frames_reported and n < info.frames_reported * (1 - _TRUNCATION_SLACK) - 1:
-            raise SurgkitError(f"truncated or corrupt video: header announces {info.frames_reported} frames "
-                               f"but only {n} decode", path=self.path, field="frames")
+    path = Path(path)
+    c, s = vc.open_input(path)
+    try:
+        return VideoInfo(path=path, fps=vc.stream_fps(s, path), width=int(s.codec_context.width),
+                         height=int(s.codec_context.height), frames_reported=max(0, int(s.frames or 0)))
+    finally:
+        c.close()
 
 
 def frame_times(n_frames: int, fps: float, t0: float, offset_s: float = 0.0) -> np.ndarray:
@@ -189,146 +121,55 @@ def _stderr_warn(msg: str) -> None:
     print(f"warning: {msg}", file=sys.stderr)
 
 
-class _FrameWriter:
-    """Append frames to ``rgb`` (one gzip chunk per frame), compressing on worker threads.
-
-    zlib releases the GIL, so deflating frames on a few threads while the main thread
-    decodes the next ones scales with cores; chunks are written in order with
-    ``write_direct_chunk`` (the bytes HDF5's own gzip filter would produce).  At most
-    ``batch`` frames wait in flight, which bounds memory whatever the video length.
-    """
-
-    def __init__(self, ig: h5py.Group, hw: tuple[int, int], *, level: int, batch: int, threads: int | None):
-        h, w = hw
-        self.level, self.batch = level, max(1, batch)
-        kw: dict[str, Any] = {"compression": "gzip", "compression_opts": level} if level > 0 else {}
-        self.ds = ig.create_dataset("rgb", shape=(0, h, w, 3), maxshape=(None, h, w, 3), dtype=np.uint8,
-                                    chunks=(1, h, w, 3), **kw)
-        self.n = 0
-        self.pending: deque = deque()
-        n_threads = threads if threads is not None else min(4, os.cpu_count() or 1)
-        self.pool = ThreadPoolExecutor(n_threads) if level > 0 and n_threads > 1 else None
-
-    def put(self, rgb: np.ndarray) -> None:
-        if self.n >= self.ds.shape[0]:
-            self.ds.resize(self.n + self.batch, axis=0)  # grow a batch at a time; trimmed in finish()
-        if self.level == 0:
-            self.ds[self.n] = rgb
-        else:
-            frame = np.ascontiguousarray(rgb)
-            job = (self.pool.submit(zlib.compress, frame, self.level) if self.pool is not None
-                   else zlib.compress(frame, self.level))
-            self.pending.append((self.n, job))
-            while len(self.pending) >= self.batch:
-                self._write_one()
-        self.n += 1
-
-    def _write_one(self) -> None:
-        i, job = self.pending.popleft()
-        data = job.result() if self.pool is not None else job
-        self.ds.id.write_direct_chunk((i, 0, 0, 0), data)
-
-    def finish(self) -> None:
-        while self.pending:
-            self._write_one()
-        self.ds.resize(self.n, axis=0)
-
-    def close(self) -> None:
-        if self.pool is not None:
-            self.pool.shutdown(wait=True, cancel_futures=True)
-            self.pool = None
-
-
 def write_video_stream(ep_group: h5py.Group, camera: str, videos: Sequence[str | Path], *,
                        stride: int = 1, size_wh: tuple[int, int] | None = None, offset_s: float = 0.0,
                        max_mismatch_s: float = 1.0, level: int = 1, batch: int = 8, force: bool = False,
-                       threads: int | None = None,
+                       threads: int | None = None, reencode: str | None = None, crf: int | None = None,
+                       gop: int | None = None,
                        warn: Callable[[str], None] | None = _stderr_warn) -> dict[str, Any]:
-    """Decode ``videos`` (consecutive segments of one recording) into ``images/<camera>`` of an open episode.
+    """Store ``videos`` (consecutive segments of one recording) as ``images/<camera>`` of an open episode.
 
-    Memory is bounded by about ``batch`` frames in flight.  The caller owns atomicity
-    (write into a temporary copy; see :func:`add_video`).  Returns the attributes written.
+    The encoded stream is stored, not frames (:func:`surgkit.data.video_store.store_video`);
+    this adds the alignment summary.  ``level`` and ``batch`` are accepted for compatibility
+    and unused (nothing is gzipped).  The caller owns atomicity (see :func:`add_video`).
+    Returns the attributes written.
     """
+    from surgkit.data.video_store import store_video
+
     videos = [Path(v) for v in videos]
     if not videos:
         raise SurgkitError("no video files given", field="VIDEO")
-    if not camera or "/" in camera:
-        raise SurgkitError(f"invalid camera name {camera!r}", field="--camera")
-    if stride < 1:
-        raise SurgkitError(f"stride must be >= 1, got {stride}", field="--stride")
-    if batch < 1:
-        raise SurgkitError(f"batch must be >= 1, got {batch}", field="batch")
     kin_t = ep_group["time_s"][()]
-    imgs = ep_group.require_group("images")
-    if camera in imgs:
-        if not force:
-            raise SurgkitError(f"episode already has images/{camera}; pass --force to replace them",
-                               path=ep_group.file.filename, field=f"images/{camera}")
-        del imgs[camera]
-    infos = [probe_video(v) for v in videos]
-    fps = infos[0].fps
-    for inf in infos[1:]:
-        if abs(inf.fps - fps) > 1e-3 * fps:
-            raise SurgkitError(f"frame rate {inf.fps:g} differs from the first file's {fps:g}",
-                               path=inf.path, field="fps")
-    ig = imgs.create_group(camera)
-    writer: _FrameWriter | None = None
-    src: list[int] = []
-    offset_frames = 0  # source frame number of the current file's first frame
-    per_file: list[int] = []
-    src_hw: tuple[int, int] | None = None
-    try:
-        for inf in infos:
-            # stride runs across file boundaries: keep every stride-th frame of the whole recording
-            frames = VideoFrames(inf.path, stride=stride, size_wh=size_wh, phase=-offset_frames)
-            for i, rgb in frames:
-                if writer is None:
-                    writer = _FrameWriter(ig, rgb.shape[:2], level=level, batch=batch, threads=threads)
-                elif rgb.shape != writer.ds.shape[1:]:
-                    raise SurgkitError(f"frame size {rgb.shape[1]}x{rgb.shape[0]} differs from the first file's "
-                                       f"{writer.ds.shape[2]}x{writer.ds.shape[1]}; pass --size WxH",
-                                       path=inf.path, field="size")
-                writer.put(rgb)
-                src.append(offset_frames + i)
-            if src_hw is None:
-                src_hw = (inf.height, inf.width)
-            per_file.append(frames.decoded)
-            offset_frames += frames.decoded
-        assert writer is not None  # VideoFrames raises on zero frames
-        writer.finish()
-    finally:
-        if writer is not None:
-            writer.close()
-    ds = writer.ds
-
-    n_video = offset_frames
-    src_idx = np.asarray(src, dtype=np.int64)
-    t_all = frame_times(n_video, fps, float(kin_t[0]) if len(kin_t) else 0.0, offset_s)
-    t = t_all[src_idx]
-    fi = align_frames(t, kin_t)
-    h, w = ds.shape[1:3]
-    ig.create_dataset("frame_index", data=fi)
-    ig.create_dataset("time_s", data=t)
-    ig.create_dataset("size_hw", data=np.tile(np.array([h, w], dtype=np.int32), (len(fi), 1)))
+    ig = store_video(ep_group, camera, videos, reencode=reencode, crf=crf, gop=gop, stride=stride,
+                     size_wh=size_wh, offset_s=offset_s, threads=threads, force=force)
+    fps = float(ig.attrs["fps"])
+    n_video = int(ig.attrs["source_frames"])
+    fi = ig["frame_index"][()]
+    hw = ig["size_hw"][()]
+    h, w = (int(hw[0, 0]), int(hw[0, 1])) if len(hw) else (0, 0)
+    src_hw = [int(v) for v in json.loads(ig.attrs["source_size_hw"])]
     summ = alignment_summary(n_video, fps, kin_t, offset_s)
     # every source frame, not only the stored ones, tells whether the video covers the kinematics
+    t_all = frame_times(n_video, fps, float(kin_t[0]) if len(kin_t) else 0.0, offset_s)
     unmatched = int((align_frames(t_all, kin_t) < 0).sum())
     attrs: dict[str, Any] = {
         "source_kind": "video", "camera": camera, "color": "rgb",
-        "layout": "native" if (h, w) == tuple(src_hw or (h, w)) else "resized",
-        "source_files": [str(v) for v in videos], "video_file_frames": per_file,
+        "source_files": [str(v) for v in videos], "video_file_frames": json.loads(ig.attrs["source_file_frames"]),
         "fps": fps, "stride": int(stride), "video_frames": int(n_video), "stored_frames": int(len(fi)),
-        "video_size_hw": list(src_hw or (h, w)), "stored_size_hw": [int(h), int(w)],
+        "video_size_hw": list(src_hw), "stored_size_hw": [h, w],
         "align_rule": ALIGN_RULE, "align_offset_s": float(offset_s),
         **summ,
         "video_frames_without_kinematics": unmatched,
         "stored_frames_without_kinematics": int((fi < 0).sum()),
         "max_mismatch_s": float(max_mismatch_s),
         "mismatch_warning": bool(abs(summ["mismatch_s"]) > max_mismatch_s),
-        "compression": f"gzip{level}",
+        "compression": f"{ig.attrs['codec']} in {ig.attrs['container']} ({ig.attrs['stored_as']})",
     }
     for key, v in attrs.items():
         ig.attrs[key] = json.dumps(v) if isinstance(v, (list, dict)) else v
+    for key in ("codec", "container", "stored_as", "reencoded", "video_bytes", "source_bytes", "keyframes"):
+        v = ig.attrs[key]
+        attrs[key] = v.item() if isinstance(v, np.generic) else v
     if attrs["mismatch_warning"] and warn is not None:
         warn(f"{videos[0]}: video and kinematics lengths differ by {summ['mismatch_s']:+.3f} s "
              f"({summ['mismatch_frames']:+d} frames: {n_video} frames at {fps:g} fps vs "
@@ -340,12 +181,14 @@ def write_video_stream(ep_group: h5py.Group, camera: str, videos: Sequence[str |
 def add_video(path: str | Path, episode: str, videos: Sequence[str | Path], *, camera: str = "left",
               stride: int = 1, size_wh: tuple[int, int] | None = None, offset_s: float = 0.0,
               max_mismatch_s: float = 1.0, level: int = 1, force: bool = False, threads: int | None = None,
+              reencode: str | None = None, crf: int | None = None, gop: int | None = None,
               warn: Callable[[str], None] | None = _stderr_warn) -> dict[str, Any]:
     """Add video to episode ``episode`` of an existing surgkit file, atomically.
 
     The file is copied, the copy modified, then renamed over the original; on any
     error the original is untouched.  Cheap checks (episode exists, camera free,
-    videos open) run before the copy.
+    videos open) run before the copy.  ``reencode``, ``crf``, ``gop``, ``stride`` and
+    ``size_wh`` are those of :func:`surgkit.data.video_store.store_video`; ``level`` is unused.
     """
     from surgkit.data.format import SurgFile
 
@@ -361,7 +204,8 @@ def add_video(path: str | Path, episode: str, videos: Sequence[str | Path], *, c
         with h5py.File(tmp, "r+") as h5:
             attrs = write_video_stream(h5["episodes"][episode], camera, videos, stride=stride, size_wh=size_wh,
                                        offset_s=offset_s, max_mismatch_s=max_mismatch_s, level=level,
-                                       force=force, threads=threads, warn=warn)
+                                       force=force, threads=threads, reencode=reencode, crf=crf, gop=gop,
+                                       warn=warn)
     return {"file": str(path), "episode": episode, **attrs}
 
 
@@ -379,20 +223,22 @@ def jigsaws_video_files(video_dir: str | Path, trial: str) -> dict[str, Path]:
 
 
 def attach_jigsaws_video(ep_group: h5py.Group, video_dir: str | Path, trial: str, warnings: list[str], *,
-                         level: int = 1, max_mismatch_s: float = 1.0) -> dict[str, dict[str, Any]]:
+                         level: int = 1, max_mismatch_s: float = 1.0, reencode: str | None = None,
+                         crf: int | None = None, gop: int | None = None) -> dict[str, dict[str, Any]]:
     """Stream a JIGSAWS trial's left/right captures into an episode being written.
 
     Used by the JIGSAWS reader inside its own atomic :class:`FileWriter`, so the whole
     file (kinematics and video) appears at once or not at all.  Mismatch warnings are
     appended to ``warnings`` for the caller to print with its own.  Returns
-    camera -> alignment summary ({} when the trial has no video).
+    camera -> alignment and storage summary ({} when the trial has no video).  ``level`` is unused.
     """
     out: dict[str, dict[str, Any]] = {}
     for cam, p in jigsaws_video_files(video_dir, trial).items():
-        a = write_video_stream(ep_group, cam, [p], level=level, max_mismatch_s=max_mismatch_s,
-                               warn=warnings.append)
+        a = write_video_stream(ep_group, cam, [p], max_mismatch_s=max_mismatch_s, reencode=reencode, crf=crf,
+                               gop=gop, warn=warnings.append)
         out[cam] = {k: a[k] for k in ("video_frames", "stored_frames", "fps", "align_offset_s", "kinematics_rows",
-                                      "mismatch_s", "mismatch_frames", "video_frames_without_kinematics")}
+                                      "mismatch_s", "mismatch_frames", "video_frames_without_kinematics",
+                                      "codec", "container", "stored_as", "video_bytes", "source_bytes")}
     return out
 
 
