@@ -223,6 +223,24 @@ def test_fork_safe(tmp_path):
     assert got[0] == want and got[1] == want[::-1]
 
 
+def _child_inherited(idx):
+    return [hashlib.sha1(_INHERITED_READER.frame(i).tobytes()).hexdigest() for i in idx]
+
+
+def test_a_reader_made_before_fork_reopens_in_the_child(tmp_path):
+    global _INHERITED_READER
+    if "fork" not in mp.get_all_start_methods():
+        pytest.skip("no fork on this platform")
+    src = write_av(tmp_path / "v.avi", n=30)
+    with h5py.File(store(tmp_path, src)) as f:
+        _INHERITED_READER = VideoReader(f["episodes/ep/images/left"])
+        _INHERITED_READER.frame(20)
+        want = [hashlib.sha1(_INHERITED_READER.frame(i).tobytes()).hexdigest() for i in (21, 2)]
+        with mp.get_context("fork").Pool(1) as pool:
+            assert pool.apply(_child_inherited, ([21, 2],)) == want
+        assert _INHERITED_READER._pid == __import__("os").getpid()
+
+
 def test_cache_tracks_the_file_content(tmp_path):
     a = write_av(tmp_path / "a.avi", n=10)
     b = write_av(tmp_path / "b.avi", n=12, first=5)

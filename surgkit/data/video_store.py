@@ -42,7 +42,9 @@ CACHE_SIZE = 16  # open decoders kept per process (LRU), as LeRobot bounds its d
 def _episode_and_images(parent: h5py.Group) -> tuple[h5py.Group | None, h5py.Group]:
     """Accept an episode group or its ``images`` group; return (episode or None, images group)."""
     if "time_s" in parent and isinstance(parent["time_s"], h5py.Dataset):
-        return parent, parent.require_group("images")
+        # creation order kept, so "the first camera stored" is the first one listed
+        imgs = parent["images"] if "images" in parent else parent.create_group("images", track_order=True)
+        return parent, imgs
     ep = parent.parent if parent.name != "/" else None
     return (ep if ep is not None and "time_s" in ep else None), parent
 
@@ -297,7 +299,15 @@ class VideoReader:
 
     def __init__(self, group: h5py.Group):
         self.group = group
-        self._e = _entry(group)
+        self._entry, self._pid = _entry(group), os.getpid()
+
+    @property
+    def _e(self) -> _Entry:
+        # A reader kept across fork() (a SurgFile opened before DataLoader workers start) must
+        # not drive the parent's decoder: look the camera up again in this process's cache.
+        if self._pid != os.getpid():
+            self._entry, self._pid = _entry(self.group), os.getpid()
+        return self._entry
 
     @property
     def n(self) -> int:
