@@ -72,6 +72,7 @@ def _mount() -> None:
     g["data"].command("upgrade")(data_cmds.upgrade_cmd)
     g["data"].command("preview")(data_preview.data_preview)
     g["data"].command("export-coco")(data_coco.export_coco_cmd)
+    g["data"].command("frames")(importlib.import_module("surgkit.cli.data_frames").data_frames)
     g["bench"].command("ingest")(bench_ingest.ingest_cmd)
     g["bench"].command("video")(bench_video.bench_video_cmd)
     g["bench"].command("images")(bench_images.bench_images_cmd)
