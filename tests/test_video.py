@@ -310,9 +310,19 @@ def test_bench_video_writes_json_and_keeps_an_existing_one(tmp_path):
     assert code == 0, err
     d = json.loads(out.read_text())
     assert d["frames"] == 40 and d["ingest_fps"] > 0 and d["bare_decode_fps"] > 0
+    assert d["stored_as"] == "source" and d["video_bytes"] == d["source_bytes"] == vid.stat().st_size
+    assert d["frames_bit_equal"] == d["frames_compared"] == 40 and d["all_frames_bit_equal"]
+    assert d["random_frames_equal_sequential"] == d["random_frames_checked"] == 40  # --samples 200 > 40 frames
+    ra = d["random_access_ms"]
+    assert 0 < ra["median"] <= ra["p95"] and ra["n"] == 40 and d["sequential_decode_fps"] > 0
+    assert d["opencv_vs_pyav_mad_mean"] <= 1.0 and d["opencv_frames_compared"] == 40
+    assert 1.0 <= d["h5_vs_source_bytes"] < 2.0 and d["rss"]["full"]["peak_rss_mb"] > 0
     out.write_text("keep")
     code, o, err = run_cli("bench", "video", vid, "--json-out", out)
     assert code == 2 and "--force" in err and out.read_text() == "keep"
-    code, o, err = run_cli("bench", "video", vid, "--json-out", out, "--clip-frac", "0.25", "--force")
+    code, o, err = run_cli("bench", "video", vid, "--json-out", out, "--clip-frac", "0.25", "--force",
+                           "--no-rss", "--samples", "5", "--reencode", "h264", "--gop", "8")
     assert code == 0, err
-    assert json.loads(out.read_text())["frames"] == 40
+    d = json.loads(out.read_text())
+    assert d["frames"] == 40 and d["rss"] == {} and d["random_access_ms"]["n"] == 5 and d["codec"] == "h264"
+    assert d["random_frames_equal_sequential"] == 5 and d["frames_bit_equal"] < 40  # lossy re-encode
