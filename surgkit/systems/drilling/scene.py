@@ -104,7 +104,7 @@ def build_xml(cfg: DrillConfig, shell: Shell) -> str:
     <flag contact="disable"/>
   </option>
   <visual>
-    <quality shadowsize="0" offsamples="0"/>
+    <quality shadowsize="0" offsamples="0" numslices="48" numstacks="40"/>
     <global offwidth="640" offheight="480"/>
     <map znear="0.001" zfar="2"/>
     <headlight ambient="{shell.ambient:.6g} {shell.ambient:.6g} {shell.ambient:.6g}" diffuse="0.25 0.25 0.25"/>
@@ -112,7 +112,7 @@ def build_xml(cfg: DrillConfig, shell: Shell) -> str:
   <default><geom contype="0" conaffinity="0"/></default>
   <asset>
     <hfield name="dome" nrow="{HFIELD_N}" ncol="{HFIELD_N}" size="{L:.9g} {L:.9g} {elev:.9g} 0.0002"/>
-    <texture name="cut" type="2d" builtin="flat" width="{n_tex}" height="{n_tex}" rgb1="{rgb}" rgb2="{rgb}"/>
+    <texture name="cut" type="2d" builtin="flat" width="{n_tex}" height="{n_tex}" rgb1="{rgb}" rgb2="{rgb}" colorspace="linear"/>
     <material name="cut" texture="cut" specular="0.1"/>
     <material name="shell" specular="0.1"/>
   </asset>
@@ -120,7 +120,7 @@ def build_xml(cfg: DrillConfig, shell: Shell) -> str:
     <light name="key" directional="true" pos="0 0 1" dir="{_v(shell.light_dir)}" diffuse="{shell.light:.6g} {shell.light:.6g} {shell.light:.6g}"/>
     <geom name="table" type="plane" size="0.1 0.1 0.01" pos="0 0 {-2 * R - 0.004:.9g}" rgba="0.3 0.32 0.35 1"/>
     <geom name="stand" type="cylinder" size="{0.7 * R:.9g} 0.006" pos="0 0 {-2 * R + 0.002:.9g}" rgba="0.25 0.3 0.45 1"/>
-    <geom name="egg" type="sphere" size="{R - 5e-6:.9g}" pos="0 0 {-R:.9g}" material="shell" rgba="{rgb} 1"/>
+    <geom name="egg" type="sphere" size="{R - 2e-5:.9g}" pos="0 0 {-R:.9g}" material="shell" rgba="{rgb} 1"/>
     <geom name="dome" type="hfield" hfield="dome" material="cut" rgba="1 1 1 1" pos="0 0 {z_min:.9g}"/>
     <camera name="side" pos="{_v(T[:3, 3])}" quat="{_v(cam_q)}" fovy="{cfg.camera_fovy_deg:.9g}"/>
     <camera name="overview" pos="{_v(ov_pos)}" quat="{_v(ov_q)}" fovy="22"/>
