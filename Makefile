@@ -45,6 +45,10 @@ reproduce-video: venv
 	$(SURGKIT) data validate data/jigsaws_D001_video.h5
 	$(SURGKIT) data preview data/jigsaws_D001_video.h5 --episode Suturing_D001 -o data/preview_D001.png --frame 1500 --force
 	$(SURGKIT) data preview data/jigsaws_D001_video.h5 --episode Suturing_D001 -o data/preview_D001.mp4 --force
+	$(SURGKIT) data frames data/jigsaws_D001_video.h5 --episode Suturing_D001 --index 0,10,99,1500 -o data/frames_D001 --force
+	# per capture: stored bytes, every frame bit-equal to PyAV on the AVI, OpenCV vs PyAV, random access vs sequential
+	for k in 1 2; do $(SURGKIT) bench video $(JIG_VIDEO)/Suturing_D001_capture$$k.avi --samples 500 --no-rss \
+	    --json-out data/bench_video_D001_capture$$k.json --force || exit 1; done
 
 ## bench-video: video ingest frames/s vs bare OpenCV decode; peak RSS full video vs a 10% clip (/usr/bin/time -v)
 bench-video: venv

@@ -52,7 +52,9 @@ def _episode_and_images(parent: h5py.Group) -> tuple[h5py.Group | None, h5py.Gro
 def _write_bytes(ig: h5py.Group, src: Path) -> tuple[int, str]:
     """Copy ``src`` into ``ig["video"]`` a chunk at a time; return (bytes, sha256)."""
     n = src.stat().st_size
-    ds = ig.create_dataset("video", shape=(n,), dtype=np.uint8, chunks=(min(COPY_CHUNK, max(n, 1)),))
+    # Contiguous, not chunked: the size is known up front, and a partly filled last chunk would
+    # still take a whole chunk on disk (up to 1 MiB more per camera).
+    ds = ig.create_dataset("video", shape=(n,), dtype=np.uint8)
     h = hashlib.sha256()
     with open(src, "rb") as f:
         off = 0
