@@ -204,7 +204,7 @@ def test_checkpoint_or_predictions(tmp_path):
     _one_error_line(["eval", "--metric", "map", "--data", data], "exactly one of --checkpoint and --predictions")
     _one_error_line(["eval", "--metric", "map", "--data", data, "--predictions", p, "--checkpoint", tmp_path],
                     "exactly one")
-    _one_error_line(["eval", "--metric", "map", "--data", data, "--checkpoint", tmp_path], "--predictions")
+    _one_error_line(["eval", "--metric", "map", "--data", data, "--checkpoint", tmp_path], "no checkpoint here")
     _one_error_line(["eval", "--metric", "euclid", "--data", data, "--predictions", p], "--metric euclid")
     p.write_text("{not json")
     _one_error_line(["eval", "--metric", "map", "--data", data, "--predictions", p], "dets.json", "not valid JSON")

@@ -90,18 +90,23 @@ def _no_model(metric: str, checkpoint: Any, predictions: Any) -> None:
 def evaluate_map(checkpoint: Any = None, data: str | Path | None = None, split: str | None = None,
                  episodes: Sequence[str] | None = None, json_out: str | Path | None = None,
                  plot: str | Path | None = None, seed: int = 0, *, predictions: str | Path | None = None,
-                 score_threshold: float = 0.9, force: bool = False, **_: Any) -> dict[str, Any]:
+                 score_threshold: float = 0.9, force: bool = False, device: str = "cpu",
+                 **_: Any) -> dict[str, Any]:
     """COCO mAP, per-class AP, accuracy and the confusion matrix of box predictions.
 
+    :param checkpoint: a run whose model module has a ``predict_boxes`` hook (:func:`checkpoint_boxes`);
+        its detections are scored exactly as a predictions file would be.
     :param predictions: COCO results JSON (``image_id``, ``category_id`` as in export-coco, ``bbox``
         [x, y, w, h] px, ``score``).
+    :param device: where a checkpoint's model runs.
     :param score_threshold: accuracy and the confusion matrix keep detections scoring at least this
         (seed 004's 0.9); mAP uses every detection.
     :param plot: PR curves and confusion matrix PNG (default ``<json_out stem>_pr.png``).
     :returns: ``map``, ``map50``, ``per_class_ap``, ``per_class_ap50``, ``accuracy``,
         ``confusion_matrix``, ``n_images``, ``n`` (= ``n_images``), ``n_gt``, ``n_dets``, ...
     """
-    _no_model("map", checkpoint, predictions)
+    if checkpoint is None:
+        _no_model("map", checkpoint, predictions)
     if not (0.0 <= float(score_threshold) <= 1.0):
         raise SurgkitError(f"must be in [0, 1], got {score_threshold}", field="--score-threshold")
     png = _png_path(plot, json_out, "_pr.png", force)
@@ -109,14 +114,20 @@ def evaluate_map(checkpoint: Any = None, data: str | Path | None = None, split: 
         eid, subset = _scope(f, split, episodes)
         gt = coco_ground_truth(f, eid, images=subset)
         n_all = len(image_sizes(f, eid, annotated_camera(f, eid, episode_annotations(f, eid))))
-    dets = read_box_predictions(predictions, n_all, [c["id"] for c in gt["categories"]])
+    run_info: dict[str, Any] = {}
+    if checkpoint is not None:
+        run_info = checkpoint_boxes(checkpoint, data, eid, subset, gt, device)
+        dets = run_info.pop("detections")
+    else:
+        dets = read_box_predictions(predictions, n_all, [c["id"] for c in gt["categories"]])
     inside = {im["id"] for im in gt["images"]}
     kept = [d for d in dets if d["image_id"] in inside]
     scores = detection.coco_map(gt, kept)
     conf = detection.confusion(gt, kept, score_threshold=float(score_threshold))
     pr = scores.pop("pr")
     result: dict[str, Any] = {
-        "metric": "map", "data": str(data), "episode": eid, "split": split, "predictions": str(predictions),
+        "metric": "map", "data": str(data), "episode": eid, "split": split,
+        **({"predictions": str(predictions)} if checkpoint is None else {"checkpoint": str(checkpoint), **run_info}),
         **scores, "accuracy": conf.pop("accuracy"), **conf, "n": scores["n_images"],
         "n_dets_outside_split": len(dets) - len(kept),
         "reference": "pycocotools COCOeval (bbox, IoU .50:.05:.95, maxDets 100); confusion at IoU >= 0.5",
@@ -126,6 +137,36 @@ def evaluate_map(checkpoint: Any = None, data: str | Path | None = None, split: 
                                                             title=f"{Path(str(data)).name} {eid}: mAP {_fmt(result['map'])}"))
         result["pr_png"] = str(png)
     return result
+
+
+def checkpoint_boxes(checkpoint: str | Path, data: Any, eid: str, subset: np.ndarray | None, gt: dict,
+                     device: str = "cpu") -> dict[str, Any]:
+    """A checkpoint's detections on the scored images, through its model module's ``predict_boxes``.
+
+    The registry names each model's module by import string; a module that writes boxes defines
+    ``predict_boxes(payload, *, data, episode, images, category_names, device) -> {"detections":
+    COCO results, ...}`` (anything else it returns, such as ``latency_ms``, joins the report). The
+    detections are checked as a predictions file's are (ids and categories).
+
+    :raises SurgkitError: a checkpoint whose model writes no boxes, or detections outside the episode.
+    """
+    from surgkit.models import checkpoint as ckpt
+    from surgkit.models import registry
+
+    payload = ckpt.load(checkpoint)
+    hook = getattr(registry.get(payload["model"]), "predict_boxes", None)
+    if hook is None:
+        raise SurgkitError(f"checkpoint is a {payload['model']!r} model, which writes no boxes; --metric map "
+                           "scores a box detector or a --predictions file", path=payload.get("path"), field="model")
+    cats = sorted(gt["categories"], key=lambda c: c["id"])
+    out = dict(hook(payload, data=data, episode=eid, images=None if subset is None else [int(i) for i in subset],
+                    category_names=[c["name"] for c in cats], device=device))
+    ids, known = {im["id"] for im in gt["images"]}, {c["id"] for c in cats}
+    for j, d in enumerate(out["detections"]):
+        if d["image_id"] not in ids or d["category_id"] not in known:
+            raise SurgkitError(f"detection {j} names image {d['image_id']} / category {d['category_id']}, "
+                               "outside the scored episode", path=payload.get("path"), field="predict_boxes")
+    return out
 
 
 def _fmt(v: float | None) -> str:

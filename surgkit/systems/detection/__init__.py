@@ -1,13 +1,16 @@
 """Seed 004: a MuJoCo conveyor seen by an RGB-D camera on an RRP SCARA (eqs. 4-9).
 
 The scene (conveyor, objects of three classes and look-alikes, the SCARA with position servos
-and a suction cup), its image set (``synth conveyor``) and the camera calibration
-(``calibrate``).  The arm's kinematics are :mod:`surgkit.systems.detection.scara`.
+and a suction cup), its image set (``synth conveyor``), the camera calibration (``calibrate``)
+and the detector (``train detector``: torchvision's Faster R-CNN; scored by the shared
+``eval --metric map``, which calls the model module's ``predict_boxes``). The arm's kinematics
+are :mod:`surgkit.systems.detection.scara`.
 """
 from surgkit.models.registry import System
 
 SYSTEM = System(
     name="detection",
-    title="seed 004: conveyor images from a SCARA's RGB-D camera, SCARA kinematics, calibration",
+    title="seed 004: conveyor images from a SCARA's RGB-D camera, SCARA kinematics, calibration, Faster R-CNN",
+    models={"detector": "surgkit.systems.detection.models.detector"},  # torchvision Faster R-CNN, 128 px
     cli="surgkit.systems.detection.cli",
 )
