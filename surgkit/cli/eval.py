@@ -53,7 +53,8 @@ def register(app: typer.Typer) -> None:
 
         bars = parse_fail_under(fail_under)
         fn = evaluator(metric)
-        if (checkpoint is None) == (predictions is None):
+        scores_data = bool(getattr(fn, "scores_data", False))  # it scores what --data itself holds (jerk)
+        if not scores_data and (checkpoint is None) == (predictions is None):
             raise SurgkitError("give exactly one of --checkpoint and --predictions", field="--checkpoint")
         if predictions is not None and "predictions" not in inspect.signature(fn).parameters:
             raise SurgkitError(f"--metric {metric} scores a --checkpoint, not a predictions file", field="--predictions")

@@ -10,6 +10,9 @@ from surgkit.models.registry import System
 
 SYSTEM = System(
     name="drilling",
-    title="seed 003: eggshell drilling simulator, scripted helical expert and its demonstrations",
+    title="seed 003: eggshell drilling simulator, expert demonstrations, HECO and the VAE, CLC",
+    models={"heco": "surgkit.systems.drilling.models.heco", "vae": "surgkit.systems.drilling.models.vae"},
+    metrics={"jerk": "surgkit.systems.drilling.evaluate:evaluate_jerk",
+             "latent-tsne": "surgkit.systems.drilling.evaluate:evaluate_tsne"},
     cli="surgkit.systems.drilling.cli",
 )

@@ -20,11 +20,15 @@ import numpy as np
 
 from surgkit.core.errors import SurgkitError
 from surgkit.metrics.smoothness import ldlj, lowpass, mean_squared_jerk, wilson_ci
+from surgkit.systems.drilling.evaluate import jerk_score
 from surgkit.systems.drilling.config import SHELL_KINDS, DrillConfig, sample_shell
 from surgkit.systems.drilling.loop import FAILURES, RunRecord, run_episode
 
 CONTROLLERS: dict[str, str] = {
     "expert": "surgkit.systems.drilling.expert:make",
+    "clc": "surgkit.systems.drilling.clc:make",
+    "heco": "surgkit.systems.drilling.policies:make_heco",
+    "vae": "surgkit.systems.drilling.policies:make_vae",
 }
 JERK_CUTOFF_HZ = 2.0
 PURPOSE = {"test": 1, "demo": 2, "finetune-demo": 3}  # separate seed streams: test shells are never demo shells
@@ -57,7 +61,7 @@ def run_summary(rec: RunRecord, cfg: DrillConfig) -> dict[str, Any]:
     return {"shell_seed": rec.shell.seed, "outcome": rec.outcome, "cause": rec.cause, "time_s": rec.time_s,
             "ticks": rec.n, "thickness_m": rec.shell.thickness_m,
             "max_penetration_m": rec.info["max_penetration_m"], "max_crack_ratio": rec.info["max_crack_ratio"],
-            "msj_m2_s6": msj, "ldlj": dlj, "wall_s": rec.wall_s}
+            "msj_m2_s6": msj, "ldlj": dlj, "jerk_score": jerk_score(msj), "wall_s": rec.wall_s}
 
 
 def _mean(v: list[float]) -> float | None:
@@ -78,6 +82,8 @@ def report(runs: list[dict[str, Any]], **head: Any) -> dict[str, Any]:
         "time_s": _mean(t_ok), "time_s_sd": float(np.std(t_ok)) if t_ok else None,
         "failures": by, "breakthrough_by": how,
         "msj_m2_s6": _mean([r["msj_m2_s6"] for r in runs]), "ldlj": _mean([r["ldlj"] for r in runs]),
+        "jerk_score": _mean([r["jerk_score"] for r in runs]),
+        "jerk_score_def": "RMS jerk of the low-passed burr path, mm/s^3 (1000 sqrt(msj_m2_s6))",
         "jerk_filter": f"zero-phase Butterworth order 4, {JERK_CUTOFF_HZ:g} Hz, on the "
                        f"{DrillConfig().control_hz * DrillConfig().substeps:g} Hz burr path",
         "wall_s_per_run": _mean([r["wall_s"] for r in runs]),
@@ -88,9 +94,13 @@ def report(runs: list[dict[str, Any]], **head: Any) -> dict[str, Any]:
 def simulate(controller: str, shells: int, seed: int, *, shell_kind: str = "eggshell",
              checkpoint: str | Path | None = None, video: str | Path | None = None,
              video_size: tuple[int, int] = (320, 240), still: str | Path | None = None,
-             force: bool = False, cfg: DrillConfig | None = None, progress: Any = None) -> dict[str, Any]:
+             force: bool = False, cfg: DrillConfig | None = None, progress: Any = None,
+             record: str | Path | None = None) -> dict[str, Any]:
     """Run ``controller`` on ``shells`` seeded test shells; the report of :func:`report`.
 
+    :param record: write every run (no images) to this surgkit file, one episode per shell
+        (streams as a demonstration's, attributes ``outcome``, ``cause``, ``controller``), for
+        ``surgkit eval --metric jerk``.
     :param video: mp4 of the first shell's run (side view | overview), via :mod:`surgkit.sim.video`;
         :param still: with it, a PNG of the side view at that run's last tick.
     """
@@ -101,24 +111,52 @@ def simulate(controller: str, shells: int, seed: int, *, shell_kind: str = "eggs
         raise SurgkitError(f"unknown shell {shell_kind!r}; choose one of {sorted(SHELL_KINDS)}", field="--shell")
     from surgkit.systems.drilling.scene import DrillSim
 
+    if record is not None:
+        from surgkit.core.fileio import check_output
+
+        check_output(record, force)
     policy = make_policy(controller, seed=seed, cfg=cfg, checkpoint=checkpoint)
-    runs = []
+    runs, recs = [], []
     seeds = shell_seeds(seed, shells, "test")
     sim = DrillSim(cfg, sample_shell(seeds[0], shell_kind, cfg))
     try:
         for k, s in enumerate(seeds):
             rec = run_episode(cfg, sample_shell(s, shell_kind, cfg), policy, sim=sim)
             runs.append(run_summary(rec, cfg))
+            if record is not None:
+                recs.append(rec)
             if progress is not None:
                 progress(k + 1, shells, runs[-1])
     finally:
         sim.close()
     out = report(runs, controller=controller, shell_kind=shell_kind, seed=seed,
                  checkpoint=None if checkpoint is None else str(checkpoint))
+    if record is not None:
+        out["record"] = write_record(record, recs, cfg, controller, force)
     if video is not None:
         out["video"] = record_video(policy, cfg, sample_shell(seeds[0], shell_kind, cfg), video, video_size,
                                     still, runs[0]["ticks"], force, title=controller)
     return out
+
+
+def write_record(path: str | Path, recs: list, cfg: DrillConfig, controller: str, force: bool) -> str:
+    """The runs as a surgkit file (no images): the streams of a demonstration, one episode per shell."""
+    from surgkit.data.format import FileWriter
+    from surgkit.systems.drilling.synth import episode_of
+
+    with FileWriter(path, "sim drilling", force=force, attrs={"controller": controller}) as w:
+        ids = []
+        for k, rec in enumerate(recs):
+            if rec.n == 0:
+                continue
+            ep = episode_of(rec, k, cfg, None)
+            ep.id = f"run_{k:03d}"
+            ep.attrs.update({"user": controller, "operator": controller, "source_file": "sim drilling",
+                             "cause": rec.cause or "", "controller": controller})
+            w.add_episode(ep)
+            ids.append(ep.id)
+        w.set_split("test", ids)
+    return str(path)
 
 
 def record_video(policy: Any, cfg: DrillConfig, shell, video: str | Path, size: tuple[int, int],

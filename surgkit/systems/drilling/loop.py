@@ -61,17 +61,21 @@ class RunRecord:
         return int(len(self.t_s))
 
 
-def observation(sim: DrillSim, i: int, image: np.ndarray | None) -> dict[str, Any]:
+def observation(sim: DrillSim, i: int, image: np.ndarray | None, force_n: float = 0.0) -> dict[str, Any]:
     """The policy's view of tick ``i``.
 
     Keys: ``image`` (64, 64, 3) uint8 RGB or None, ``burr_m`` (measured burr centre, the
     stage's encoders), ``t_s``, ``dt_s``, ``tick``, ``seed`` (the shell's, to seed a policy's
-    own noise), and ``privileged``: the shell's true ``thickness_m`` and ``cut_rate_mps``,
-    which only the scripted expert may read.
+    own noise), ``sensors``: the previous tick's peak cutting ``force_n`` and ``membrane_contact``
+    (the burr touches the membrane through a cut-through cell: the conductance signal of seed
+    003's ref. [15], read by CLC), and ``privileged``: the shell's true ``thickness_m`` and
+    ``cut_rate_mps``, which only the scripted expert may read.
     """
     cfg = sim.cfg
-    return {"image": image, "burr_m": sim.burr(), "t_s": i * cfg.dt_s, "dt_s": cfg.dt_s, "tick": i,
+    b = sim.burr()
+    return {"image": image, "burr_m": b, "t_s": i * cfg.dt_s, "dt_s": cfg.dt_s, "tick": i,
             "seed": sim.shell.seed,
+            "sensors": {"force_n": float(force_n), "membrane_contact": sim.shell_model.touches_membrane(b)},
             "privileged": {"thickness_m": sim.shell.thickness_m, "cut_rate_mps": sim.shell.cut_rate_mps}}
 
 
@@ -110,9 +114,10 @@ def _run(sim: DrillSim, policy: Any, keep_images: bool, on_tick, sim_hook) -> Ru
     images: list[np.ndarray] | None = [] if keep_images else None
     outcome, cause, t_end = "time_out", None, cfg.time_limit_s
     t0 = time.perf_counter()
+    force = 0.0
     for i in range(n_max):
         img = sim.image() if needs_image else None
-        obs = observation(sim, i, img)
+        obs = observation(sim, i, img, force)
         out = policy.step(obs)
         a = None if out is None else np.asarray(out, float).reshape(-1)
         if a is None or a.shape != (3,) or not np.all(np.isfinite(a)):

@@ -124,6 +124,22 @@ class ShellModel:
         """(n, n) bool: cells cut through to the membrane."""
         return (self.top - self.bottom) <= self.cfg.through_eps_m
 
+    def touches_membrane(self, c: np.ndarray) -> bool:
+        """Whether a burr centred at ``c`` reaches the membrane through a cut-through cell
+        (its lower surface at or below the inner surface there)."""
+        cfg = self.cfg
+        rb = cfg.burr_radius_m
+        cx, cy, cz = (float(v) for v in c)
+        x0 = self.xs[0] - cfg.cell_m / 2
+        ix0, ix1 = max(0, int((cx - rb - x0) / cfg.cell_m)), min(self.n, int((cx + rb - x0) / cfg.cell_m) + 1)
+        iy0, iy1 = max(0, int((cy - rb - x0) / cfg.cell_m)), min(self.n, int((cy + rb - x0) / cfg.cell_m) + 1)
+        if ix0 >= ix1 or iy0 >= iy1:
+            return False
+        rho2 = (self.xs[iy0:iy1, None] - cy) ** 2 + (self.xs[None, ix0:ix1] - cx) ** 2
+        zb = cz - np.sqrt(np.maximum(rb * rb - rho2, 0.0))
+        top, bot = self.top[iy0:iy1, ix0:ix1], self.bottom[iy0:iy1, ix0:ix1]
+        return bool(((rho2 < rb * rb) & (top - bot <= cfg.through_eps_m) & (zb <= bot)).any())
+
     def through_fraction(self) -> float:
         """Share of the ``sectors`` angular sectors whose ring (R_w ± r_b) has a cut-through cell."""
         hit = np.unique(self._sector[self._ring & self.through()])

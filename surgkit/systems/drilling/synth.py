@@ -51,7 +51,7 @@ def _substeps(rec: RunRecord, S: int) -> np.ndarray:
     return f[:need].reshape(rec.n, 3 * S)
 
 
-def episode_of(rec: RunRecord, k: int, cfg: DrillConfig, policy: ExpertPolicy) -> Episode:
+def episode_of(rec: RunRecord, k: int, cfg: DrillConfig, policy: ExpertPolicy | None) -> Episode:
     """The demonstration as an :class:`Episode` (without its images)."""
     S = cfg.substeps
     streams = {"action_m": rec.actions_m, "burr_m": rec.burr_m, "burr_substeps_m": _substeps(rec, S),
@@ -63,7 +63,8 @@ def episode_of(rec: RunRecord, k: int, cfg: DrillConfig, policy: ExpertPolicy) -
         stream_attrs={**STREAMS, "burr_substeps_m": attrs_sub},
         attrs={"user": "expert", "trial": str(k), "source_file": "synth drilling", "rate_hz": cfg.control_hz,
                "frame": "scene", "task": "drilling", "operator": "scripted expert", "outcome": rec.outcome,
-               "completion_time_s": rec.time_s, "period_ticks": policy.period_ticks(),
+               "completion_time_s": rec.time_s,
+               "period_ticks": policy.period_ticks() if policy is not None else 0,
                "max_penetration_m": rec.info["max_penetration_m"], **rec.shell.attrs()},
     )
 

@@ -17,6 +17,7 @@ def drilling(
     video: Optional[Path] = typer.Option(None, "--video", help="Also write an mp4 (side view | overview) of the first shell's run."),
     video_size: str = typer.Option("320x240", "--video-size", help="Size of each view in the video, WIDTHxHEIGHT px."),
     still: Optional[Path] = typer.Option(None, "--still", help="With --video: PNG of the side view at that run's last tick."),
+    record: Optional[Path] = typer.Option(None, "--record", help="Also write every run's streams (no images) to this surgkit file, for eval --metric jerk."),
     force: bool = typer.Option(False, "--force", help="Overwrite existing outputs."),
     list_controllers: bool = typer.Option(False, "--list-controllers", help="List the drilling controllers and exit."),
 ) -> None:
@@ -37,14 +38,14 @@ def drilling(
     from surgkit.core.parsing import parse_size
     from surgkit.core.progress import Bar
 
-    for out in (json_out, video, still):
+    for out in (json_out, video, still, record):
         if out is not None and str(out) != "-":
             check_output(out, force)
     size = parse_size(video_size, field="--video-size", min_px=16)
     bar = Bar(shells, f"sim drilling {controller}")
     try:
         r = simulate(controller, shells, seed, shell_kind=shell, checkpoint=checkpoint, video=video,
-                     video_size=size, still=still, force=force,
+                     video_size=size, still=still, force=force, record=record,
                      progress=lambda _k, _n, run: bar.update(1, info=run["outcome"]))
     finally:
         bar.close()
@@ -53,5 +54,6 @@ def drilling(
         lo, hi = r["success_ci95"]
         t = "n/a" if r["time_s"] is None else f"{r['time_s']:.1f} s"
         typer.echo(f"{controller} on {r['n']} {shell} shells: success {100 * r['success']:.1f} % "
-                   f"[{100 * lo:.1f}, {100 * hi:.1f}], time {t}, failures {r['failures']}, "
+                   f"[{100 * lo:.1f}, {100 * hi:.1f}], time {t}, jerk score {r['jerk_score'] if r['jerk_score'] is not None else float('nan'):.2f} mm/s^3, "
+                   f"failures {r['failures']}, "
                    f"{r['wall_s_per_run']:.2f} s wall per run -> {json_out}")
