@@ -116,8 +116,8 @@ def _objects_xml(cfg: ConveyorConfig) -> tuple[str, str]:
     return "".join(bodies), "".join(welds)
 
 
-def build_xml(cfg: ConveyorConfig | None = None, arm: Scara | None = None) -> str:
-    """The scene's MJCF text."""
+def build_xml(cfg: ConveyorConfig | None = None, arm: Scara | None = None, extra_world: str = "") -> str:
+    """The scene's MJCF text (``extra_world``: more worldbody elements, e.g. the closed loop's bins)."""
     cfg, arm = cfg or ConveyorConfig(), arm or Scara()
     bx, bw, bl, bt = cfg.belt_x_m, cfg.belt_width_m, cfg.belt_length_m, cfg.belt_top_m
     bodies, welds = _objects_xml(cfg)
@@ -172,6 +172,7 @@ def build_xml(cfg: ConveyorConfig | None = None, arm: Scara | None = None) -> st
     </body>
     {_arm_xml(cfg, arm)}
     {bodies}
+    {extra_world}
     <body name="chessboard" mocap="true" pos="0.45 0 -1">
       <geom name="chessboard" type="plane" size="{_f(cfg.board_m / 2, cfg.board_m / 2, 0.01)}" material="board" group="{GROUP_BOARD}"/>
       <geom name="chessboard_margin" type="box" size="{_f(cfg.board_m / 2 + 0.05, cfg.board_m / 2 + 0.05, 0.002)}" pos="0 0 -0.003" rgba="1 1 1 1" group="{GROUP_BOARD}"/>

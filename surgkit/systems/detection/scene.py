@@ -68,15 +68,16 @@ class ConveyorScene:
 
     :param cfg: layout, camera and physics settings.
     :param arm: the SCARA's constants (eqs. 6-9).
+    :param extra_world: more static worldbody MJCF (the closed loop's bins, stack base and tray).
     """
 
-    def __init__(self, cfg: ConveyorConfig | None = None, arm: Scara | None = None):
+    def __init__(self, cfg: ConveyorConfig | None = None, arm: Scara | None = None, extra_world: str = ""):
         setup_gl()
         import mujoco
 
         self._mj = mujoco
         self.cfg, self.arm = cfg or ConveyorConfig(), arm or Scara()
-        self.xml = build_xml(self.cfg, self.arm)
+        self.xml = build_xml(self.cfg, self.arm, extra_world)
         self.model = mujoco.MjModel.from_xml_string(self.xml)
         self.data = mujoco.MjData(self.model)
         m = self.model

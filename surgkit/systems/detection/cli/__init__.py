@@ -3,7 +3,7 @@ from __future__ import annotations
 
 import typer
 
-from surgkit.systems.detection.cli import baseline, calibrate, synth, train
+from surgkit.systems.detection.cli import baseline, calibrate, sim, synth, train
 
 
 def register(groups: dict[str, typer.Typer]) -> None:
@@ -13,3 +13,4 @@ def register(groups: dict[str, typer.Typer]) -> None:
     groups["train"].command("detector")(train.detector_cmd)
     groups["bench"].command("mean-box")(baseline.mean_box_cmd)
     groups["root"].command("calibrate")(calibrate.calibrate_cmd)
+    groups["sim"].command("conveyor")(sim.conveyor)  # the closed loop: detect, locate, pick, sort/stack/pack
