@@ -279,3 +279,41 @@ class StoredImages(Sequence):
 
     def __repr__(self) -> str:
         return f"StoredImages({self.f.path.name}, {self.eid}/{self.camera}, {self.what}, n={self._n})"
+
+
+class CameraReader:
+    """One camera group opened once for many reads: what :func:`read_image`, :func:`read_image_bytes`
+    and :func:`read_depth` look up on every call (the kind, the datasets, the encodings, the depth
+    unit) is looked up here once. h5py's attribute and dataset lookups cost more than decoding a
+    128 px PNG, so a dataset that reads thousands of images keeps one of these per camera."""
+
+    def __init__(self, ig: h5py.Group):
+        self.ig, self.kind, self.where = ig, camera_kind(ig), f"{ig.file.filename}: {ig.name}"
+        self.n = n_images(ig)
+        self._video: Any = None
+        if self.kind == "stills":
+            self._encoded = ig["encoded"]
+            self._encoding = [read_attr(e) for e in ig["encoding"][()]]
+        self._depth = ig["depth"] if "depth" in ig else None
+        self._unit = depth_unit_m(ig) if self._depth is not None else None
+
+    def image_bytes(self, i: int) -> tuple[bytes, str]:
+        if self.kind != "stills":
+            return read_image_bytes(self.ig, i)  # raises the one-line error
+        i = check_index(self.ig, i, self.n)
+        return self._encoded[i].tobytes(), str(self._encoding[i])
+
+    def image(self, i: int) -> np.ndarray:
+        if self.kind == "stills":
+            return decode_image(self.image_bytes(i)[0], where=f"{self.where}[{i}]")
+        if self.kind == "video" and self._video is None:
+            from surgkit.data.video_store import VideoReader  # only video files need PyAV
+
+            self._video = VideoReader(self.ig)
+        return read_image(self.ig, i, video=self._video)
+
+    def depth(self, i: int) -> np.ndarray | None:
+        if self._depth is None:
+            return read_depth(self.ig, i)  # version 1's float metres, or None
+        i = check_index(self.ig, i, int(self._depth.shape[0]))
+        return decode_depth(self._depth[i], self._unit or DEPTH_UNIT_M, where=f"{self.where}/depth[{i}]")

@@ -191,27 +191,26 @@ class SurgFile:
         """(M, 2) (height, width) of every image of ``camera``, as decoded."""
         return image_store.image_sizes(self.camera_group(eid, camera))
 
+    def camera_reader(self, eid: str, camera: str) -> image_store.CameraReader:
+        """The camera's :class:`~surgkit.data.image_store.CameraReader`, opened once per file handle."""
+        key = (eid, "reader", camera)
+        r = self._nodes.get(key)
+        if r is None:
+            r = self._nodes[key] = image_store.CameraReader(self.camera_group(eid, camera))
+        return r
+
     def image(self, eid: str, camera: str, i: int) -> np.ndarray:
         """Image ``i`` of ``camera`` as RGB uint8 (H, W, 3) at its own size (a still decoded, a video
         frame decoded, or a version-1 frame cropped to its ``size_hw``)."""
-        ig = self.camera_group(eid, camera)
-        video = None
-        if image_store.camera_kind(ig) == "video":
-            key = (eid, "video", camera)
-            video = self._nodes.get(key)
-            if video is None:
-                from surgkit.data.video_store import VideoReader  # only video files need PyAV
-
-                video = self._nodes[key] = VideoReader(ig)
-        return image_store.read_image(ig, i, video=video)
+        return self.camera_reader(eid, camera).image(i)
 
     def image_bytes(self, eid: str, camera: str, i: int) -> tuple[bytes, str]:
         """The stored bytes of still ``i`` (the source file's, for an ingested folder) and ``png``/``jpeg``."""
-        return image_store.read_image_bytes(self.camera_group(eid, camera), i)
+        return self.camera_reader(eid, camera).image_bytes(i)
 
     def depth(self, eid: str, camera: str, i: int) -> np.ndarray | None:
         """Depth of image ``i`` as float32 metres (H, W), 0 where there is none; None without depth."""
-        return image_store.read_depth(self.camera_group(eid, camera), i)
+        return self.camera_reader(eid, camera).depth(i)
 
     def camera_geometry(self, eid: str, camera: str) -> CameraGeometry | None:
         """The camera's intrinsics, distortion, extrinsics and depth unit, or None when not stored."""
