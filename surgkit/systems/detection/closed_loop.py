@@ -39,6 +39,7 @@ WAVE_CLASS_OBJECTS = {"sort": 4, "pack": 4, "stack": 3}
 CONVEY_M = 0.30  # how far the belt carries a wave
 SPREAD_M = 0.09  # objects land within +-spread of the look point (less across the belt, to stay on it)
 SEPARATION = 0.8  # footprint circles (which overstate most shapes) may overlap by this much
+LOOP_TIMESTEP_S = 0.004  # the loop's physics step (data generation settles at 2 ms; picks behave the same at 4)
 MATCH_M = 0.06  # a second-look detection belongs to the first-look target within this distance
 
 
@@ -57,7 +58,9 @@ class ConveyorLoop:
             raise SurgkitError(f"unknown task {task!r}; choose one of {list(TASKS)}", field="--task")
         self.stations = stations or Stations()
         self.state = TaskState(task, self.stations)
-        self.scene = ConveyorScene(cfg, extra_world=self.stations.xml())
+        from surgkit.systems.detection.mjcf import ConveyorConfig
+
+        self.scene = ConveyorScene(cfg or ConveyorConfig(timestep_s=LOOP_TIMESTEP_S), extra_world=self.stations.xml())
         self.camera = SceneCamera(self.scene)
         self.arm = Arm(self.scene)
         self.detector = detector
