@@ -115,3 +115,13 @@ reproduce-camera: venv
 		--data $(CAM_BENCH) --json-out data/reproduce_camera_latency.json --force
 	$(PY) -m surgkit.systems.camera.eval summary data data/.reproduce_camera_t0 data/reproduce_camera.json \
 		$(CAM_CONFIGS)/bars.toml $(CAM_RUNS)
+
+## reproduce-drilling (docs/DRILLING.md): seed 003's Table II in closed loop: 110 + 10 demonstrations, HECO and the
+## VAE (fixed steps), HECO fine-tuned on 10, heco/vae/clc/expert on 60 seeded test shells at seeds 0 and 1, fine-tuned
+## HECO on the new shell, t-SNE (Fig. 8); checkpoints/reproduce-drilling/{heco,vae,heco_finetuned}, data/reproduce_drilling.json
+.PHONY: reproduce-drilling
+DRILL_SHELLS ?= 60
+reproduce-drilling: venv
+	nice -n 10 $(PY) -m surgkit.systems.drilling.reproduce --work data/reproduce_drilling \
+	    --checkpoints checkpoints/reproduce-drilling --shells $(DRILL_SHELLS) --seeds 0,1 --jobs 2 \
+	    --out data/reproduce_drilling.json
