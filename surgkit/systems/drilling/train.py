@@ -41,7 +41,10 @@ class TrainConfig:
     :param steps: optimiser steps in all (also on ``resume``): the run's budget.
     :param lr: Adam learning rate (seed 003 §IV-B: 2e-4).
     :param seq_batch: HECO: whole demonstrations per step for the LSTM and the heads.
-    :param image_batch: frames encoded (and decoded) with gradients per step.
+    :param image_batch: frames encoded (and decoded) with gradients per image step.
+    :param image_every: HECO: every this many steps is an image step (L_z, the a^q part of L_a and
+        L_x through freshly encoded frames); the steps between train the LSTM and a^p on the cached
+        latents alone, at about a tenth of the cost.  The VAE has image steps only.
     :param log_every: steps per line of ``loss.csv``.
     :param save_every: steps between checkpoints of the running state (0: only at the end).
     :param threads: torch CPU threads.
@@ -54,6 +57,7 @@ class TrainConfig:
     lr: float = 2e-4
     seq_batch: int = 8
     image_batch: int = 32
+    image_every: int = 1
     log_every: int = 50
     save_every: int = 0
     threads: int = 1
@@ -206,19 +210,21 @@ def train(model_name: str, data: str | Path, out: str | Path, *, cfg: TrainConfi
             if model_name == "heco":
                 eps = rng.choice(len(lengths), size=min(cfg.seq_batch, len(lengths)), replace=False)
                 a_prev, acts, mask_t, idx, mask = batches.sequences(eps)
-                bb, tt = np.nonzero(mask)
-                pick = rng.choice(len(bb), size=min(cfg.image_batch, len(bb)), replace=False)
-                b, t = bb[pick], tt[pick]
-                flat = idx[b, t]
-                imgs = batches.frames(flat)
-                mu, logvar = model.encode(imgs)
                 z = cache[torch.as_tensor(idx, device=device)].clone()
-                bt, tt_ = torch.as_tensor(b, device=device), torch.as_tensor(t, device=device)
-                z[bt, tt_] = mu
-                fresh = {"b": bt, "t": tt_, "mu": mu, "logvar": logvar, "x": to_input(imgs)}
+                fresh = None
+                if step % max(1, cfg.image_every) == 0:
+                    bb, tt = np.nonzero(mask)
+                    pick = rng.choice(len(bb), size=min(cfg.image_batch, len(bb)), replace=False)
+                    b, t = bb[pick], tt[pick]
+                    flat = idx[b, t]
+                    imgs = batches.frames(flat)
+                    mu, logvar = model.encode(imgs)
+                    bt, tt_ = torch.as_tensor(b, device=device), torch.as_tensor(t, device=device)
+                    z[bt, tt_] = mu
+                    fresh = {"b": bt, "t": tt_, "mu": mu, "logvar": logvar, "x": to_input(imgs)}
+                    with torch.no_grad():
+                        cache[torch.as_tensor(flat, device=device)] = mu.detach()
                 losses = model.sequence_losses(z, a_prev, acts, mask_t, fresh)
-                with torch.no_grad():
-                    cache[torch.as_tensor(flat, device=device)] = mu.detach()
             else:
                 flat = rng.choice(n_frames, size=min(cfg.image_batch, n_frames), replace=False)
                 imgs = batches.frames(flat)
