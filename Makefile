@@ -116,6 +116,17 @@ reproduce-camera: venv
 	$(PY) -m surgkit.systems.camera.eval summary data data/.reproduce_camera_t0 data/reproduce_camera.json \
 		$(CAM_CONFIGS)/bars.toml $(CAM_RUNS)
 
+## reproduce-conveyor (docs/DETECTION.md, sim conveyor): seed 004's closed loop, 100 objects per task
+## (sort, stack, pack) with the reproduction's detector, report JSON, mp4 and still per task; ~10 min
+.PHONY: reproduce-conveyor
+CONVEYOR_CKPT ?= checkpoints/reproduce-detection/detector
+CONVEYOR_OBJECTS ?= 100
+reproduce-conveyor: venv
+	mkdir -p data/conveyor
+	for t in sort stack pack; do nice -n 10 $(SURGKIT) sim conveyor --checkpoint $(CONVEYOR_CKPT) --task $$t \
+	    --objects $(CONVEYOR_OBJECTS) --seed 0 --json-out data/conveyor/$$t.json --video data/conveyor/$$t.mp4 \
+	    --still data/conveyor/$$t.png --force || exit 1; done
+
 ## reproduce-drilling (docs/DRILLING.md): seed 003's Table II in closed loop: 110 + 10 demonstrations, HECO and the
 ## VAE (fixed steps), HECO fine-tuned on 10, heco/vae/clc/expert on 60 seeded test shells at seeds 0 and 1, fine-tuned
 ## HECO on the new shell, t-SNE (Fig. 8); checkpoints/reproduce-drilling/{heco,vae,heco_finetuned}, data/reproduce_drilling.json
@@ -125,3 +136,38 @@ reproduce-drilling: venv
 	nice -n 10 $(PY) -m surgkit.systems.drilling.reproduce --work data/reproduce_drilling \
 	    --checkpoints checkpoints/reproduce-drilling --shells $(DRILL_SHELLS) --seeds 0,1 --jobs 2 \
 	    --out data/reproduce_drilling.json
+
+## reproduce-detection (docs/DETECTION.md): seed 004: the conveyor set (1,659 images) and a seed-1 set that no
+## model trains on, the Faster R-CNN (fixed epochs), map on both, the camera calibration, the raccoon photos
+## against the mean-box baseline; JSON under data/, runs in checkpoints/reproduce-detection/{detector,raccoon}
+.PHONY: reproduce-detection
+DET_RUNS := checkpoints/reproduce-detection
+DET_CONFIGS := configs/detection
+RACCOON := $(REALDATA)/voc_raccoon
+reproduce-detection: venv
+	mkdir -p data $(DET_RUNS)
+	# the two sets side by side, one core each
+	$(SURGKIT) synth conveyor -o data/conveyor.h5 --seed 0 --images 1659 --force > data/reproduce_detection_synth.json & a=$$!; \
+	$(SURGKIT) synth conveyor -o data/conveyor_seed1.h5 --seed 1 --images 300 --force > data/reproduce_detection_synth_seed1.json; \
+	b=$$?; wait $$a && exit $$b
+	# the raccoon set: 54 photos to train on, 6 held out (split seed 1: under seed 0 the mean box alone scores 1.0)
+	$(SURGKIT) ingest images $(RACCOON)/images --labels voc --ann $(RACCOON)/annotations -o data/raccoon.h5 --force
+	$(SURGKIT) data split data/raccoon.h5 --by image --ratios 0.9,0.1 --seed 1 --force
+	$(SURGKIT) bench mean-box --data data/raccoon.h5 -o data/reproduce_detection_raccoon_meanbox_dets.json --force
+	$(SURGKIT) eval --metric map --predictions data/reproduce_detection_raccoon_meanbox_dets.json --data data/raccoon.h5 \
+	    --split test --json-out data/reproduce_detection_raccoon_meanbox.json --force
+	# the detector trains on one core while the other calibrates the camera
+	$(SURGKIT) calibrate --json-out data/reproduce_detection_calibrate.json --force > /dev/null & c=$$!; \
+	$(SURGKIT) train detector --config $(DET_CONFIGS)/detector.toml --data data/conveyor.h5 --out $(DET_RUNS)/detector \
+	    --seed 0 --force > $(DET_RUNS)/detector.log 2>&1 || { tail -n 3 $(DET_RUNS)/detector.log; exit 1; }; wait $$c
+	# the raccoon model starts from the conveyor detector's weights while the detector is scored
+	$(SURGKIT) train detector --config $(DET_CONFIGS)/raccoon.toml --data data/raccoon.h5 --out $(DET_RUNS)/raccoon \
+	    --init-from $(DET_RUNS)/detector --seed 0 --force > $(DET_RUNS)/raccoon.log 2>&1 & r=$$!; \
+	$(SURGKIT) eval --metric map --checkpoint $(DET_RUNS)/detector --data data/conveyor.h5 --split test \
+	    --json-out data/reproduce_detection_map_test.json --force && \
+	$(SURGKIT) eval --metric map --checkpoint $(DET_RUNS)/detector --data data/conveyor_seed1.h5 \
+	    --json-out data/reproduce_detection_map_seed1.json --force; e=$$?; \
+	wait $$r || { tail -n 3 $(DET_RUNS)/raccoon.log; exit 1; }; exit $$e
+	$(SURGKIT) eval --metric map --checkpoint $(DET_RUNS)/raccoon --data data/raccoon.h5 --split test \
+	    --json-out data/reproduce_detection_raccoon.json --force
+	# >>> sim conveyor (sort, stack, pack with this detector in the loop): its tasks go here <<<

@@ -68,6 +68,8 @@ def test_height_map_centre_of_a_block_seen_from_above():
 
 @pytest.fixture(scope="module")
 def loop():
+    import torchvision.models.detection  # noqa: F401  (first: imported after an EGL context exists, it crashes here)
+
     from surgkit.systems.detection.closed_loop import ConveyorLoop
     from surgkit.systems.detection.detectors import OracleDetector
 
@@ -158,3 +160,22 @@ def test_bad_input_is_one_line_and_exit_2(tmp_path):
     (tmp_path / "r.json").write_text("{}")
     code, _, err = run_cli("sim", "conveyor", "--checkpoint", "oracle", "--json-out", tmp_path / "r.json")
     assert code == 2 and "exists" in err and json.loads((tmp_path / "r.json").read_text()) == {}
+
+
+@pytest.mark.parametrize("channels", [3, 4])
+def test_checkpoint_detector_runs_on_the_live_render(tmp_path, loop, channels):
+    """An untrained detector checkpoint, fed the render as training fed the stored images."""
+    from surgkit.models import checkpoint as ckpt
+    from surgkit.systems.detection.detectors import CheckpointDetector, make_detector
+    from surgkit.systems.detection.models.detector import Config, Model
+
+    extra = {"image_mean": [0.485, 0.456, 0.406, 0.2], "image_std": [0.229, 0.224, 0.225, 0.05]} if channels == 4 else {}
+    cfg = Config(in_channels=channels, score_thresh=0.0, **extra)
+    path = ckpt.save(tmp_path / "det" / "model.pt", model_name="detector", config=cfg,
+                     state_dict=Model(cfg).state_dict())
+    det = make_detector(path.parent)
+    assert isinstance(det, CheckpointDetector) and det.depth == (channels == 4)
+    det.score_min = 0.0
+    found = det(loop.look())
+    assert found and all(0 <= d.label < 3 and d.box_xyxy.shape == (4,) for d in found)
+    assert all(0 <= d.score <= 1 for d in found)

@@ -301,8 +301,8 @@ def simulate(task: str, n_objects: int, seed: int, checkpoint: str | Path, *, de
         raise SurgkitError(f"unknown task {task!r}; choose one of {list(TASKS)}", field="--task")
     if n_objects < 1:
         raise SurgkitError(f"--objects must be at least 1, got {n_objects}", field="--objects")
-    detector = make_detector(checkpoint, device=device)
-    loop = ConveyorLoop(task, detector)
+    detector = make_detector(checkpoint, device=device)  # before the scene: torchvision imported after an
+    loop = ConveyorLoop(task, detector)                  # EGL context exists crashes on some machines
     w0 = time.perf_counter()
     waves, done = [], 0
     rec_video = None

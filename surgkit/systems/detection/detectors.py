@@ -102,6 +102,8 @@ class CheckpointDetector:
 
         payload = ckpt.load(path, expect_model=MODEL)
         self.device = resolve_device(str(device))
+        if self.device.type == "cpu":
+            torch.set_num_threads(1)  # one image at a time: more threads buy little and the machine is shared
         self.cfg, self.model, self.depth = load_detector(payload, self.device)
         if list(self.cfg.class_names) != list(obj.CLASSES):
             raise SurgkitError(f"the model detects {list(self.cfg.class_names)}, the conveyor's classes are "
