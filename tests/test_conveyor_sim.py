@@ -125,7 +125,8 @@ def test_report_fractions_by_hand():
     from surgkit.systems.detection.closed_loop import report
 
     def rec(held, held_class, label, placed, err=0.002, outcome="released"):
-        return {"outcome": outcome, "held": held, "held_class": held_class, "label": label, "placed": placed,
+        return {"outcome": outcome, "held": held, "held_class": held_class, "label": label, "placed": placed, "score": 1.0,
+                "dest": {"kind": "bin", "slot": label * 4, "xy": [0.0, 0.0]},
                 "correct": placed and held_class == label, "place_error_m": err, "nearest_class": held_class,
                 "loc_error_m": 0.001 * (held + 1), "loc_error_xyz_m": [0.001 * (held + 1), 0, 0], "sim_s": 4.0,
                 "wall_s": 1.0}

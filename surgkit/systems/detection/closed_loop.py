@@ -285,7 +285,19 @@ def report(waves: list[dict], **head: Any) -> dict:
         "misplaced": len(rel) - len(placed),
         "sim_s_per_pick": float(np.mean([r["sim_s"] for r in cyc])) if cyc else None,
         "wall_s_per_pick": float(np.mean([r["wall_s"] for r in cyc])) if cyc else None,
+        "picks": [_pick_line(i, r) for i, w in enumerate(waves) for r in w["records"]],
     }
+
+
+def _pick_line(wave: int, r: dict) -> dict:
+    """One cycle, compact, in mm, for the report's ``picks`` list."""
+    out = {"wave": wave, "outcome": r["outcome"], "label": obj.CLASSES[r["label"]], "score": round(r["score"], 3),
+           "true": obj.CLASSES[r["nearest_class"]] if r["nearest_class"] >= 0 else "look-alike",
+           "loc_mm": round(1000 * r["loc_error_m"], 2)}
+    if r["outcome"] == "released":
+        out.update({"placed": bool(r["placed"]), "correct": bool(r["correct"]),
+                    "place_mm": round(1000 * r["place_error_m"], 2), "dest": f"{r['dest']['kind']}{r['dest']['slot']}"})
+    return out
 
 
 def simulate(task: str, n_objects: int, seed: int, checkpoint: str | Path, *, device: str = "cpu",
