@@ -77,38 +77,118 @@ def run_camera_check(controller: str, data: str | Path, *, checkpoint: str | Pat
                      scope_deg: float = 0.0, cfg: SceneConfig | None = None, video: str | Path | None = None,
                      video_size: tuple[int, int] = (320, 240), still: str | Path | None = None,
                      force: bool = False, seed: int = 0, policy: Policy | None = None,
-                     sim: CameraSim | None = None) -> dict[str, Any]:
+                     sim: CameraSim | None = None, workers: int = 1) -> dict[str, Any]:
     """Run one controller in closed loop over the selected episodes of ``data``.
+
+    Every episode starts from the same seed, so an episode's figures depend on it alone, not on
+    the episodes run before it: ``workers > 1`` runs them in a process pool and returns the same
+    JSON as one worker, apart from the timings.
 
     :param policy: an already-built Policy (overrides ``controller``/``checkpoint``; used by tests and reproduce).
     :param sim: reuse a compiled scene (its config wins over ``cfg``/``scope_deg``).
+    :param workers: processes that run episodes (each builds its own scene and controller); the
+        video, when asked for, is recorded in this process.
     :returns: the JSON-ready dict: totals at the top level, per-episode figures under ``episodes``.
     """
     if float(scope_deg) not in SCOPES_DEG:
         raise SurgkitError(f"scope must be one of {[int(s) for s in SCOPES_DEG]}, got {scope_deg:g}", field="--scope")
     if seconds is not None and not seconds > 0:
         raise SurgkitError(f"--seconds must be > 0, got {seconds}", field="--seconds")
+    if int(workers) < 1:
+        raise SurgkitError(f"must be >= 1, got {workers}", field="--workers")
+    if int(workers) > 1 and (policy is not None or sim is not None):
+        raise SurgkitError("a pre-built policy or scene runs in this process only", field="--workers")
     sf = open_file(data)
     ids = select_episodes(sf, list(episodes) if episodes else None, split)
+    sf.close()
     if policy is None:
         policy = build_controller(controller, checkpoint)
-    _seed_everything(seed)
     if sim is None:
         sim = CameraSim((cfg or SceneConfig()).with_(scope_deg=float(scope_deg)))
     cfg = sim.cfg
+    job = _EpisodeJob(controller, checkpoint, str(data), cfg, seconds, seed)
 
-    per_ep = []
+    per_ep: list[dict[str, Any]] = [None] * len(ids)  # type: ignore[list-item]
     video_info = None
-    for k, eid in enumerate(ids):
-        motion = load_motion(sf, eid, cfg, seconds=seconds)
+    n_pool = min(int(workers), len(ids) - (1 if video is not None else 0))
+    rest = list(range(1 if video is not None else 0, len(ids)))
+    if video is not None and ids:
+        per_ep[0], video_info = job.run(ids[0], sim, policy, video=video, video_size=video_size, still=still,
+                                        force=force)
+    if n_pool > 1:
+        import multiprocessing as mp
+
+        # spawn, not fork: MuJoCo's GL context and torch's threads do not survive a fork
+        with mp.get_context("spawn").Pool(n_pool) as pool:
+            for k, r in zip(rest, pool.map(job, [ids[k] for k in rest])):
+                per_ep[k] = r
+    else:
+        for k in rest:
+            per_ep[k], _ = job.run(ids[k], sim, policy)
+
+    totals = combine(per_ep)
+    wall = sum(e["wall_s"] for e in per_ep)
+    sim_s = sum(e["sim_s"] for e in per_ep)
+    out: dict[str, Any] = {
+        "controller": controller,
+        "checkpoint": str(checkpoint) if checkpoint is not None else None,
+        "data": str(data),
+        "split": split,
+        "n": totals["frames"],
+        "n_episodes": len(per_ep),
+        **totals,
+        "ecm_jerk_unit": JERK_UNIT,
+        "sim_s": sim_s,
+        "wall_s": wall,
+        "ticks_per_s": totals["frames"] / wall if wall > 0 else float("nan"),
+        "realtime_factor": sim_s / wall if wall > 0 else float("nan"),
+        "workers": int(workers),
+        "scene": {"rate_hz": cfg.control_rate_hz, "scope_deg": cfg.scope_deg, "actuation": cfg.actuation,
+                  "camera": {"width_px": cfg.camera.width_px, "height_px": cfg.camera.height_px,
+                             "fovy_deg": cfg.camera.fovy_deg},
+                  "keyhole_m": list(cfg.keyhole_m), "ecm_kinematics": sim.ecm.source, "one_arm": cfg.one_arm},
+        "video": video_info,
+        "episodes": per_ep,
+    }
+    return _json_safe(out)
+
+
+# One scene and controller per worker process, built on its first episode.
+_WORKER_STATE: dict[tuple, tuple[CameraSim, Policy]] = {}
+
+
+class _EpisodeJob:
+    """One episode of a check, picklable so that a pool worker can run it (``job(eid)``)."""
+
+    def __init__(self, controller: str, checkpoint: Any, data: str, cfg: SceneConfig, seconds: float | None,
+                 seed: int):
+        self.controller, self.checkpoint, self.data = controller, checkpoint, data
+        self.cfg, self.seconds, self.seed = cfg, seconds, seed
+
+    def __call__(self, eid: str) -> dict[str, Any]:
+        key = (self.controller, str(self.checkpoint), repr(self.cfg))
+        if key not in _WORKER_STATE:
+            _WORKER_STATE[key] = (CameraSim(self.cfg), build_controller(self.controller, self.checkpoint))
+        sim, policy = _WORKER_STATE[key]
+        return self.run(eid, sim, policy)[0]
+
+    def run(self, eid: str, sim: CameraSim, policy: Policy, *, video: Any = None, video_size: tuple[int, int] = (320, 240),
+            still: Any = None, force: bool = False) -> tuple[dict[str, Any], dict[str, Any] | None]:
+        cfg = sim.cfg
+        sf = open_file(self.data)
+        try:
+            motion = load_motion(sf, eid, cfg, seconds=self.seconds)
+        finally:
+            sf.close()
         if motion.n < 1:
-            raise SurgkitError("episode is empty", path=str(data), field=eid)
-        rec_video = None
-        if video is not None and k == 0:
+            raise SurgkitError("episode is empty", path=self.data, field=eid)
+        _seed_everything(self.seed)
+        rec_video = video_info = None
+        if video is not None:
             from surgkit.sim.video import VideoRecorder
 
             rec_video = VideoRecorder(sim, video, width=video_size[0], height=video_size[1], n_ticks=motion.n,
-                                      title=controller, still=still, force=force)
+                                      title=self.controller, still=still, force=force)
         try:
             t0 = time.perf_counter()
             rec = run_episode(sim, policy, motion, on_tick=rec_video.tick if rec_video else None)
@@ -128,33 +208,7 @@ def run_camera_check(controller: str, data: str | Path, *, checkpoint: str | Pat
             fig["wall_s"] = wall - rec_video.render_s
             fig["ticks_per_s"] = rec.n / fig["wall_s"] if fig["wall_s"] > 0 else float("nan")
             fig["realtime_factor"] = fig["sim_s"] / fig["wall_s"] if fig["wall_s"] > 0 else float("nan")
-        per_ep.append({"episode": eid, "source": _source_summary(motion.info), **fig})
-    sf.close()
-
-    totals = combine(per_ep)
-    wall = sum(e["wall_s"] for e in per_ep)
-    sim_s = sum(e["sim_s"] for e in per_ep)
-    out: dict[str, Any] = {
-        "controller": controller,
-        "checkpoint": str(checkpoint) if checkpoint is not None else None,
-        "data": str(data),
-        "split": split,
-        "n": totals["frames"],
-        "n_episodes": len(per_ep),
-        **totals,
-        "ecm_jerk_unit": JERK_UNIT,
-        "sim_s": sim_s,
-        "wall_s": wall,
-        "ticks_per_s": totals["frames"] / wall if wall > 0 else float("nan"),
-        "realtime_factor": sim_s / wall if wall > 0 else float("nan"),
-        "scene": {"rate_hz": cfg.control_rate_hz, "scope_deg": cfg.scope_deg, "actuation": cfg.actuation,
-                  "camera": {"width_px": cfg.camera.width_px, "height_px": cfg.camera.height_px,
-                             "fovy_deg": cfg.camera.fovy_deg},
-                  "keyhole_m": list(cfg.keyhole_m), "ecm_kinematics": sim.ecm.source, "one_arm": cfg.one_arm},
-        "video": video_info,
-        "episodes": per_ep,
-    }
-    return _json_safe(out)
+        return {"episode": eid, "source": _source_summary(motion.info), **fig}, video_info
 
 
 def _json_safe(o: Any) -> Any:

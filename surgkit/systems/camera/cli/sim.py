@@ -22,7 +22,8 @@ def camera(
     actuation: str = typer.Option("position", "--actuation", help="ECM joints: 'position' servos stepped by physics, or 'qpos' set directly."),
     one_arm: str = typer.Option("hold", "--one-arm", help="Second tool for one-arm recordings: 'hold' (still) or 'mirror'."),
     ecm_json: Optional[Path] = typer.Option(None, "--ecm-json", help="ECM kinematics in the saw ECM.json format (modified DH); default: the packaged Classic ECM table."),
-    seed: int = typer.Option(0, "--seed", help="Seed for any randomness in controllers."),
+    seed: int = typer.Option(0, "--seed", help="Seed for any randomness in controllers (every episode starts from it)."),
+    workers: int = typer.Option(1, "--workers", min=1, help="Processes that run episodes in parallel; the JSON equals one worker's apart from timings."),
     force: bool = typer.Option(False, "--force", help="Overwrite existing outputs."),
     list_controllers: bool = typer.Option(False, "--list-controllers", help="List the controllers and exit."),
 ) -> None:
@@ -62,7 +63,8 @@ def camera(
     scene = SceneConfig(actuation=actuation, one_arm=one_arm, ecm_json=None if ecm_json is None else str(ecm_json))
     result = run_camera_check(controller, data, checkpoint=checkpoint, episodes=episode, split=split,
                               seconds=seconds, scope_deg=scope, cfg=scene,
-                              video=video, video_size=size, still=still, force=force, seed=seed)
+                              video=video, video_size=size, still=still, force=force, seed=seed,
+                              workers=workers)
     write_json(result, json_out, force=True)
     if str(json_out) != "-":
         r = result
