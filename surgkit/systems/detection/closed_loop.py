@@ -40,6 +40,7 @@ CONVEY_M = 0.30  # how far the belt carries a wave
 SPREAD_M = 0.09  # objects land within +-spread of the look point (less across the belt, to stay on it)
 SEPARATION = 0.8  # footprint circles (which overstate most shapes) may overlap by this much
 LOOP_TIMESTEP_S = 0.004  # the loop's physics step (data generation settles at 2 ms; picks behave the same at 4)
+LOOK_OFFSETS_M = (0.0, -0.08, 0.08)  # look poses along the belt (y) from its middle
 MATCH_M = 0.06  # a second-look detection belongs to the first-look target within this distance
 
 
@@ -183,12 +184,16 @@ class ConveyorLoop:
         """One look-pick-place cycle; None when the task finds nothing more to take."""
         sc, arm = self.scene, self.arm
         t0, w0 = sc.time_s, time.perf_counter()
-        arm.move(self.look_q)
-        v1 = self.look()
-        found = self.detect(v1)
-        if self.first_view is None:
-            self.first_view = (v1.rgb, [f[0] for f in found])
-        target = self.choose(found)
+        target = None
+        for dy in LOOK_OFFSETS_M:  # the belt's middle first; up- and downstream only when it shows nothing
+            arm.move(arm.camera_q(self.look_xy + [0.0, dy]))
+            v1 = self.look()
+            found = self.detect(v1)
+            if self.first_view is None:
+                self.first_view = (v1.rgb, [f[0] for f in found])
+            target = self.choose(found)
+            if target is not None:
+                break
         if target is None:
             return None
         # a second look from straight above the target
