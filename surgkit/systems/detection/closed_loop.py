@@ -208,14 +208,18 @@ class ConveyorLoop:
         rec: dict[str, Any] = {"label": int(det.label), "score": float(det.score), "second_look": bool(near)}
         sc.forward()
         k_true, dist = self._nearest_object(est.centre)
-        o_true = sc.objects[k_true]
         err = true_centre(sc, k_true) - est.centre
-        rec.update({"nearest": k_true, "nearest_class": int(o_true.class_id), "loc_error_m": dist,
+        rec.update({"nearest": k_true, "nearest_class": int(sc.objects[k_true].class_id), "loc_error_m": dist,
                     "loc_error_xyz_m": err.tolist()})
         if dest is None:  # e.g. a full tray row: leave it
             rec.update({"outcome": "no_destination", "held": None})
             return rec
-        grasp = arm.pick(est.centre[:2], est.contact_z)
+        try:
+            grasp = arm.pick(est.centre[:2], est.contact_z)
+        except SurgkitError:  # a location out of the arm's reach (a wild detection)
+            rec.update({"outcome": "unreachable", "held": None, "sim_s": sc.time_s - t0,
+                        "wall_s": time.perf_counter() - w0})
+            return rec
         rec["held"] = grasp["held"]
         if grasp["held"] is None:
             rec.update({"outcome": "grasp_failed", "sim_s": sc.time_s - t0, "wall_s": time.perf_counter() - w0})
@@ -283,7 +287,8 @@ def report(waves: list[dict], **head: Any) -> dict:
         "localisation_error_mm": _stats_mm([r["loc_error_m"] for r in loc]),
         "localisation_xy_error_mm": _stats_mm([float(np.hypot(*r["loc_error_xyz_m"][:2])) for r in loc]),
         "localisation_z_error_mm": _stats_mm([abs(r["loc_error_xyz_m"][2]) for r in loc]),
-        "outcomes": {o: sum(r["outcome"] == o for r in recs) for o in ("released", "grasp_failed", "no_destination")},
+        "outcomes": {o: sum(r["outcome"] == o for r in recs)
+                     for o in ("released", "grasp_failed", "unreachable", "no_destination")},
         "missed_objects": n_obj - len({(i, r["held"]) for i, w in enumerate(waves) for r in w["records"]
                                        if r.get("held") in w["presented"]}),
         "false_picks": sum(r.get("held_class", 0) < 0 for r in rel),
