@@ -42,6 +42,7 @@ SEPARATION = 0.8  # footprint circles (which overstate most shapes) may overlap 
 LOOP_TIMESTEP_S = 0.004  # the loop's physics step (data generation settles at 2 ms; picks behave the same at 4)
 LOOK_OFFSETS_M = (0.0, -0.08, 0.08)  # look poses along the belt (y) from its middle
 MATCH_M = 0.06  # a second-look detection belongs to the first-look target within this distance
+SAME_M = 0.015  # second-look boxes whose objects are this close are one object (one box per class)
 
 
 class ConveyorLoop:
@@ -201,9 +202,11 @@ class ConveyorLoop:
         v2 = self.look()
         near = [(float(np.linalg.norm(e.centre[:2] - target[1].centre[:2])), d, e) for d, e in self.detect(v2)]
         near = [n for n in near if n[0] < MATCH_M]
-        # the nearest of the same class, else the nearest: the second look, from above, decides the class
-        same = [n for n in near if n[1].label == target[0].label]
-        det, est = min(same or near, key=lambda n: n[0])[1:] if near else target
+        if near:  # boxes on the nearest object (within SAME_M of it): the best-scoring decides the class
+            d0 = min(n[0] for n in near)
+            det, est = max((n for n in near if n[0] <= d0 + SAME_M), key=lambda n: n[1].score)[1:]
+        else:
+            det, est = target
         dest = self.state.destination(det.label)
         rec: dict[str, Any] = {"label": int(det.label), "score": float(det.score), "second_look": bool(near)}
         sc.forward()
