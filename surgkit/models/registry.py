@@ -20,6 +20,7 @@ SYSTEMS: tuple[str, ...] = (
     "surgkit.systems.camera",    # seed 000: dense net and GRU place the endoscope
     "surgkit.systems.gestures",  # seed 001: GRACE gesture recognition and camera laws
     "surgkit.systems.gesture_linear",  # seed 001 baseline: per-frame linear gesture classifier
+    "surgkit.systems.cricothyrotomy",  # seed 002: HNNet keypoints in RGB-D, DDPG+HER reaching with the JACO
     "surgkit.systems.drilling",  # seed 003: eggshell drilling simulator and expert demonstrations
     "surgkit.systems.detection",  # seed 004: conveyor images from a SCARA's RGB-D camera
 )
