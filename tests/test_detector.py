@@ -63,7 +63,7 @@ def test_model_is_torchvision_faster_rcnn_at_128px():
     m = Model(Config())
     assert isinstance(m, FasterRCNN)
     assert tuple(m.transform.min_size) == (128,) and m.transform.max_size == 128
-    assert 1.5e6 < sum(p.numel() for p in m.parameters()) < 3.5e6
+    assert 0.8e6 < sum(p.numel() for p in m.parameters()) < 1.5e6  # sized for a CPU (docs/DETECTION.md)
     m.eval()
     import torch
 
@@ -162,6 +162,38 @@ def test_bad_checkpoints_and_channels(tiny, tmp_path):
                     "no depth")
     _one_error_line(["train", "detector", "--data", tiny, "--out", tmp_path / "x", "--set", "epochs=many"],
                     "epochs")
+    # --init-from a checkpoint of another kind
+    _one_error_line(["train", "detector", "--data", tiny, "--out", tmp_path / "y", "--epochs", "1",
+                     "--init-from", foreign.parent], "'dense'")
+
+
+def test_detector_on_arrays_and_wrong_channels(tiny, tmp_path):
+    """The in-memory detector (what sim conveyor calls) matches the file path and refuses bad images."""
+    from surgkit.core.errors import SurgkitError
+    from surgkit.data.surgfile import SurgFile
+    from surgkit.models import checkpoint as ckpt
+    from surgkit.systems.detection.predict import Detector, detect, load_detector
+
+    run = tmp_path / "run"
+    _train(tiny, run, epochs=2)
+    det = Detector(run)
+    assert det.class_names == CLASSES and not det.depth
+    with SurgFile(tiny) as f:
+        rgb = f.image("images", "main", 0)
+    got = det(rgb)
+    _, model, _ = load_detector(ckpt.load(run))
+    ref = [d for d in detect(model, tiny, [("images", 0)], depth=False)]
+    assert len(ref) == len(got["scores"])
+    assert np.allclose(got["scores"], [d["score"] for d in ref], atol=1e-5)
+    assert np.allclose(got["labels"], [d["category_id"] - 1 for d in ref])
+    for bad in (rgb[..., 0], np.concatenate([rgb, rgb[..., :1]], 2)):  # grey and RGBA
+        with pytest.raises(SurgkitError, match="channel|shape"):
+            det(bad)
+    foreign = tmp_path / "dense" / "model.pt"
+    foreign.parent.mkdir()
+    ckpt.save(foreign, model_name="dense", config={}, state_dict={})
+    with pytest.raises(SurgkitError, match="'dense'"):
+        Detector(foreign)
 
 
 def test_mean_box_baseline_hand_worked(tmp_path):

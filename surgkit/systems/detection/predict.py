@@ -83,7 +83,12 @@ def latency_ms(model, data: str | Path, items: Sequence[tuple[str, int]], *, dep
     ``transform`` (normalise, resize), ``backbone`` (ConvNet + FPN), ``rpn`` (region proposals and
     their NMS), ``heads`` (RoI align, box head, per-class NMS, rescaling). Image decoding is not timed.
 
-    :returns: ``total_ms`` (median of the whole forward), each part's median, ``mean_ms``, ``n``, ``threads``.
+    Each part is timed twice: wall time (``<part>_ms``) and the thread's CPU time
+    (``<part>_cpu_ms``); on a machine that other jobs share, the wall time also counts the waits
+    for the core, and the CPU time is what the image costs when the core is free.
+
+    :returns: ``total_ms`` (median of the whole forward), each part's median, the same as CPU
+        time, ``mean_ms``, ``n``, ``threads``.
     """
     import torch
 
@@ -94,28 +99,32 @@ def latency_ms(model, data: str | Path, items: Sequence[tuple[str, int]], *, dep
     old = torch.get_num_threads()
     torch.set_num_threads(threads)
     model = model.cpu().eval()
-    parts: dict[str, list[float]] = {k: [] for k in ("transform", "backbone", "rpn", "heads", "total")}
+    names = ("transform", "backbone", "rpn", "heads", "total")
+    parts: dict[str, list[float]] = {k: [] for k in names}
+    cpu: dict[str, list[float]] = {k: [] for k in names}
+    clock = (time.perf_counter, time.thread_time)  # wall, and this thread's CPU time (waits on a busy core excluded)
     try:
         with torch.no_grad():
             for img in imgs[:3]:  # warm-up: first calls allocate
                 model([img])
             for img in imgs:
-                t0 = time.perf_counter()
+                t0 = [c() for c in clock]
                 il, _ = model.transform([img])
-                t1 = time.perf_counter()
+                t1 = [c() for c in clock]
                 feats = model.backbone(il.tensors)
-                t2 = time.perf_counter()
+                t2 = [c() for c in clock]
                 props, _ = model.rpn(il, feats)
-                t3 = time.perf_counter()
+                t3 = [c() for c in clock]
                 dets, _ = model.roi_heads(feats, props, il.image_sizes)
                 model.transform.postprocess(dets, il.image_sizes, [tuple(img.shape[-2:])])
-                t4 = time.perf_counter()
-                for k, a, b in (("transform", t0, t1), ("backbone", t1, t2), ("rpn", t2, t3), ("heads", t3, t4),
-                                ("total", t0, t4)):
-                    parts[k].append(1000 * (b - a))
+                t4 = [c() for c in clock]
+                for k, a, b in zip(names, (t0, t1, t2, t3, t0), (t1, t2, t3, t4, t4)):
+                    parts[k].append(1000 * (b[0] - a[0]))
+                    cpu[k].append(1000 * (b[1] - a[1]))
     finally:
         torch.set_num_threads(old)
     res = {f"{k}_ms": float(np.median(v)) for k, v in parts.items()}
+    res |= {f"{k}_cpu_ms": float(np.median(v)) for k, v in cpu.items()}
     return {**res, "mean_ms": float(np.mean(parts["total"])), "n": len(imgs), "threads": threads}
 
 
@@ -164,3 +173,61 @@ def predict_boxes(payload: dict, *, data: str | Path, episode: str, images: Sequ
     return {"detections": dets, "latency_ms": lat,
             "model": {"checkpoint": payload.get("path"), "model": MODEL, "parameters": n_par,
                       "in_channels": cfg.in_channels, "steps": payload.get("extra", {}).get("steps")}}
+
+
+class Detector:
+    """A trained detector on images held in memory (what ``sim conveyor`` calls on each render).
+
+    :param checkpoint: a ``train detector`` run directory or its ``model.pt``.
+    :param device: ``cpu`` or ``cuda``.
+    :param threads: torch CPU threads while detecting (None: leave as set).
+    :raises SurgkitError: a checkpoint of another model kind.
+    """
+
+    def __init__(self, checkpoint: str | Path, device: Any = "cpu", threads: int | None = 1):
+        from surgkit.core.device import resolve_device
+        from surgkit.models import checkpoint as ckpt
+
+        payload = ckpt.load(checkpoint)
+        self.path = payload.get("path", checkpoint)
+        self.device = resolve_device(str(device))
+        self.config, self.model, self.depth = load_detector(payload, self.device)
+        self.model.eval()
+        self.class_names = list(self.config.class_names)
+        self.threads = threads
+
+    def __call__(self, rgb: np.ndarray, depth_m: np.ndarray | None = None) -> dict[str, np.ndarray]:
+        """Detections on one image.
+
+        :param rgb: (H, W, 3) uint8 RGB.
+        :param depth_m: (H, W) float depth in metres (0 = none); needed when the model takes depth.
+        :returns: ``boxes`` (N, 4) x1, y1, x2, y2 px (COCO pixel edges), ``labels`` (N,) class
+            index (0-based, into :attr:`class_names`), ``scores`` (N,), best first.
+        :raises SurgkitError: an image of the wrong shape or channel count, or missing depth.
+        """
+        import torch
+
+        img = np.asarray(rgb)
+        if img.ndim != 3 or img.shape[2] != 3:
+            raise SurgkitError(f"the detector takes (H, W, 3) RGB images, got shape {tuple(img.shape)}",
+                               path=self.path, field="rgb")
+        x = torch.from_numpy(np.ascontiguousarray(img)).permute(2, 0, 1).float() / 255.0
+        if self.depth:
+            if depth_m is None:
+                raise SurgkitError("the model takes depth as a 4th channel; pass depth_m", path=self.path,
+                                   field="depth_m")
+            d = np.asarray(depth_m, np.float32)
+            if d.shape != img.shape[:2]:
+                raise SurgkitError(f"depth of shape {d.shape} for an image of {img.shape[:2]}", path=self.path,
+                                   field="depth_m")
+            x = torch.cat([x, torch.from_numpy(d)[None]], 0)
+        old = torch.get_num_threads()
+        if self.threads:
+            torch.set_num_threads(self.threads)
+        try:
+            with torch.no_grad():
+                p = self.model([x.to(self.device)])[0]
+        finally:
+            torch.set_num_threads(old)
+        return {"boxes": p["boxes"].cpu().numpy().astype(float), "labels": p["labels"].cpu().numpy() - 1,
+                "scores": p["scores"].cpu().numpy().astype(float)}

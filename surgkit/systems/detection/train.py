@@ -273,7 +273,7 @@ def train(data: str | Path, out: str | Path, *, cfg: TrainConfig | None = None, 
                   seed=seed, norm={"image_mean": list(mcfg.image_mean), "image_std": list(mcfg.image_std)},
                   features=["rgb", "depth"] if cfg.depth else ["rgb"], extra=extra, train_state=ts, force=True)
         cols = ["epoch", "lr", "loss", "loss_classifier", "loss_box_reg", "loss_objectness", "loss_rpn_box_reg",
-                "valid_map50", "valid_map", "seconds"]
+                "valid_map50", "valid_map", "seconds", "cpu_seconds"]
         engine.write_csv(out / "loss.csv", history, cols)
         engine.plot_curves(out / "loss.png", history, [engine.Curve("loss", "training loss", "tab:red")],
                            ylabel="loss (sum of the four)", logy=True)
@@ -285,7 +285,7 @@ def train(data: str | Path, out: str | Path, *, cfg: TrainConfig | None = None, 
         if budget.would_overrun(epoch - epoch0 - 1):
             out_of_time = epoch
             break
-        t0 = time.perf_counter()
+        t0, c0 = time.perf_counter(), time.process_time()
         model.train()
         sums: dict[str, float] = {}
         n = 0
@@ -317,6 +317,7 @@ def train(data: str | Path, out: str | Path, *, cfg: TrainConfig | None = None, 
                 row.update(valid_map50=sc["map50"], valid_map=sc["map"])
                 improved = selector.update(sc["map50"], epoch, model.state_dict())
         row["seconds"] = time.perf_counter() - t0
+        row["cpu_seconds"] = time.process_time() - c0  # without the waits for a core that other jobs hold
         history.append(row)
         log(engine.format_epoch(epoch, cfg.epochs, {k: v for k, v in row.items() if k != "epoch"}, improved))
         save(epoch)
@@ -333,5 +334,6 @@ def train(data: str | Path, out: str | Path, *, cfg: TrainConfig | None = None, 
             "steps_per_epoch": steps_per_epoch, "train_images": len(train_items), "valid_images": len(valid_items),
             "final_loss": last["loss"], "valid_map50": last.get("valid_map50"), "valid_map": last.get("valid_map"),
             "best_epoch": selector.best_epoch, "select": cfg.select, "depth": cfg.depth,
-            "train_seconds": float(sum(h["seconds"] for h in history)), "threads": cfg.threads,
+            "train_seconds": float(sum(h["seconds"] for h in history)),
+            "train_cpu_seconds": float(sum(h.get("cpu_seconds", 0.0) for h in history)), "threads": cfg.threads,
             "parameters": int(sum(p.numel() for p in model.parameters())), "device": str(device), "split": split}

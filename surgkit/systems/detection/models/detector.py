@@ -43,6 +43,8 @@ class Config:
     :param anchor_sizes: anchor sqrt-areas in px, one list per pyramid level (stride 8, 16).
     :param aspect_ratios: anchor height/width ratios, the same at every level.
     :param representation: width of the RoI head's two fully connected layers.
+    :param roi_sampling: RoIAlign samples per bin side (torchvision's ``sampling_ratio``); its
+        backward pass on the CPU costs in proportion to the square of this.
     :param min_size: torchvision's resize target for the shorter side (px).
     :param max_size: cap on the longer side (px); equal to ``min_size`` keeps 128 px images as they are.
     :param image_mean: per-channel mean subtracted inside the model (RGB in [0, 1], depth in m).
@@ -60,22 +62,23 @@ class Config:
     num_classes: int = 3
     class_names: list[str] = field(default_factory=lambda: ["transformer", "sensor", "wheel"])
     in_channels: int = 3
-    widths: list[int] = field(default_factory=lambda: [32, 64, 128, 256])
+    widths: list[int] = field(default_factory=lambda: [16, 32, 64, 128])
     blocks: list[int] = field(default_factory=lambda: [1, 1, 1])
     fpn_channels: int = 64
     anchor_sizes: list[list[int]] = field(default_factory=lambda: [[32, 45], [64, 90]])
     aspect_ratios: list[float] = field(default_factory=lambda: [0.5, 1.0, 2.0])
     representation: int = 128
+    roi_sampling: int = 2
     min_size: int = 128
     max_size: int = 128
     image_mean: list[float] = field(default_factory=lambda: list(IMAGENET_MEAN))
     image_std: list[float] = field(default_factory=lambda: list(IMAGENET_STD))
-    rpn_pre_nms_train: int = 600
-    rpn_post_nms_train: int = 200
+    rpn_pre_nms_train: int = 300
+    rpn_post_nms_train: int = 100
     rpn_pre_nms_test: int = 300
     rpn_post_nms_test: int = 50
-    rpn_batch: int = 128
-    roi_batch: int = 64
+    rpn_batch: int = 64
+    roi_batch: int = 32
     score_thresh: float = 0.01
     detections_per_img: int = 50
 
@@ -141,7 +144,7 @@ def Model(cfg: Config) -> nn.Module:
     backbone = Backbone(cfg)
     anchors = AnchorGenerator(sizes=tuple(tuple(s) for s in cfg.anchor_sizes),
                               aspect_ratios=(tuple(cfg.aspect_ratios),) * len(cfg.anchor_sizes))
-    pool = MultiScaleRoIAlign(featmap_names=["0", "1"], output_size=7, sampling_ratio=2)
+    pool = MultiScaleRoIAlign(featmap_names=["0", "1"], output_size=7, sampling_ratio=cfg.roi_sampling)
     head = TwoMLPHead(cfg.fpn_channels * 7 * 7, cfg.representation)
     model = FasterRCNN(
         backbone, num_classes=None, min_size=cfg.min_size, max_size=cfg.max_size,
