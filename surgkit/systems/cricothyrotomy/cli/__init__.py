@@ -3,6 +3,9 @@ from __future__ import annotations
 
 import typer
 
+from surgkit.systems.cricothyrotomy.cli import synth  # synth neck
+
 
 def register(groups: dict[str, typer.Typer]) -> None:
     """Mount the system's commands (one line per command)."""
+    groups["synth"].command("neck")(synth.neck)
