@@ -180,3 +180,29 @@ def test_checkpoint_detector_runs_on_the_live_render(tmp_path, loop, channels):
     found = det(loop.look())
     assert found and all(0 <= d.label < 3 and d.box_xyxy.shape == (4,) for d in found)
     assert all(0 <= d.score <= 1 for d in found)
+
+
+def test_destinations_and_judge_by_hand():
+    from surgkit.systems.detection.tasks import TaskState, judge
+
+    st = TaskState("stack")
+    assert st.wanted() == [2, 0, 1]  # wheel, transformer, sensor
+    d = st.destination(2)
+    assert d.kind == "stack" and d.surface_z == pytest.approx(0.10)
+    st.placed(d, 0.04)
+    assert st.wanted() == [0, 1] and st.destination(0).surface_z == pytest.approx(0.14)
+    ok, e = judge(d, np.array([-0.45 + 0.012, -0.10 + 0.0159, 0.12]), 0.101)
+    assert ok and e == pytest.approx(math.hypot(0.012, 0.0159))
+    assert not judge(d, np.array([-0.45 + 0.013, -0.10 + 0.016, 0.12]), 0.101)[0]  # 20.6 mm off the axis
+    assert not judge(d, np.array([-0.45, -0.10, 0.12]), 0.101, support_z=0.12)[0]  # not on what is below
+    pk = TaskState("pack")
+    c = pk.destination(1)
+    pk.placed(c, 0.05)
+    assert np.allclose(c.xy, [-0.165, -0.45]) and np.allclose(pk.destination(1).xy, [-0.055, -0.45])
+    srt = TaskState("sort")
+    b = srt.destination(0)
+    assert np.allclose(b.xy, [0.10, 0.50])  # the first of the bin's four places
+    assert judge(b, np.array([0.05 + 0.085, 0.45 - 0.085, 0.13]), 0.11, bin_xy=(0.05, 0.45))[0]
+    assert not judge(b, np.array([0.05 + 0.095, 0.45, 0.13]), 0.11, bin_xy=(0.05, 0.45))[0]  # on the wall
+    with pytest.raises(Exception, match="unknown task"):
+        TaskState("juggle")

@@ -32,7 +32,7 @@ from surgkit.metrics.smoothness import wilson_ci
 from surgkit.systems.detection import objects as obj
 from surgkit.systems.detection.detectors import Detector, View, make_detector
 from surgkit.systems.detection.pick import Arm
-from surgkit.systems.detection.pointcloud import depth_to_base, locate, lowest_z, true_centre
+from surgkit.systems.detection.pointcloud import depth_to_base, highest_z, locate, lowest_z, true_centre
 from surgkit.systems.detection.tasks import STACK_ORDER, TASKS, Stations, TaskState, judge
 
 WAVE_CLASS_OBJECTS = {"sort": 4, "pack": 4, "stack": 3}
@@ -250,11 +250,15 @@ class ConveyorLoop:
         self.arm.move(self.look_q)
         self.arm.wait(0.5)
         self.scene.forward()
+        stack_top = self.stations.surface_z_m
         for r in recs:
             if r["outcome"] == "released":
                 k = r["held"]
                 c = true_centre(self.scene, k)
-                ok, e = judge(r["dest"], c, lowest_z(self.scene, k), self.stations.bins_xy[r["dest"].label])
+                ok, e = judge(r["dest"], c, lowest_z(self.scene, k), self.stations.bins_xy[r["dest"].label],
+                              support_z=stack_top if r["dest"].kind == "stack" else None)
+                if ok and r["dest"].kind == "stack":  # the next level stands on what is really there
+                    stack_top = highest_z(self.scene, k)
                 r.update({"placed": ok, "place_error_m": e, "correct": ok and r["held_class"] == r["label"]})
                 r["dest"] = {"kind": r["dest"].kind, "slot": r["dest"].slot, "xy": r["dest"].xy.tolist()}
         return {"presented": presented, "distractors": distract, "records": recs,

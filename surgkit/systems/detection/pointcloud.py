@@ -109,10 +109,10 @@ def true_centre(scene, k: int) -> np.ndarray:
     return scene.data.xipos[scene.objects[k].body].copy()
 
 
-def lowest_z(scene, k: int) -> float:
-    """The lowest point of object ``k`` now (its primitives' world extents along z), metres."""
+def _z_extents(scene, k: int) -> tuple[float, float]:
+    """(lowest, highest) point of object ``k`` now, from its primitives' world extents along z (m)."""
     m, d = scene.model, scene.data
-    low = np.inf
+    low, high = np.inf, -np.inf
     for g in scene.objects[k].geoms:
         R = d.geom_xmat[g].reshape(3, 3)
         size, t = m.geom_size[g], int(m.geom_type[g])
@@ -127,4 +127,15 @@ def lowest_z(scene, k: int) -> float:
         else:
             ext = float(m.geom_rbound[g])
         low = min(low, float(d.geom_xpos[g][2]) - ext)
-    return low
+        high = max(high, float(d.geom_xpos[g][2]) + ext)
+    return low, high
+
+
+def lowest_z(scene, k: int) -> float:
+    """The lowest point of object ``k`` now (m)."""
+    return _z_extents(scene, k)[0]
+
+
+def highest_z(scene, k: int) -> float:
+    """The highest point of object ``k`` now (m)."""
+    return _z_extents(scene, k)[1]

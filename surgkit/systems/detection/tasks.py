@@ -152,11 +152,17 @@ class TaskState:
             self.cells_used[dest.label] += 1
 
 
-def judge(dest: Destination, centre: np.ndarray, bottom_z: float, bin_xy=None) -> tuple[bool, float]:
-    """(placed?, horizontal error in m) of an object at rest with true ``centre`` and lowest point ``bottom_z``
-    (``bin_xy``: the centre of a bin destination's bin)."""
+def judge(dest: Destination, centre: np.ndarray, bottom_z: float, bin_xy=None,
+          support_z: float | None = None) -> tuple[bool, float]:
+    """(placed?, horizontal error in m) of an object at rest with true ``centre`` and lowest point ``bottom_z``.
+
+    :param bin_xy: the centre of a bin destination's bin.
+    :param support_z: the true height it should stand on (for the stack: the top of the object
+        placed before it); default the destination's surface.
+    """
     err = float(np.linalg.norm(np.asarray(centre[:2]) - dest.xy))
     if dest.kind == "bin":  # anywhere inside the bin, standing on its floor
         inside = bool(np.all(np.abs(np.asarray(centre[:2]) - bin_xy) <= dest.tol_m))
         return inside and abs(bottom_z - dest.surface_z) < 0.03, err
-    return err <= dest.tol_m and abs(bottom_z - dest.surface_z) < 0.012, err
+    ref = dest.surface_z if support_z is None else support_z
+    return err <= dest.tol_m and abs(bottom_z - ref) < 0.012, err
