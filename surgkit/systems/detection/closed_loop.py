@@ -8,16 +8,16 @@ detector finds nothing the task wants, one pick cycle after another:
 2. every box's object is located in the base frame from the depth (eqs. 5, 7-9,
    :mod:`surgkit.systems.detection.pointcloud`); the task picks one (the highest first, since it
    may lie on others; for the stack, the class of the next level);
-3. the camera moves over it and looks again, from straight above, where the outline is the
-   object's own; that detection's location and class are the ones used;
+3. the camera moves over it and looks again, from straight above, where only top faces show and
+   the height map is the object's own; that detection's location and class are the ones used;
 4. closed-form IK (both elbows, the limits), the cup down to the object through the servos,
    suction, lift, carry to the destination of the detected class, lower, release
    (:mod:`surgkit.systems.detection.pick`).
 
 When the wave is done the physics settles and every placed object is judged at rest
 (:func:`surgkit.systems.detection.tasks.judge`); then the stations and the belt are cleared.
-Ground truth is read only to score: the localisation error is the 3-D distance between the
-estimate of step 3 and the true centre of the nearest object (:func:`pointcloud.true_centre`).
+Ground truth is read only to score (and by the ``oracle`` detector): the localisation error is the 3-D distance between the
+estimate of step 3 and the true centre of mass of the nearest object (:func:`pointcloud.true_centre`).
 """
 from __future__ import annotations
 
