@@ -36,7 +36,8 @@ def register(app: typer.Typer) -> None:
         predictions: Optional[Path] = typer.Option(None, "--predictions", help="Score this predictions file instead of a checkpoint: COCO results JSON for map, CSV or JSON image_id,keypoint,x,y for pd."),
         score_threshold: float = typer.Option(0.9, "--score-threshold", help="map: accuracy and the confusion matrix keep detections scoring at least this (mAP uses all)."),
         pd_px: Optional[str] = typer.Option(None, "--pd-px", help="pd: pixel thresholds n of P^PD=n, comma-separated (default 5,10,20,30)."),
-        data: Path = typer.Option(..., "--data", "-d", help="surgkit HDF5 file to score on."),
+        data: Optional[Path] = typer.Option(None, "--data", "-d", help="surgkit HDF5 file to score on (not for reach, whose environment draws the goals)."),
+        goals: Optional[int] = typer.Option(None, "--goals", help="reach: episodes, one per goal drawn from --seed (default 1000)."),
         split: Optional[str] = typer.Option(None, "--split", help="Named split in the file (e.g. test, louo:3/test). Default: every episode."),
         episode: Optional[List[str]] = typer.Option(None, "--episode", help="Score only these episode ids (repeatable)."),
         json_out: Optional[Path] = typer.Option(None, "--json-out", help="Write the result JSON here (stdout if omitted)."),
@@ -58,6 +59,11 @@ def register(app: typer.Typer) -> None:
             raise SurgkitError("give exactly one of --checkpoint and --predictions", field="--checkpoint")
         if predictions is not None and "predictions" not in inspect.signature(fn).parameters:
             raise SurgkitError(f"--metric {metric} scores a --checkpoint, not a predictions file", field="--predictions")
+        if data is None and getattr(fn, "needs_data", True):
+            raise SurgkitError(f"--metric {metric} needs --data", field="--data")
+        if goals is not None and "goals" not in inspect.signature(fn).parameters:
+            raise SurgkitError(f"--metric {metric} takes no --goals", field="--goals")
+        more = {"goals": goals} if goals is not None else {}
         if pd_px is not None:
             from surgkit.metrics.keypoints import parse_thresholds
 
@@ -73,6 +79,6 @@ def register(app: typer.Typer) -> None:
             check_output(plot, force)
         result = fn(checkpoint=checkpoint, data=data, split=split, episodes=episode,
                     json_out=json_out, plot=plot, seed=seed, device=device, predictions=predictions,
-                    score_threshold=score_threshold, pd_px=pd_px, force=force)
+                    score_threshold=score_threshold, pd_px=pd_px, force=force, **more)
         write_json(result, json_out, force=force)
         check_fail_under(result, bars)

@@ -10,7 +10,7 @@ from surgkit.models.registry import System
 SYSTEM = System(
     name="cricothyrotomy",
     title="seed 002: neck RGB-D renders, HNNet keypoints, DDPG+HER reaching with the JACO arm",
-    models={},
-    metrics={},
+    models={"reach_actor": "surgkit.systems.cricothyrotomy.reach_policy"},
+    metrics={"reach": "surgkit.systems.cricothyrotomy.reach_eval:evaluate"},
     cli="surgkit.systems.cricothyrotomy.cli",
 )

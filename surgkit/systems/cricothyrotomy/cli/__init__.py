@@ -4,8 +4,10 @@ from __future__ import annotations
 import typer
 
 from surgkit.systems.cricothyrotomy.cli import synth  # synth neck
+from surgkit.systems.cricothyrotomy.cli import train_reach  # train reach
 
 
 def register(groups: dict[str, typer.Typer]) -> None:
     """Mount the system's commands (one line per command)."""
     groups["synth"].command("neck")(synth.neck)
+    groups["train"].command("reach")(train_reach.reach_cmd)
