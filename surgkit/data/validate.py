@@ -253,5 +253,12 @@ def validate_file(path: str | Path, rate_tol: float = 0.05, max_outlier_frac: fl
         raise SurgkitError(f"rate tolerance must be >= 0, got {rate_tol}", field="--rate-tol")
     if not (0 <= max_outlier_frac <= 1):
         raise SurgkitError(f"outlier fraction must be in [0, 1], got {max_outlier_frac}", field="--max-outliers")
-    with open_h5(path) as h5:
-        return _Checker(path, h5, rate_tol, max_outlier_frac).run()
+    with open_h5(path) as h5:  # refuses links, storage and virtual datasets outside the file (h5safety)
+        rep = _Checker(path, h5, rate_tol, max_outlier_frac).run()
+    from surgkit.core.fileio import stale_temps
+
+    for tmp, pid in stale_temps(path):  # a killed writer's leftover: the next writer removes it
+        who = f"process {pid}, which no longer runs" if pid is not None else "an unknown process"
+        rep.warnings.append(Problem(None, tmp.name, f"temporary file of {who} ({tmp.stat().st_size:,} bytes) "
+                                    "beside the file; remove it"))
+    return rep
