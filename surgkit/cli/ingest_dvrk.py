@@ -22,13 +22,14 @@ def dvrk_bag(
     rate: float = typer.Option(100.0, "--rate", help="Uniform clock to resample every topic onto, in Hz."),
     topics: Optional[str] = typer.Option(None, "--topics", help="Comma-separated topics to read (default: every supported topic)."),
     allow_nan: bool = typer.Option(False, "--allow-nan", help="Drop messages containing NaN instead of refusing the bag."),
+    max_gap: Optional[float] = typer.Option(None, "--max-gap", metavar="S", help="Refuse a recording with a gap of more than S seconds between two messages of a topic (gaps are listed in the episode's topics attribute either way)."),
     force: bool = typer.Option(False, "--force", help="Overwrite an existing output file."),
 ) -> None:
     """Read dVRK bags (PoseStamped/TransformStamped, TwistStamped, JointState topics) onto one clock."""
     from surgkit.data.readers.dvrk_bag import ingest_bags
 
     rows = ingest_bags(bags, out, rate_hz=rate, topics=[topics] if topics else None, force=force,
-                       allow_nan=allow_nan)
+                       allow_nan=allow_nan, max_gap_s=max_gap)
     _print_episodes(out, rows)
 
 
@@ -38,12 +39,13 @@ def dvrk_csv(
     rate: float = typer.Option(100.0, "--rate", help="Uniform clock to resample every topic onto, in Hz."),
     arm: Optional[str] = typer.Option(None, "--arm", help="Arm (e.g. psm2) for files whose names carry none."),
     allow_nan: bool = typer.Option(False, "--allow-nan", help="Drop rows containing NaN instead of refusing the file."),
+    max_gap: Optional[float] = typer.Option(None, "--max-gap", metavar="S", help="Refuse a recording with a gap of more than S seconds between two messages of a topic (gaps are listed in the episode's topics attribute either way)."),
     force: bool = typer.Option(False, "--force", help="Overwrite an existing output file."),
 ) -> None:
     """Read CSV exports of dVRK topics, resampled exactly like dvrk-bag."""
     from surgkit.data.readers.dvrk_csv import ingest_csvs
 
-    rows = ingest_csvs(files, out, rate_hz=rate, force=force, allow_nan=allow_nan, arm=arm)
+    rows = ingest_csvs(files, out, rate_hz=rate, force=force, allow_nan=allow_nan, arm=arm, max_gap_s=max_gap)
     _print_episodes(out, rows)
 
 

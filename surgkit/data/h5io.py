@@ -75,13 +75,22 @@ def _h5_reason(path: Path, e: OSError) -> str:
 
 
 def open_h5(path: str | Path, mode: str = "r") -> h5py.File:
-    """Open ``path`` with h5py; a missing, empty, truncated or non-HDF5 file raises one clear SurgkitError."""
+    """Open ``path`` with h5py; a missing, empty, truncated or non-HDF5 file, or one that points at
+    other files (:mod:`surgkit.data.h5safety`), raises one clear SurgkitError."""
     path = Path(path)
     if not path.exists():
         raise SurgkitError("no such file", path=path)
     if path.is_dir():
         raise SurgkitError("is a directory, expected an HDF5 file", path=path)
     try:
-        return h5py.File(path, mode)
+        h5 = h5py.File(path, mode)
     except OSError as e:
         raise SurgkitError(f"not a readable HDF5 file ({_h5_reason(path, e)})", path=path) from None
+    from surgkit.data.h5safety import check_contained
+
+    try:
+        check_contained(h5, path)  # external links, external storage, virtual datasets: refused
+    except BaseException:
+        h5.close()
+        raise
+    return h5

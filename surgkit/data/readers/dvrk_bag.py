@@ -317,9 +317,14 @@ def read_bag_series(path: str | Path, topics: Sequence[str] | None = None, *,
 
 
 def build_episode(series: list[TopicSeries], rate_hz: float, *, episode_id: str, source_file: str,
-                  epoch_s: float = 0.0, extra_attrs: dict[str, Any] | None = None) -> Episode:
-    """Resample ``series`` onto one clock and wrap the result as an :class:`Episode`."""
-    r = resample_topics(series, rate_hz, source=source_file, epoch_s=epoch_s)
+                  epoch_s: float = 0.0, extra_attrs: dict[str, Any] | None = None,
+                  max_gap_s: float | None = None) -> Episode:
+    """Resample ``series`` onto one clock and wrap the result as an :class:`Episode`.
+
+    :param max_gap_s: refuse a gap between messages longer than this (s); gaps are listed in
+        the ``topics`` attribute and counted in ``gaps`` either way.
+    """
+    r = resample_topics(series, rate_hz, source=source_file, epoch_s=epoch_s, max_gap_s=max_gap_s)
     streams, sattrs = dict(r.streams), dict(r.stream_attrs)
     # canonical aliases (surgkit/data/streams.py) so models and the sim find the tip by one name
     for s in series:
@@ -343,24 +348,27 @@ def build_episode(series: list[TopicSeries], rate_hz: float, *, episode_id: str,
         "start_time_unix_s": r.start_s, "topics": r.topics,
         "message_counts": {t: m["messages"] for t, m in r.topics.items()},
         "median_step_s": {t: m["median_step_s"] for t, m in r.topics.items()},
+        "gaps": {t: m["gaps"] for t, m in r.topics.items()},
+        "max_gap_s": {t: m["max_gap_s"] for t, m in r.topics.items()},
     }
     attrs.update(extra_attrs or {})
     return Episode(id=episode_id, time_s=r.time_s, streams=streams, stream_attrs=sattrs, attrs=attrs)
 
 
 def read_bag(path: str | Path, rate_hz: float = 100.0, topics: Sequence[str] | None = None, *,
-             allow_nan: bool = False) -> Episode:
+             allow_nan: bool = False, max_gap_s: float | None = None) -> Episode:
     """Read one ROS1 ``.bag`` or ROS2 bag folder as one resampled :class:`Episode`."""
     series, info = read_bag_series(path, topics, allow_nan=allow_nan)
     extra = {"source_kind": "dvrk-bag"}
     if info["skipped_topics"]:
         extra["skipped_topics"] = info["skipped_topics"]
     return build_episode(series, rate_hz, episode_id=info["episode_id"], source_file=str(path),
-                         epoch_s=info["epoch_s"], extra_attrs=extra)
+                         epoch_s=info["epoch_s"], extra_attrs=extra, max_gap_s=max_gap_s)
 
 
 def ingest_bags(paths: Sequence[str | Path], out: str | Path, *, rate_hz: float = 100.0,
-                topics: Sequence[str] | None = None, force: bool = False, allow_nan: bool = False) -> list[dict]:
+                topics: Sequence[str] | None = None, force: bool = False, allow_nan: bool = False,
+                max_gap_s: float | None = None) -> list[dict]:
     """Read each bag as one episode and write them to ``out`` atomically.
 
     :returns: one summary dict per episode (id, frames, duration_s, topics).
@@ -370,7 +378,7 @@ def ingest_bags(paths: Sequence[str | Path], out: str | Path, *, rate_hz: float 
 
     check_rate(rate_hz)
     check_output(out, force)
-    eps = check_unique_ids(read_bag(p, rate_hz, topics, allow_nan=allow_nan) for p in paths)
+    eps = check_unique_ids(read_bag(p, rate_hz, topics, allow_nan=allow_nan, max_gap_s=max_gap_s) for p in paths)
     write_file(out, eps, "dvrk-bag", force=force)
     return [summary(ep) for ep in eps]
 

@@ -169,7 +169,7 @@ def group_files(paths: Sequence[str | Path]) -> dict[str, list[Path]]:
 
 
 def read_recording(files: Sequence[Path], rate_hz: float = 100.0, *, episode_id: str | None = None,
-                   allow_nan: bool = False, arm: str | None = None) -> Episode:
+                   allow_nan: bool = False, arm: str | None = None, max_gap_s: float | None = None) -> Episode:
     """Read the CSV files of one recording as one resampled :class:`Episode`."""
     series: list[TopicSeries] = []
     epochs: list[int] = []
@@ -191,11 +191,11 @@ def read_recording(files: Sequence[Path], rate_hz: float = 100.0, *, episode_id:
     src = str(Path(files[0]).parent / f"{rec}__*.csv") if len(files) > 1 else str(files[0])
     extra: dict[str, Any] = {"source_kind": "dvrk-csv", "source_files": [str(f) for f in files]}
     return build_episode(series, rate_hz, episode_id=rec, source_file=src, epoch_s=epoch_ns / 1e9,
-                         extra_attrs=extra)
+                         extra_attrs=extra, max_gap_s=max_gap_s)
 
 
 def ingest_csvs(paths: Sequence[str | Path], out: str | Path, *, rate_hz: float = 100.0, force: bool = False,
-                allow_nan: bool = False, arm: str | None = None) -> list[dict]:
+                allow_nan: bool = False, arm: str | None = None, max_gap_s: float | None = None) -> list[dict]:
     """Group CSV exports by recording, read each as one episode and write ``out`` atomically."""
     from surgkit.core.fileio import check_output
     from surgkit.data.format import write_file
@@ -205,7 +205,8 @@ def ingest_csvs(paths: Sequence[str | Path], out: str | Path, *, rate_hz: float 
     check_rate(rate_hz)
     check_output(out, force)
     groups = group_files(paths)
-    eps = check_unique_ids(read_recording(files, rate_hz, episode_id=rec, allow_nan=allow_nan, arm=arm)
+    eps = check_unique_ids(read_recording(files, rate_hz, episode_id=rec, allow_nan=allow_nan, arm=arm,
+                                          max_gap_s=max_gap_s)
                            for rec, files in groups.items())
     write_file(out, eps, "dvrk-csv", force=force)
     return [summary(ep) for ep in eps]

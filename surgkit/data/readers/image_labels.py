@@ -8,7 +8,7 @@ annotation file and the box, object or row.
 from __future__ import annotations
 
 import json
-import xml.etree.ElementTree as ET
+import xml.etree.ElementTree as ET  # element types only; parsing goes through defusedxml
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -16,6 +16,7 @@ from typing import Any
 import numpy as np
 
 from surgkit.core.errors import SurgkitError
+from surgkit.core.paths import inside
 
 EDGE_TOL_PX = 0.5
 
@@ -145,11 +146,20 @@ def read_voc(ann_dir: Path, files: list[Path], sizes: list[tuple[int, int]], cla
     by_stem = {f.stem: i for i, f in enumerate(files)}
     by_base = {f.name: i for i, f in enumerate(files)}
     out = Boxes()
+    import defusedxml.ElementTree as DET
+    from defusedxml import DefusedXmlException
+
     for x in xmls:
+        if not ann_dir.is_file():
+            inside(ann_dir, x)
         if x.stat().st_size == 0:
             raise SurgkitError("annotation file is empty", path=x)
         try:
-            root = ET.parse(x).getroot()
+            # untrusted XML: no entity expansion (billion laughs), no external entities or DTDs
+            root = DET.parse(x, forbid_dtd=True).getroot()
+        except DefusedXmlException as e:
+            raise SurgkitError(f"refused: the XML declares a DTD or entities ({e.__class__.__name__}); VOC files "
+                               "need neither", path=x) from None
         except ET.ParseError as e:
             raise SurgkitError(f"not valid XML ({e})", path=x) from None
         k = by_stem.get(x.stem)

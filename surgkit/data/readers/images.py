@@ -14,7 +14,8 @@ name order (``.jpg .jpeg .png .bmp .tif .tiff .webp``), camera ``main``, format 
   number of images.
 * With ``size=(W, H)`` every image is resized (and re-encoded as PNG) and boxes and
   keypoints are scaled with it; ``source_size_hw`` keeps the original sizes.
-* A symbolic link that points outside the folder is refused.
+* A file (image, depth map, VOC XML) whose path or symbolic link resolves outside its folder is
+  refused (:func:`surgkit.core.paths.inside`).
 
 Labels (parsed in :mod:`surgkit.data.readers.image_labels`):
 
@@ -46,6 +47,7 @@ from typing import Any, Iterator, Sequence
 import numpy as np
 
 from surgkit.core.errors import SurgkitError
+from surgkit.core.paths import inside
 from surgkit.core.parsing import parse_size
 from surgkit.data.format import Annotations, Episode, ImageStream
 from surgkit.data.image_codec import MAX_IMAGE_PIXELS, decode_image, encode_image, header_size_hw, sniff_encoding
@@ -66,9 +68,7 @@ def list_images(folder: Path) -> list[Path]:
     for p in sorted(folder.iterdir()):
         if p.suffix.lower() not in IMAGE_EXTS or not p.is_file():
             continue
-        if p.is_symlink() and root not in p.resolve().parents:
-            raise SurgkitError(f"symbolic link to {p.resolve()}, outside the folder; copy the file in instead",
-                               path=p)
+        inside(root, p)
         files.append(p)
     if not files:
         raise SurgkitError(f"no image files ({', '.join(sorted(IMAGE_EXTS))})", path=folder)
@@ -114,6 +114,7 @@ def find_depth(depth_dir: Path, stem: str) -> Path | None:
     for ext in (".png", ".npy", ".PNG", ".NPY"):
         p = depth_dir / f"{stem}{ext}"
         if p.exists():
+            inside(depth_dir, p)
             return p
     return None
 

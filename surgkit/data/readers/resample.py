@@ -10,7 +10,13 @@ reader of timestamped messages (bags, their CSV exports) builds a list of
 * positions, joint values and velocities are interpolated linearly per column;
 * orientations (unit quaternions, x-y-z-w) use spherical linear interpolation
   (scipy's :class:`~scipy.spatial.transform.Slerp`), which keeps them unit
-  length and follows the shortest arc between two samples.
+  length and follows the shortest arc between two samples;
+* a clock of more than :data:`MAX_CLOCK_FACTOR` times the largest topic's message count is
+  refused (a bad timestamp, not a recording);
+* gaps (steps over :data:`GAP_FACTOR` times a topic's median step) inside the common span are
+  listed in the topic's metadata (``gaps``, ``max_gap_s``, ``gaps_s``: the first
+  :data:`GAPS_LISTED` as [start s, length s] on the episode's clock); with ``max_gap_s`` a
+  gap longer than that many seconds is refused instead of being interpolated across.
 """
 from __future__ import annotations
 
@@ -21,6 +27,14 @@ from typing import Any, Sequence
 import numpy as np
 
 from surgkit.core.errors import SurgkitError
+
+# A clock longer than this many times the largest topic's message count is refused: one wrong
+# timestamp (a year-2038 stamp, a zero) would otherwise ask for billions of interpolated rows.
+MAX_CLOCK_FACTOR = 10.0
+# A step between two messages longer than this many times the topic's median step is a gap: the
+# values across it are interpolated, so each one is listed in the episode's ``topics`` attribute.
+GAP_FACTOR = 5.0
+GAPS_LISTED = 20
 
 LINEAR = "linear"
 SLERP = "slerp"
@@ -182,12 +196,30 @@ class Resampled:
     topics: dict[str, dict[str, Any]]  # per-topic metadata for the episode's attributes
 
 
+def find_gaps(t: np.ndarray, start: float, end: float) -> tuple[float, list[list[float]]]:
+    """Steps of ``t`` over :data:`GAP_FACTOR` x its median step that overlap ``[start, end]``.
+
+    :returns: ``(median step, [[gap start - start, gap length], ...])`` in seconds.
+    """
+    d = np.diff(t)
+    med = float(np.median(d)) if len(d) else float("nan")
+    if not len(d) or not med > 0:
+        return med, []
+    idx = np.flatnonzero((d > GAP_FACTOR * med) & (t[1:] > start) & (t[:-1] < end))
+    return med, [[float(t[i] - start), float(d[i])] for i in idx]
+
+
 def resample_topics(series: Sequence[TopicSeries], rate_hz: float, *, source: str = "",
-                    epoch_s: float = 0.0) -> Resampled:
+                    epoch_s: float = 0.0, max_gap_s: float | None = None,
+                    max_clock_factor: float = MAX_CLOCK_FACTOR) -> Resampled:
     """Resample every series onto one uniform clock at ``rate_hz`` over their common span.
 
     :param epoch_s: absolute time (e.g. Unix s) that the series' ``t`` count from;
         only used for the start/end times reported in the metadata.
+    :param max_gap_s: refuse a gap between two messages of a topic longer than this (s)
+        inside the common span; None: gaps are listed in the metadata only.
+    :param max_clock_factor: refuse a clock longer than this many times the largest topic's
+        message count.
 
     :raises SurgkitError: when a topic has fewer than two messages or the topics
         do not overlap in time.
@@ -206,16 +238,35 @@ def resample_topics(series: Sequence[TopicSeries], rate_hz: float, *, source: st
     if not end > start:
         spans = ", ".join(f"{s.topic} [{s.t[0]:.3f}, {s.t[-1]:.3f}]" for s in cleaned)
         raise SurgkitError(f"the topics do not overlap in time: {spans}", path=source or None, field="time")
+    check_rate(rate_hz)
+    n_clock = math.floor((end - start) * rate_hz + 1e-6) + 1
+    most = max(s.n for s in cleaned)
+    if n_clock > max_clock_factor * most:
+        spans = ", ".join(f"{s.topic} [{s.t[0]:.3f}, {s.t[-1]:.3f}] s" for s in cleaned)
+        raise SurgkitError(f"the clock would have {n_clock:,} rows at {rate_hz:g} Hz, more than {max_clock_factor:g} "
+                           f"x the {most:,} messages of the largest topic: a bad timestamp? (spans {spans})",
+                           path=source or None, field="time")
+    if max_gap_s is not None and not (max_gap_s > 0):
+        raise SurgkitError(f"must be a positive number of seconds, got {max_gap_s!r}", field="--max-gap")
     clock = uniform_clock(start, end, rate_hz)
     time_s = np.arange(len(clock), dtype=np.float64) / rate_hz  # exact k / rate, not clock - start
     streams: dict[str, np.ndarray] = {}
     attrs: dict[str, dict[str, Any]] = {}
     topics: dict[str, dict[str, Any]] = {}
     for s in cleaned:
-        med = median_step(s.t)
+        med, gaps = find_gaps(s.t, start, end)
+        if max_gap_s is not None:
+            d = np.diff(s.t)
+            over = np.flatnonzero((d > max_gap_s) & (s.t[1:] > start) & (s.t[:-1] < end))
+            if len(over):
+                k = int(over[0])
+                raise SurgkitError(f"a gap of {d[k]:.3f} s without messages at {s.t[k] - start:.3f} s into the "
+                                   f"recording, longer than --max-gap {max_gap_s:g} s", path=s.source or source or None,
+                                   field=s.topic)
         meta = {"stream_prefix": s.prefix, "msgtype": s.msgtype, "messages": s.n,
                 "median_step_s": med, "max_step_s": float(np.max(np.diff(s.t))),
-                "start_s": epoch_s + float(s.t[0]), "end_s": epoch_s + float(s.t[-1]), "time_source": s.time_source}
+                "start_s": epoch_s + float(s.t[0]), "end_s": epoch_s + float(s.t[-1]), "time_source": s.time_source,
+                "gaps": len(gaps), "max_gap_s": max((g[1] for g in gaps), default=0.0), "gaps_s": gaps[:GAPS_LISTED]}
         if s.frame_id:
             meta["frame_id"] = s.frame_id
         meta.update(s.notes)

@@ -1,0 +1,104 @@
+"""Refuse HDF5 files that reach outside themselves.
+
+HDF5 lets a file point at other files: an *external link* names an object in another HDF5
+file, a dataset with *external storage* keeps its raw bytes in other (any) files, a *virtual
+dataset* maps its elements from datasets of other files, and a *user-defined link* is
+resolved by a plugin. Opening such a file and reading the object reads whatever file it
+names, with the reader's rights, so a crafted ``.h5`` could copy ``/etc/passwd`` or another
+user's recording into a "training set". surgkit writes none of these, so a file holding any
+of them is refused before anything in it is read (:func:`check_contained`). Soft links are
+allowed when they resolve, inside the file, to an object reached by hard links; a soft link
+that dangles or runs through one of the above is refused too.
+
+The check visits every link and every dataset's creation properties (no data is read); its
+result is remembered per (file, inode, size, mtime) within a process, so a reader that
+reopens a file in every DataLoader worker pays for it once per process.
+"""
+from __future__ import annotations
+
+import os
+from pathlib import Path
+
+import h5py
+
+from surgkit.core.errors import SurgkitError
+
+MAX_SOFT_DEPTH = 16
+_CHECKED: set[tuple] = set()
+
+
+def _key(path: Path) -> tuple | None:
+    try:
+        st = os.stat(path)
+    except OSError:
+        return None
+    return (os.path.realpath(path), st.st_dev, st.st_ino, st.st_size, st.st_mtime_ns)
+
+
+def _resolve_soft(h5: h5py.File, target: str, name: str, path: Path, depth: int = 0) -> None:
+    """Walk ``target`` from the root, link by link: only hard links and soft links that do the same."""
+    if depth > MAX_SOFT_DEPTH:
+        raise SurgkitError(f"refused: soft link /{name} -> {target} goes through more than {MAX_SOFT_DEPTH} "
+                           "soft links", path=path, field=f"/{name}")
+    if not target.startswith("/"):
+        parent = name.rsplit("/", 1)[0] if "/" in name else ""
+        target = f"/{parent}/{target}" if parent else f"/{target}"
+    here = "/"
+    for part in [p for p in target.split("/") if p]:
+        grp = h5[here]
+        if not isinstance(grp, h5py.Group) or not grp.id.links.exists(part.encode()):
+            raise SurgkitError(f"refused: soft link /{name} -> {target} does not resolve inside the file",
+                               path=path, field=f"/{name}")
+        info = grp.id.links.get_info(part.encode())
+        nxt = here.rstrip("/") + "/" + part
+        if info.type == h5py.h5l.TYPE_SOFT:
+            _resolve_soft(h5, grp.id.links.get_val(part.encode()).decode(), nxt.lstrip("/"), path, depth + 1)
+        elif info.type != h5py.h5l.TYPE_HARD:
+            raise SurgkitError(f"refused: soft link /{name} -> {target} leaves the file (through {nxt})",
+                               path=path, field=f"/{name}")
+        here = nxt
+
+
+def check_contained(h5: h5py.File, path: str | Path) -> None:
+    """Raise a one-line :class:`SurgkitError` when ``h5`` links, stores or maps data outside itself.
+
+    :param h5: the open file.
+    :param path: its path, for the message and the per-process cache.
+    """
+    path = Path(path)
+    key = _key(path)
+    if key is not None and key in _CHECKED:
+        return
+    links: list[tuple[str, int]] = []
+
+    def link(name: bytes, info) -> None:  # collect only: an exception raised in here breaks h5py's lock
+        links.append((name.decode(errors="replace"), info.type))
+
+    h5.id.links.visit(link, info=True)
+    for n, kind in links:
+        if kind == h5py.h5l.TYPE_HARD:
+            continue
+        if kind == h5py.h5l.TYPE_SOFT:
+            _resolve_soft(h5, h5.id.links.get_val(n.encode()).decode(errors="replace"), n, path)
+            continue
+        if kind == h5py.h5l.TYPE_EXTERNAL:
+            fname, obj = (v.decode(errors="replace") for v in h5.id.links.get_val(n.encode()))
+            why = f"an external link to {obj} in another file ({fname})"
+        else:
+            why = f"a user-defined link (type {kind})"
+        raise SurgkitError(f"refused: {why}; a surgkit file never points outside itself", path=path, field=f"/{n}")
+
+    datasets: list[tuple[str, h5py.Dataset]] = []
+    # hard links only: soft links were checked above to end at these objects
+    h5.visititems(lambda name, obj: datasets.append((name, obj)) if isinstance(obj, h5py.Dataset) else None)
+    for name, obj in datasets:
+        dcpl = obj.id.get_create_plist()
+        if dcpl.get_layout() == h5py.h5d.VIRTUAL:
+            raise SurgkitError("refused: a virtual dataset (its elements are read from other files)", path=path,
+                               field=f"/{name}")
+        if dcpl.get_external_count() > 0:
+            ext = dcpl.get_external(0)[0].decode(errors="replace")
+            raise SurgkitError(f"refused: the dataset's raw data is stored in an external file ({ext})", path=path,
+                               field=f"/{name}")
+    if key is not None:
+        _CHECKED.add(key)
