@@ -169,6 +169,34 @@ def checkpoint_boxes(checkpoint: str | Path, data: Any, eid: str, subset: np.nda
     return out
 
 
+def checkpoint_keypoints(checkpoint: str | Path, data: Any, eid: str, subset: np.ndarray | None,
+                         keypoint_names: Sequence[str], shape: tuple[int, int], device: str = "cpu") -> dict[str, Any]:
+    """A checkpoint's keypoints on the scored images, through its model module's ``predict_keypoints``.
+
+    A module that writes keypoints defines ``predict_keypoints(payload, *, data, episode, images,
+    keypoint_names, device) -> {"keypoints": (M, K, 2) px, NaN where none, ...}`` (anything else it
+    returns, such as ``latency_ms``, joins the report).
+
+    :raises SurgkitError: a checkpoint whose model writes no keypoints, or keypoints of the wrong shape.
+    """
+    from surgkit.models import checkpoint as ckpt
+    from surgkit.models import registry
+
+    payload = ckpt.load(checkpoint)
+    hook = getattr(registry.get(payload["model"]), "predict_keypoints", None)
+    if hook is None:
+        raise SurgkitError(f"checkpoint is a {payload['model']!r} model, which writes no keypoints; --metric pd "
+                           "scores a keypoint model or a --predictions file", path=payload.get("path"), field="model")
+    out = dict(hook(payload, data=data, episode=eid, images=None if subset is None else [int(i) for i in subset],
+                    keypoint_names=list(keypoint_names), device=device))
+    kp = np.asarray(out.get("keypoints"), float)
+    if kp.shape != (*shape, 2):
+        raise SurgkitError(f"keypoints of shape {kp.shape}, expected {(*shape, 2)}", path=payload.get("path"),
+                           field="predict_keypoints")
+    out["keypoints"] = kp
+    return out
+
+
 def _fmt(v: float | None) -> str:
     return "n/a" if v is None else f"{v:.3f}"
 
@@ -220,16 +248,20 @@ def lift_keypoints(f: SurgFile, eid: str, cam: str, gt_xy: np.ndarray, lab: np.n
 def evaluate_pd(checkpoint: Any = None, data: str | Path | None = None, split: str | None = None,
                 episodes: Sequence[str] | None = None, json_out: str | Path | None = None,
                 plot: str | Path | None = None, seed: int = 0, *, predictions: str | Path | None = None,
-                pd_px: Sequence[float] | str | None = None, force: bool = False, **_: Any) -> dict[str, Any]:
+                pd_px: Sequence[float] | str | None = None, force: bool = False, device: str = "cpu",
+                **_: Any) -> dict[str, Any]:
     """P^PD=n (seed 002 eq. 3) of keypoint predictions, in px and, with depth and K, in mm.
 
+    :param checkpoint: a run whose model module has a ``predict_keypoints`` hook
+        (:func:`checkpoint_keypoints`); its keypoints are scored exactly as a predictions file would be.
     :param predictions: CSV ``image_id,keypoint,x,y`` or a JSON list of such objects.
     :param pd_px: pixel thresholds (default 5, 10, 20, 30); a list or ``"5,10"``.
     :param plot: histogram PNG of the pixel errors (default ``<json_out stem>_hist.png``).
     :returns: ``pd_px`` (threshold -> fraction), ``pd_mm`` (keys "1", "2", "5", only when the file has
         depth and K), ``n`` (labelled keypoints scored), ``n_missing``, ``per_keypoint`` rows, ...
     """
-    _no_model("pd", checkpoint, predictions)
+    if checkpoint is None:
+        _no_model("pd", checkpoint, predictions)
     thresholds = keypoints.parse_thresholds(pd_px)
     png = _png_path(plot, json_out, "_hist.png", force)
     with SurgFile(data) as f:
@@ -247,14 +279,21 @@ def evaluate_pd(checkpoint: Any = None, data: str | Path | None = None, split: s
                                field=f"episodes/{eid}/annotations/keypoints_px")
         k = gt_xy.shape[1]
         names = list(ann.keypoint_names) if len(ann.keypoint_names) == k else [str(j) for j in range(k)]
-        pred = read_keypoint_predictions(predictions, m, names)
+        run_info: dict[str, Any] = {}
+        if checkpoint is not None:
+            run_info = checkpoint_keypoints(checkpoint, data, eid, subset, names, (m, k), device)
+            pred = run_info.pop("keypoints")
+        else:
+            pred = read_keypoint_predictions(predictions, m, names)
         images = np.arange(m) if subset is None else np.asarray(subset, dtype=np.int64)
         lab = np.isin(vis, (1, 2))
         lifted = lift_keypoints(f, eid, cam, gt_xy, lab, pred, images)
     scores = keypoints.pd_scores(gt_xy[images], vis[images], pred[images], thresholds, names)
     errors = scores.pop("errors_px")
     result: dict[str, Any] = {"metric": "pd", "data": str(data), "episode": eid, "split": split,
-                              "predictions": str(predictions), "pd_px": scores.pop("pd_px"), "n": scores.pop("n"),
+                              **({"predictions": str(predictions)} if checkpoint is None else
+                                 {"checkpoint": str(checkpoint), **run_info}),
+                              "pd_px": scores.pop("pd_px"), "n": scores.pop("n"),
                               **scores, "n_images": int(len(images)),
                               "reference": "seed 002 eq. 3: fraction of labelled keypoints with error < n px"}
     if lifted is not None:

@@ -10,7 +10,7 @@ from surgkit.models.registry import System
 SYSTEM = System(
     name="cricothyrotomy",
     title="seed 002: neck RGB-D renders, HNNet keypoints, DDPG+HER reaching with the JACO arm",
-    models={"reach_actor": "surgkit.systems.cricothyrotomy.reach_policy"},
+    models={"reach_actor": "surgkit.systems.cricothyrotomy.reach_policy", "hnnet": "surgkit.systems.cricothyrotomy.models.hnnet"},
     metrics={"reach": "surgkit.systems.cricothyrotomy.reach_eval:evaluate"},
     cli="surgkit.systems.cricothyrotomy.cli",
 )
