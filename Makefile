@@ -171,3 +171,18 @@ reproduce-detection: venv
 	$(SURGKIT) eval --metric map --checkpoint $(DET_RUNS)/raccoon --data data/raccoon.h5 --split test \
 	    --json-out data/reproduce_detection_raccoon.json --force
 	# >>> sim conveyor (sort, stack, pack with this detector in the loop): its tasks go here <<<
+
+## bench-reach-grid (docs/CRICOTHYROTOMY.md): seed 002 Table 1, the reach recipe at 2-4 hidden layers x 128-512
+## units with actor and critic tied (9 runs of REACH_GRID_STEPS steps each), each scored on 1,000 unseen goals;
+## runs in checkpoints/reach-grid/, JSON in data/reach_grid/ and data/reach_grid.json. Hours of CPU: not in reproduce.
+.PHONY: bench-reach-grid
+REACH_GRID_STEPS ?= 50000
+REACH_GRID := checkpoints/reach-grid
+bench-reach-grid: venv
+	for L in 2 3 4; do for U in 128 256 512; do \
+	  nice -n 10 $(SURGKIT) train reach --config configs/cricothyrotomy/reach.toml --out $(REACH_GRID)/l$${L}_u$${U} \
+	    --seed 0 --set layers=$$L --set units=$$U --set steps=$(REACH_GRID_STEPS) --force && \
+	  nice -n 10 $(SURGKIT) eval --metric reach --checkpoint $(REACH_GRID)/l$${L}_u$${U} --goals 1000 --seed 1 \
+	    --json-out data/reach_grid/l$${L}_u$${U}.json --force || exit 1; \
+	done; done
+	$(PY) -m surgkit.systems.cricothyrotomy.reach_grid --runs $(REACH_GRID) --evals data/reach_grid --json-out data/reach_grid.json

@@ -181,3 +181,14 @@ def test_reach_checkpoint_of_another_kind_and_bad_options_exit_2(tmp_path):
     assert code == 2 and "needs --data" in err and len(err.strip().splitlines()) == 1
     code, _, err = run_cli("train", "reach", "--out", tmp_path / "r", "--set", "env.nope=1")
     assert code == 2 and len(err.strip().splitlines()) == 1
+
+
+def test_grid_gathers_runs_and_picks_the_best(tmp_path):
+    from surgkit.systems.cricothyrotomy.reach_grid import gather
+
+    (tmp_path / "e").mkdir()
+    for name, s5, med in (("l2_u128", 0.5, 4.0), ("l3_u256", 0.9, 1.0), ("l4_u512", 0.9, 2.0)):
+        (tmp_path / "e" / f"{name}.json").write_text(json.dumps({"success_5mm": s5, "median_mm": med}))
+    res = gather(tmp_path / "runs", tmp_path / "e")
+    assert len(res["grid"]) == 9 and res["n"] == 3
+    assert res["best"] == {"layers": 3, "units": 256, "success_5mm": 0.9, "median_mm": 1.0}
