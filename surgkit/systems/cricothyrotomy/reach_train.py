@@ -116,11 +116,13 @@ def _progress_callback(total: int, log: Callable[[str], None] | None, snapshot: 
     from surgkit.core.progress import Bar
 
     class _Progress(BaseCallback):
-        """Progress bar, and the success rate of the last 100 finished episodes."""
+        """Progress bar; the success rate and final distance of the last 100 episodes every 5 %."""
 
         def _on_training_start(self) -> None:
             self.bar = Bar(total, "train reach")
             self.success: list[float] = []
+            self.final_m: list[float] = []
+            self.curve: list[dict] = []
             self.next_log = max(total // 20, 1)
 
         def _on_step(self) -> bool:
@@ -128,13 +130,20 @@ def _progress_callback(total: int, log: Callable[[str], None] | None, snapshot: 
             for done, info in zip(self.locals["dones"], self.locals["infos"]):
                 if done:
                     self.success.append(float(info.get("is_success", 0.0)))
+                    self.final_m.append(float(info.get("distance_m", np.nan)))
             if snapshot is not None and snapshot_every and self.num_timesteps % snapshot_every == 0:
                 snapshot(self.num_timesteps)
-            if log is not None and self.num_timesteps >= self.next_log:
+            if self.num_timesteps >= self.next_log:
                 self.next_log += max(total // 20, 1)
-                recent = self.success[-100:]
-                log(f"step {self.num_timesteps}: success(epsilon) over the last {len(recent)} episodes "
-                    f"{np.mean(recent) if recent else float('nan'):.2f}")
+                recent, dist = self.success[-100:], self.final_m[-100:]
+                point = {"step": self.num_timesteps, "episodes": len(self.success),
+                         "success_eps_last100": float(np.mean(recent)) if recent else None,
+                         "median_final_mm_last100": float(1000 * np.median(dist)) if dist else None}
+                self.curve.append(point)
+                if log is not None:
+                    log(f"step {point['step']}: over the last {len(recent)} noisy episodes, success(epsilon) "
+                        f"{point['success_eps_last100'] or 0:.2f}, median final distance "
+                        f"{point['median_final_mm_last100'] or float('nan'):.1f} mm")
             return True
 
         def _on_training_end(self) -> None:
@@ -177,6 +186,6 @@ def train(out: str | Path, *, cfg: TrainConfig, env_cfg, seed: int = 0, device: 
     summary = {"out": str(out), "steps": cfg.steps, "episodes": len(cb.success),
                "train_success_last100": float(np.mean(recent)) if recent else None,
                "wall_s": round(wall, 1), "steps_per_s": round(cfg.steps / wall, 1), "seed": seed,
-               "layers": cfg.layers, "units": cfg.units}
+               "layers": cfg.layers, "units": cfg.units, "curve": cb.curve}
     write_text_atomic(out / "train.json", json.dumps(summary, indent=2) + "\n", force=True)
     return summary
