@@ -62,6 +62,19 @@ def gauss_kl(mu_q: torch.Tensor, logvar_q: torch.Tensor, mu_p: torch.Tensor, log
     return 0.5 * (logvar_p - logvar_q + (logvar_q.exp() + (mu_q - mu_p) ** 2) / logvar_p.exp() - 1.0).sum(-1)
 
 
+SIGMA_X = 0.1  # sd of the Gaussian p(x | z) of a pixel (images in [0, 1])
+
+
+def image_terms(kl_sum: torch.Tensor, x_hat: torch.Tensor, x: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    """(L_z, L_x) per pixel: the frame's KL (summed over z) and -log p(x | z) (Gaussian, sd SIGMA_X,
+    up to a constant), both divided by the pixels of a frame, so that L_z + L_x is the negative
+    ELBO per pixel; means over the frames."""
+    n_pix = x[0].numel()
+    l_z = kl_sum.mean() / n_pix
+    l_x = ((x_hat - x) ** 2).mean() / (2 * SIGMA_X ** 2)
+    return l_z, l_x
+
+
 def to_input(images: torch.Tensor) -> torch.Tensor:
     """uint8 (..., H, W, 3) -> float (N, 3, H, W) in [0, 1]."""
     x = images.reshape(-1, *images.shape[-3:]).permute(0, 3, 1, 2)

@@ -20,11 +20,12 @@ drifting burr back onto the helix.
 
 Loss, eq. 8 per tick, J = L_z + L_a + L_x:
 
-- L_z = KL[q(z_t | x_t) || p(z_t | z_{t-1}, z_{t-kT}, a_{t-1})], per latent dimension;
+- L_z = KL[q(z_t | x_t) || p(z_t | z_{t-1}, z_{t-kT}, a_{t-1})], summed over z;
+- L_x = -E_q[log p(x_t | z_t)] for a Gaussian of sd 0.1 per pixel, of the image decoded from a
+  sample of z^p_t; L_z and L_x are divided by the pixels of a frame, so that they make the
+  negative ELBO per pixel (:func:`~.blocks.image_terms`);
 - L_a = KL[q(a_t | z_t) || p(a_t | z_t)] with both of fixed variance: the squared error of each
-  head against the demonstrated step (normalised), per axis, for a^q and a^p;
-- L_x = -E_q[log p(x_t | z_t)] for a Gaussian of fixed variance: the mean squared error per
-  pixel of the image decoded from a sample of z^p_t.
+  head against the demonstrated step (normalised), per axis, for a^q and a^p.
 """
 from __future__ import annotations
 
@@ -33,7 +34,8 @@ from dataclasses import dataclass
 import torch
 from torch import nn
 
-from surgkit.systems.drilling.models.blocks import ActionHead, Decoder, Encoder, gauss_kl, reparam, to_input
+from surgkit.systems.drilling.models.blocks import (ActionHead, Decoder, Encoder, gauss_kl, image_terms, reparam,
+                                                   to_input)
 
 
 @dataclass
@@ -143,9 +145,9 @@ class Model(nn.Module):
         if fresh is not None:
             b, t = fresh["b"], fresh["t"]
             mp, lp = mu_p[b, t], logvar_p[b, t]
-            out["l_z"] = (gauss_kl(fresh["mu"], fresh["logvar"], mp, lp) / self.cfg.z_dim).mean()
+            out["l_z"], out["l_x"] = image_terms(gauss_kl(fresh["mu"], fresh["logvar"], mp, lp),
+                                                 self.decoder(reparam(mp, lp)), fresh["x"])
             out["l_a"] = l_ap + ((self.head_q(fresh["mu"]) - d_true[b, t]) ** 2).mean()
-            out["l_x"] = ((self.decoder(reparam(mp, lp)) - fresh["x"]) ** 2).mean()
         out["loss"] = out["l_z"] + out["l_a"] + out["l_x"]
         out["mu_p"] = mu_p
         return out

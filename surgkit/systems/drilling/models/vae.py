@@ -5,9 +5,9 @@ a_t = a_mean + a_std * head(mu_q(x_t)), in metres (the training actions' mean an
 The encoder, decoder and head are HECO's (:mod:`.blocks`, §III-C), so the two differ only in
 what eq. 8 adds: the LSTM over z_{t-1}, the same phase of earlier periods and a_{t-1}.
 
-Loss per frame: L_z = KL[q(z | x) || N(0, I)] per latent dimension, L_a the squared error of the
-standardised action per axis, L_x the mean squared error per pixel of the image decoded from a
-sample of z (the same per-element scaling as HECO's).
+Loss per frame, scaled as HECO's: L_z = KL[q(z | x) || N(0, I)] and L_x the Gaussian (sd 0.1)
+negative log-likelihood of the image decoded from a sample of z, both per pixel; L_a the squared
+error of the standardised action per axis.
 """
 from __future__ import annotations
 
@@ -16,7 +16,7 @@ from dataclasses import dataclass
 import torch
 from torch import nn
 
-from surgkit.systems.drilling.models.blocks import ActionHead, Decoder, Encoder, gauss_kl, reparam, to_input
+from surgkit.systems.drilling.models.blocks import ActionHead, Decoder, Encoder, gauss_kl, image_terms, reparam, to_input
 
 
 @dataclass
@@ -62,7 +62,6 @@ class Model(nn.Module):
 
     def losses(self, out: dict, images: torch.Tensor, actions_m: torch.Tensor) -> dict[str, torch.Tensor]:
         zero = torch.zeros_like(out["mu_q"])
-        l_z = (gauss_kl(out["mu_q"], out["logvar_q"], zero, zero) / self.cfg.z_dim).mean()
+        l_z, l_x = image_terms(gauss_kl(out["mu_q"], out["logvar_q"], zero, zero), out["x_hat"], to_input(images))
         l_a = (((out["a"] - actions_m) / self.a_std) ** 2).mean()
-        l_x = ((out["x_hat"] - to_input(images)) ** 2).mean()
         return {"loss": l_z + l_a + l_x, "l_z": l_z, "l_a": l_a, "l_x": l_x}
