@@ -220,10 +220,10 @@ def train(data: str | Path, out: str | Path, *, cfg: TrainConfig | None = None, 
                 row = {"phase": phase, "step": done[phase], "loss": run_loss / n_run, "lr": lr_at(step, total, cfg.lr),
                        "seconds": time.perf_counter() - t0}
                 history.append(row)
-                log(f"{phase} step {done[phase]}/{total}  loss {row['loss']:.4g}  ({row['seconds']:.0f} s)")
-                run_loss, n_run, t0 = 0.0, 0, time.perf_counter()
                 _save(path, model, mcfg, data, split, seed, cfg, done, history, {"phase": phase, "state": opt.state_dict()},
                       ds, ckpt, engine, out)
+                log(f"{phase} step {done[phase]}/{total}  loss {row['loss']:.4g}  ({row['seconds']:.0f} s)")
+                run_loss, n_run, t0 = 0.0, 0, time.perf_counter()
     if payload is None and not history:
         _save(path, model, mcfg, data, split, seed, cfg, done, history, None, ds, ckpt, engine, out)
     losses = {ph: [h["loss"] for h in history if h["phase"] == ph] for ph in ("region", "keypoint")}

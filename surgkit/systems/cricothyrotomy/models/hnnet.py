@@ -110,7 +110,7 @@ class Shift(nn.Module):
         self.mix = nn.Sequential(nn.Conv2d(c, c, 1, bias=False), nn.BatchNorm2d(c), nn.ReLU(inplace=True))
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
-        g = torch.chunk(x, 5, dim=1)
+        g = torch.tensor_split(x, 5, dim=1)  # five groups whatever the channel count
         moved = [g[0], torch.roll(g[1], -1, 3), torch.roll(g[2], 1, 3), torch.roll(g[3], -1, 2), torch.roll(g[4], 1, 2)]
         return x + self.mix(torch.cat(moved, 1))
 
