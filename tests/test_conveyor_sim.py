@@ -153,7 +153,7 @@ def test_bad_input_is_one_line_and_exit_2(tmp_path):
     other = ckpt.save(tmp_path / "other" / "model.pt", model_name="dense", config={"hidden": 4}, state_dict={})
     code, _, err = run_cli("sim", "conveyor", "--checkpoint", other.parent, "--task", "sort", "--objects", "3",
                            "--json-out", tmp_path / "r.json")
-    assert code == 2 and "'dense' model, expected detector" in err and len(err.strip().splitlines()) == 1
+    assert code == 2 and "'dense' model, expected" in err and "detector" in err and len(err.strip().splitlines()) == 1
     code, _, err = run_cli("sim", "conveyor", "--checkpoint", tmp_path / "nothing", "--objects", "3",
                            "--json-out", tmp_path / "r.json")
     assert code == 2 and len(err.strip().splitlines()) == 1

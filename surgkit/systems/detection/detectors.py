@@ -1,10 +1,10 @@
 """What the closed loop sees with: a detector takes one RGB-D view and returns class boxes.
 
 * :class:`CheckpointDetector`: a trained ``detector`` checkpoint (torchvision's Faster R-CNN,
-  :mod:`surgkit.systems.detection.models.detector`), loaded through
-  :func:`surgkit.systems.detection.predict.load_detector`, fed the render exactly as training
-  fed the stored images (RGB scaled to [0, 1], depth in metres as a 4th channel when the model
-  takes one), its detections kept at score >= 0.9 (the paper's filter, §4, Fig. 9b);
+  :mod:`surgkit.systems.detection.models.detector`) run by
+  :class:`surgkit.systems.detection.predict.Detector` on the render as training fed the stored
+  images (RGB scaled to [0, 1], depth in metres as a 4th channel when the model takes one), its
+  detections kept at score >= 0.9 (the paper's filter, §4, Fig. 9b);
 * :class:`OracleDetector`: the ground-truth boxes of the visible part of every class object,
   from the segmentation render (what ``synth conveyor`` annotates), with score 1.  It is a
   reference for the rest of the loop and for tests, never what ``sim conveyor`` reports as the
@@ -85,7 +85,8 @@ class OracleDetector:
 
 
 class CheckpointDetector:
-    """A trained ``detector`` checkpoint run on the live render.
+    """A trained ``detector`` checkpoint run on the live render, through
+    :class:`surgkit.systems.detection.predict.Detector` (one torch thread on the CPU).
 
     :param path: the run directory or its ``model.pt``.
     :param device: ``cpu`` or ``cuda``.
@@ -94,37 +95,21 @@ class CheckpointDetector:
     """
 
     def __init__(self, path: str | Path, device: str = "cpu", score_min: float = SCORE_MIN):
-        import torch
+        from surgkit.systems.detection.predict import Detector as Predictor
 
-        from surgkit.core.device import resolve_device
-        from surgkit.models import checkpoint as ckpt
-        from surgkit.systems.detection.predict import MODEL, load_detector
-
-        payload = ckpt.load(path, expect_model=MODEL)
-        self.device = resolve_device(str(device))
-        if self.device.type == "cpu":
-            torch.set_num_threads(1)  # one image at a time: more threads buy little and the machine is shared
-        self.cfg, self.model, self.depth = load_detector(payload, self.device)
-        if list(self.cfg.class_names) != list(obj.CLASSES):
-            raise SurgkitError(f"the model detects {list(self.cfg.class_names)}, the conveyor's classes are "
-                               f"{list(obj.CLASSES)}", path=payload.get("path"), field="class_names")
-        self.model.eval()
+        self.predictor = Predictor(path, device=device, threads=1)
+        if self.predictor.class_names != list(obj.CLASSES):
+            raise SurgkitError(f"the model detects {self.predictor.class_names}, the conveyor's classes are "
+                               f"{list(obj.CLASSES)}", path=self.predictor.path, field="class_names")
+        self.depth = bool(self.predictor.depth)
         self.score_min = float(score_min)
-        self.name = str(payload.get("path"))
-        self._torch = torch
+        self.name = str(self.predictor.path)
 
     def __call__(self, view: View) -> list[Detection]:
-        torch = self._torch
-        img = torch.from_numpy(np.ascontiguousarray(view.rgb)).permute(2, 0, 1).float() / 255.0
-        if self.depth:
-            img = torch.cat([img, torch.from_numpy(np.asarray(view.depth_m, np.float32))[None]], 0)
-        with torch.no_grad():
-            p = self.model([img.to(self.device)])[0]
-        boxes = p["boxes"].cpu().numpy().astype(float)
-        labels, scores = p["labels"].cpu().numpy(), p["scores"].cpu().numpy()
-        # label 0 is torchvision's background; class k is label k + 1
-        return [Detection(b, int(lab) - 1, float(s)) for b, lab, s in zip(boxes, labels, scores)
-                if s >= self.score_min and 1 <= lab <= len(obj.CLASSES)]
+        p = self.predictor(view.rgb, view.depth_m if self.depth else None)
+        return [Detection(np.asarray(b, float), int(lab), float(sc))
+                for b, lab, sc in zip(p["boxes"], p["labels"], p["scores"])
+                if sc >= self.score_min and 0 <= lab < len(obj.CLASSES)]
 
 
 def make_detector(checkpoint: str | Path, device: str = "cpu") -> Detector:
