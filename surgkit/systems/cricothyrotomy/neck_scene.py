@@ -49,8 +49,11 @@ class NeckConfig:
     :param extension_deg, flexion_deg: the neck's extension range (chin up), and its flexion (chin down,
         where the chin can hide the CTM from cameras on the head's side).
     :param lateral_deg, rotation_deg: lateral bend and rotation ranges, +-.
-    :param robot_base_m: origin of the robot frame ``robot_base`` in the world (axes parallel to the
-        world's): where the JACO's base stands beside the table.
+    :param robot_base_m: origin of the robot frame ``robot_base`` in the world: the JACO's base
+        stands on the floor plane beside the subject's neck, 40 cm to its right.
+    :param robot_yaw_deg: the robot frame's rotation about the world's z: at 90 deg its +x points
+        across the table at the neck, so the CTM is at about x = 0.4 m, y = 0 in ``robot_base``,
+        inside the reaching environment's goal box (docs/CRICOTHYROTOMY.md).
     """
 
     width_px: int = 216
@@ -64,7 +67,8 @@ class NeckConfig:
     flexion_deg: float = 25.0
     lateral_deg: float = 25.0
     rotation_deg: float = 45.0
-    robot_base_m: tuple[float, float, float] = (0.05, -0.45, 0.0)
+    robot_base_m: tuple[float, float, float] = (0.03, -0.40, 0.0)
+    robot_yaw_deg: float = 90.0
 
 
 @dataclass
@@ -274,9 +278,12 @@ class NeckScene:
         return T
 
     def robot_from_world(self) -> np.ndarray:
-        """4x4 ``T_robot_world``: world points -> ``robot_base`` (a translation; axes are the world's)."""
+        """4x4 ``T_robot_world``: world points -> ``robot_base`` (the inverse of the base's pose)."""
+        a = math.radians(self.cfg.robot_yaw_deg)
+        R = np.array([[math.cos(a), -math.sin(a), 0.0], [math.sin(a), math.cos(a), 0.0], [0.0, 0.0, 1.0]])
         T = np.eye(4)
-        T[:3, 3] = -np.asarray(self.cfg.robot_base_m, float)
+        T[:3, :3] = R.T
+        T[:3, 3] = -R.T @ np.asarray(self.cfg.robot_base_m, float)
         return T
 
     # -- renders

@@ -93,7 +93,7 @@ def generate(out: str | Path, *, n_images: int = 600, n_subjects: int = 8, seed:
     attrs = {"user": "synth", "trial": 0, "source_file": f"synth neck --seed {int(seed)}", "rate_hz": 1.0,
              "frame": "scene", "source": "surgkit synth neck (seed 002)", "seed": int(seed),
              "n_subjects": int(n_subjects), "neck_config": asdict(cfg), "subjects": [asdict(s) for s in subjects],
-             "robot_base_in_scene_m": list(cfg.robot_base_m), "test_subjects": split["test"]}
+             "robot_base_in_scene_m": list(cfg.robot_base_m), "robot_yaw_in_scene_deg": cfg.robot_yaw_deg, "test_subjects": split["test"]}
     ep = Episode(id=EPISODE, time_s=np.arange(M, dtype=np.float64), streams=streams, stream_attrs=sattrs, attrs=attrs)
     t0 = time.perf_counter()
     render_s = 0.0
