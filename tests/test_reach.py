@@ -89,6 +89,15 @@ def test_cartesian_actions_reach_a_goal_through_the_servos(env):
     assert np.max(np.abs(env.data.qpos - q0)) > 0.3  # it got there by turning its joints
 
 
+def test_target_margin_keeps_the_gripper_near_the_workspace():
+    e = JacoReachEnv(EnvConfig(target_margin_m=0.05))
+    e.reset(seed=0, options={"start": [0.5, 0.1, 0.2], "goal": [0.4, 0.0, 0.1]})
+    for _ in range(30):
+        obs, *_ = e.step(np.ones(3))
+    assert np.all(obs["achieved_goal"] <= e.cfg.hi + 0.05 + 1e-3)
+    assert np.all(obs["achieved_goal"] > e.cfg.hi + 0.04)  # it did go up to the limit
+
+
 def test_compute_reward_vectorised_matches_scalar_and_hand_cases(env):
     rng = np.random.default_rng(0)
     ag = rng.uniform(-0.01, 0.01, (4, 5, 3))

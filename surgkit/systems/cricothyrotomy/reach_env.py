@@ -9,6 +9,8 @@
   input"). :func:`jaco.ik_step` turns it into a joint increment on the MuJoCo Jacobian, which
   is added to the measured joint angles and sent to the position servos; the same IK holds the
   gripper pointing down. Physics runs ``substeps`` MuJoCo steps of ``timestep_s`` per action.
+  With ``target_margin_m`` set, the commanded target is kept within the workspace box grown by that
+  margin (a workspace limit, as a real arm's controller would enforce).
 - **Reward:** the paper's sparse reward, r = -(||ag - g|| > epsilon) (§2.2.2, "Rewards").
 - **Goals and starts:** the goal and the gripper's start are drawn uniformly from the workspace box
   above the table (z = 0 is the table top); the start posture comes from IK, so every episode
@@ -46,6 +48,9 @@ class EnvConfig:
     :param kp_small: servo stiffness of joints 4-6 (N m / rad).
     :param force_large: torque limit of joints 1-3 (N m).
     :param force_small: torque limit of joints 4-6 (N m).
+    :param target_margin_m: if set, the commanded gripper target (position + delta) is clipped to
+        the workspace box grown by this margin, so that exploration cannot stretch the arm far
+        outside the task's region; None: no limit.
     """
 
     x_min_m: float = 0.25
@@ -64,6 +69,7 @@ class EnvConfig:
     kp_small: float = 500.0
     force_large: float = 40.0
     force_small: float = 15.0
+    target_margin_m: float | None = None
 
     @property
     def arm(self) -> jaco.ArmConfig:
@@ -155,6 +161,9 @@ class JacoReachEnv(gym.Env):
     def joint_command(self, action: np.ndarray) -> np.ndarray:
         """Servo targets for ``action``: measured angles + the resolved-rate IK increment."""
         dx = np.clip(np.asarray(action, dtype=np.float64), -1.0, 1.0) * self.cfg.action_scale_m
+        if self.cfg.target_margin_m is not None:
+            p, m = self.grip_pos(), self.cfg.target_margin_m
+            dx = np.clip(p + dx, self.lo - m, self.hi + m) - p
         dq = jaco.ik_step(self.model, self.data, self.site, dx, damping=self.cfg.ik_damping)
         return jaco.clip_to_limits(self.model, self.data.qpos + dq)
 
