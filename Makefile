@@ -117,15 +117,16 @@ reproduce-camera: venv
 		$(CAM_CONFIGS)/bars.toml $(CAM_RUNS)
 
 ## reproduce-conveyor (docs/DETECTION.md, sim conveyor): seed 004's closed loop, 100 objects per task
-## (sort, stack, pack) with the reproduction's detector, report JSON, mp4 and still per task; ~10 min
+## (sort, stack, pack) with the reproduction's detector, report JSON, mp4 and still per task; ~10-20 min
 .PHONY: reproduce-conveyor
 CONVEYOR_CKPT ?= checkpoints/reproduce-detection/detector
 CONVEYOR_OBJECTS ?= 100
+CONVEYOR_OUT ?= data/conveyor/sim
 reproduce-conveyor: venv
-	mkdir -p data/conveyor
+	mkdir -p $(dir $(CONVEYOR_OUT))
 	for t in sort stack pack; do nice -n 10 $(SURGKIT) sim conveyor --checkpoint $(CONVEYOR_CKPT) --task $$t \
-	    --objects $(CONVEYOR_OBJECTS) --seed 0 --json-out data/conveyor/$$t.json --video data/conveyor/$$t.mp4 \
-	    --still data/conveyor/$$t.png --force || exit 1; done
+	    --objects $(CONVEYOR_OBJECTS) --seed 0 --json-out $(CONVEYOR_OUT)_$$t.json --video $(CONVEYOR_OUT)_$$t.mp4 \
+	    --still $(CONVEYOR_OUT)_$$t.png --force || exit 1; done
 
 ## reproduce-drilling (docs/DRILLING.md): seed 003's Table II in closed loop: 110 + 10 demonstrations, HECO and the
 ## VAE (fixed steps), HECO fine-tuned on 10, heco/vae/clc/expert on 60 seeded test shells at seeds 0 and 1, fine-tuned
@@ -170,7 +171,9 @@ reproduce-detection: venv
 	wait $$r || { tail -n 3 $(DET_RUNS)/raccoon.log; exit 1; }; exit $$e
 	$(SURGKIT) eval --metric map --checkpoint $(DET_RUNS)/raccoon --data data/raccoon.h5 --split test \
 	    --json-out data/reproduce_detection_raccoon.json --force
-	# >>> sim conveyor (sort, stack, pack with this detector in the loop): its tasks go here <<<
+	# sim conveyor: sort, stack and pack, 100 objects each, with this detector in the loop
+	$(MAKE) --no-print-directory reproduce-conveyor CONVEYOR_CKPT=$(DET_RUNS)/detector \
+	    CONVEYOR_OUT=data/reproduce_detection_sim
 
 ## bench-reach-grid (docs/CRICOTHYROTOMY.md): seed 002 Table 1, the reach recipe at 2-4 hidden layers x 128-512
 ## units with actor and critic tied (9 runs of REACH_GRID_STEPS steps each), each scored on 1,000 unseen goals;
