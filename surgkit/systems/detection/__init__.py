@@ -4,13 +4,15 @@ The scene (conveyor, objects of three classes and look-alikes, the SCARA with po
 and a suction cup), its image set (``synth conveyor``), the camera calibration (``calibrate``)
 and the detector (``train detector``: torchvision's Faster R-CNN; scored by the shared
 ``eval --metric map``, which calls the model module's ``predict_boxes``). The arm's kinematics
-are :mod:`surgkit.systems.detection.scara`.
+are :mod:`surgkit.systems.detection.scara`; the closed loop that sorts, stacks and packs what the
+detector finds (``sim conveyor``) is :mod:`surgkit.systems.detection.closed_loop`.
 """
 from surgkit.models.registry import System
 
 SYSTEM = System(
     name="detection",
-    title="seed 004: conveyor images from a SCARA's RGB-D camera, SCARA kinematics, calibration, Faster R-CNN",
+    title="seed 004: conveyor images from a SCARA's RGB-D camera, SCARA kinematics, calibration, Faster R-CNN, "
+          "closed-loop sort/stack/pack",
     models={"detector": "surgkit.systems.detection.models.detector"},  # torchvision Faster R-CNN, 128 px
     cli="surgkit.systems.detection.cli",
 )
