@@ -189,3 +189,12 @@ bench-reach-grid: venv
 	    --json-out data/reach_grid/l$${L}_u$${U}.json --force || exit 1; \
 	done; done
 	$(PY) -m surgkit.systems.cricothyrotomy.reach_grid --runs $(REACH_GRID) --evals data/reach_grid --json-out data/reach_grid.json
+
+## reproduce-hnnet (docs/CRICOTHYROTOMY.md), vision half: synth neck at seeds 0 (12 subjects, 1,200 images) and 1 (4 new
+## subjects), HNNet^MS4 and the whole-image multi-stage baseline (fixed steps, configs/cricothyrotomy/hnnet*.toml),
+## eval --metric pd on the unseen test subjects and the seed-1 set; checkpoints/reproduce-hnnet/{hnnet,whole},
+## data/reproduce_hnnet.json
+.PHONY: reproduce-hnnet
+reproduce-hnnet: venv
+	nice -n 10 $(PY) -m surgkit.systems.cricothyrotomy.reproduce_hnnet --work data/reproduce_hnnet \
+	    --checkpoints checkpoints/reproduce-hnnet --out data/reproduce_hnnet.json
