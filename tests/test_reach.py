@@ -132,8 +132,14 @@ def test_exported_actor_matches_sb3_and_loads_without_pickle(tmp_path):
 
     e = JacoReachEnv(EnvConfig())
     agent = make_agent(e, TrainConfig(layers=3, units=32, learning_starts=10), seed=0)
+    norm = agent.get_vec_normalize_env()
+    rng = np.random.default_rng(0)
+    for k, rms in norm.obs_rms.items():  # statistics as after training, so the test sees them applied
+        rms.mean = rng.normal(0.3, 0.1, rms.mean.shape)
+        rms.var = rng.uniform(0.01, 0.5, rms.var.shape)
     cfg, state = reach_policy.from_sb3(agent)
     assert cfg.hidden == [32, 32, 32] and cfg.obs_keys == ["achieved_goal", "desired_goal", "observation"]
+    assert cfg.clip_obs == 5.0
     checkpoint.save(tmp_path / "model.pt", model_name=reach_policy.MODEL_NAME, config=cfg, state_dict=state,
                     extra={"env": EnvConfig().to_dict()})
     raw = torch.load(tmp_path / "model.pt", weights_only=True)  # no unpickling of objects
@@ -141,7 +147,7 @@ def test_exported_actor_matches_sb3_and_loads_without_pickle(tmp_path):
     model, extra = reach_policy.load(tmp_path)
     obs, _ = e.reset(seed=1)
     for _ in range(3):
-        expect, _ = agent.predict(obs, deterministic=True)
+        expect, _ = agent.predict(norm.normalize_obs(obs), deterministic=True)
         np.testing.assert_allclose(model.act(obs), expect, atol=1e-5)
         obs, *_ = e.step(e.action_space.sample())
     assert EnvConfig.from_dict(extra["env"]) == EnvConfig()

@@ -5,7 +5,9 @@ bounded (tanh) "in consideration of the actuator limits". stable-baselines3's DD
 ``Dict`` observation flattens and concatenates the keys in the space's order (``achieved_goal``,
 ``desired_goal``, ``observation``) and feeds ``mu``, a ``Sequential`` of Linear/ReLU ending in
 Linear/Tanh. :class:`Model` has the same ``Sequential`` (same state-dict keys), so the trained
-actor's weights load into it directly and the checkpoint never needs SB3's pickled zip.
+actor's weights load into it directly and the checkpoint never needs SB3's pickled zip. The
+observation statistics of SB3's ``VecNormalize`` (HER's input normaliser, [21]) travel as two
+buffers of the module and are applied inside ``forward``, so the module takes raw observations.
 """
 from __future__ import annotations
 
@@ -28,12 +30,17 @@ class Config:
     :param obs_keys: the ``Dict`` keys, concatenated in this order.
     :param hidden: units of each hidden layer (Table 1: 2-4 layers of 128-512).
     :param act_dim: action size (a Cartesian delta, 3).
+    :param clip_obs: observations are standardised with the running mean and variance of SB3's
+        ``VecNormalize`` (buffers ``obs_mean``/``obs_var``) and clipped to +-clip_obs; 0: raw input.
+    :param norm_eps: the epsilon of that standardisation.
     """
 
     in_dims: list[int] = field(default_factory=lambda: [3, 3, 18])
     obs_keys: list[str] = field(default_factory=lambda: list(OBS_KEYS))
     hidden: list[int] = field(default_factory=lambda: [256, 256])
     act_dim: int = 3
+    clip_obs: float = 0.0
+    norm_eps: float = 1e-8
 
 
 class Model(nn.Module):
@@ -49,8 +56,14 @@ class Model(nn.Module):
             width = h
         layers += [nn.Linear(width, cfg.act_dim), nn.Tanh()]
         self.mu = nn.Sequential(*layers)
+        self.register_buffer("obs_mean", torch.zeros(sum(cfg.in_dims)))
+        self.register_buffer("obs_var", torch.ones(sum(cfg.in_dims)))
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
+        """Action for raw (unnormalised) flat observations."""
+        if self.cfg.clip_obs > 0:  # as VecNormalize.normalize_obs
+            x = torch.clamp((x - self.obs_mean) / torch.sqrt(self.obs_var + self.cfg.norm_eps),
+                            -self.cfg.clip_obs, self.cfg.clip_obs)
         return self.mu(x)
 
     def flat(self, obs: dict) -> torch.Tensor:
@@ -66,13 +79,25 @@ class Model(nn.Module):
 
 
 def from_sb3(sb3_model) -> tuple[Config, dict]:
-    """``(Config, state_dict)`` of a trained SB3 DDPG's actor (tensors copied, nothing pickled)."""
+    """``(Config, state_dict)`` of a trained SB3 DDPG's actor and its ``VecNormalize`` statistics.
+
+    Tensors are copied; nothing is pickled.
+    """
     space = sb3_model.observation_space
     keys = list(space.spaces)
+    dims = [int(np.prod(space[k].shape)) for k in keys]
     hidden = [m.out_features for m in sb3_model.actor.mu if isinstance(m, nn.Linear)][:-1]
-    cfg = Config(in_dims=[int(np.prod(space[k].shape)) for k in keys], obs_keys=keys, hidden=hidden,
-                 act_dim=int(np.prod(sb3_model.action_space.shape)))
+    norm = sb3_model.get_vec_normalize_env()
+    cfg = Config(in_dims=dims, obs_keys=keys, hidden=hidden, act_dim=int(np.prod(sb3_model.action_space.shape)),
+                 clip_obs=float(norm.clip_obs) if norm is not None and norm.norm_obs else 0.0,
+                 norm_eps=float(norm.epsilon) if norm is not None else 1e-8)
     state = {f"mu.{k}": v.detach().cpu().clone() for k, v in sb3_model.actor.mu.state_dict().items()}
+    mean, var = np.zeros(sum(dims)), np.ones(sum(dims))
+    if cfg.clip_obs > 0:
+        mean = np.concatenate([np.asarray(norm.obs_rms[k].mean).reshape(-1) for k in keys])
+        var = np.concatenate([np.asarray(norm.obs_rms[k].var).reshape(-1) for k in keys])
+    state["obs_mean"] = torch.as_tensor(mean, dtype=torch.float32)
+    state["obs_var"] = torch.as_tensor(var, dtype=torch.float32)
     return cfg, state
 
 

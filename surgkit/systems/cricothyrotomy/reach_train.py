@@ -42,6 +42,9 @@ class TrainConfig:
     :param train_every_episode: collect one whole episode, then do ``gradient_steps`` updates;
         false: one update after every step (SB3's default).
     :param gradient_steps: updates per collected episode when ``train_every_episode``.
+    :param normalize: standardise the observations and goals with running statistics (SB3's
+        ``VecNormalize``; the HER paper's normaliser), clipped to +-clip_obs.
+    :param clip_obs: clip of the standardised inputs.
     :param threads: torch CPU threads.
     :param snapshot_every: also save the actor every this many steps to ``RUN/snapshots/<step>/``
         (0: only at the end).
@@ -61,6 +64,8 @@ class TrainConfig:
     goal_selection_strategy: Literal["future", "final", "episode"] = "future"
     train_every_episode: bool = True
     gradient_steps: int = 25
+    normalize: bool = True
+    clip_obs: float = 5.0
     threads: int = 1
     snapshot_every: int = 0
 
@@ -76,9 +81,14 @@ def _check(cfg: TrainConfig) -> None:
 
 
 def make_agent(env, cfg: TrainConfig, seed: int, device: str = "cpu"):
-    """The SB3 DDPG agent with a HER buffer over ``env`` (a goal env)."""
+    """The SB3 DDPG agent with a HER buffer over ``env`` (a goal env), behind ``VecNormalize`` if asked."""
     from stable_baselines3 import DDPG, HerReplayBuffer
     from stable_baselines3.common.noise import NormalActionNoise
+    from stable_baselines3.common.vec_env import DummyVecEnv, VecNormalize
+
+    if cfg.normalize:  # the buffer keeps raw observations; HER's rewards are computed on them
+        env = VecNormalize(DummyVecEnv([lambda: env]), norm_obs=True, norm_reward=False, clip_obs=cfg.clip_obs,
+                           gamma=cfg.gamma)
 
     n = env.action_space.shape[0]
     freq = (1, "episode") if cfg.train_every_episode else (1, "step")
