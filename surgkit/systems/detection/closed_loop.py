@@ -30,7 +30,7 @@ import numpy as np
 from surgkit.core.errors import SurgkitError
 from surgkit.metrics.smoothness import wilson_ci
 from surgkit.systems.detection import objects as obj
-from surgkit.systems.detection.detectors import Detector, View, make_detector
+from surgkit.systems.detection.detectors import SCORE_MIN, Detector, View, make_detector
 from surgkit.systems.detection.pick import Arm
 from surgkit.systems.detection.pointcloud import depth_to_base, highest_z, locate, lowest_z, true_centre
 from surgkit.systems.detection.tasks import STACK_ORDER, TASKS, Stations, TaskState, judge
@@ -319,19 +319,22 @@ def _pick_line(wave: int, r: dict) -> dict:
 
 def simulate(task: str, n_objects: int, seed: int, checkpoint: str | Path, *, device: str = "cpu",
              video: str | Path | None = None, still: str | Path | None = None, force: bool = False,
-             progress: Callable[[int], None] | None = None, distractors: int = 1) -> dict:
+             progress: Callable[[int], None] | None = None, distractors: int = 1,
+             score_min: float = SCORE_MIN) -> dict:
     """Run ``task`` until ``n_objects`` class objects have come down the belt; the report of :func:`report`.
 
     :param checkpoint: a ``detector`` run, or ``oracle`` (ground-truth boxes, a reference).
     :param video: mp4 of the first wave; :param still: PNG at the end of the first wave.
     :param distractors: look-alikes per wave (at most).
+    :param score_min: the detector's score threshold (the paper's 0.9).
     """
     if task not in TASKS:
         raise SurgkitError(f"unknown task {task!r}; choose one of {list(TASKS)}", field="--task")
     if n_objects < 1:
         raise SurgkitError(f"--objects must be at least 1, got {n_objects}", field="--objects")
-    detector = make_detector(checkpoint, device=device)  # before the scene: torchvision imported after an
-    loop = ConveyorLoop(task, detector)                  # EGL context exists crashes on some machines
+    # the detector before the scene: torchvision imported after an EGL context exists crashes on some machines
+    detector = make_detector(checkpoint, device=device, score_min=score_min)
+    loop = ConveyorLoop(task, detector)
     w0 = time.perf_counter()
     waves, done = [], 0
     rec_video = None
@@ -365,7 +368,7 @@ def simulate(task: str, n_objects: int, seed: int, checkpoint: str | Path, *, de
         if rec_video is not None:
             rec_video.close(ok=False)
         loop.close()
-    out = report(waves, task=task, detector=detector.name, seed=int(seed), device=device,
+    out = report(waves, task=task, detector=detector.name, seed=int(seed), device=device, score_min=score_min,
                  wall_s=time.perf_counter() - w0)
     if video is not None:
         out["video"] = str(video)

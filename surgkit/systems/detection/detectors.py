@@ -112,8 +112,8 @@ class CheckpointDetector:
                 if sc >= self.score_min and 0 <= lab < len(obj.CLASSES)]
 
 
-def make_detector(checkpoint: str | Path, device: str = "cpu") -> Detector:
+def make_detector(checkpoint: str | Path, device: str = "cpu", score_min: float = SCORE_MIN) -> Detector:
     """``oracle`` (ground truth, for reference) or a ``detector`` checkpoint."""
     if str(checkpoint) == ORACLE:
         return OracleDetector()
-    return CheckpointDetector(checkpoint, device=device)
+    return CheckpointDetector(checkpoint, device=device, score_min=score_min)

@@ -20,6 +20,7 @@ def conveyor(
                                                                "overview at the end of the first wave."),
     device: str = typer.Option("cpu", "--device", help="Where the detector runs: cpu or cuda."),
     distractors: int = typer.Option(1, "--distractors", help="Look-alikes per wave, at most (0..5)."),
+    score_min: float = typer.Option(0.9, "--score-min", help="Detections below this score are dropped (the paper: 0.9)."),
     force: bool = typer.Option(False, "--force", help="Overwrite existing outputs."),
 ) -> None:
     """Closed loop on the conveyor: detect, locate (eq. 5, H^-1), IK, pick by suction, sort/stack/pack."""
@@ -27,6 +28,8 @@ def conveyor(
 
     if json_out is None:
         raise SurgkitError("missing --json-out FILE ('-' for stdout)", field="--json-out")
+    if not 0.0 <= score_min <= 1.0:
+        raise SurgkitError(f"--score-min must be in [0, 1], got {score_min}", field="--score-min")
     if not 0 <= distractors <= 5:
         raise SurgkitError(f"--distractors must be in 0..5, got {distractors}", field="--distractors")
     from surgkit.core.fileio import check_output
@@ -40,7 +43,7 @@ def conveyor(
     bar = Bar(objects, f"sim conveyor {task}")
     try:
         r = simulate(task, objects, seed, checkpoint, device=device, video=video, still=still, force=force,
-                     distractors=distractors, progress=lambda n: bar.update(n))
+                     distractors=distractors, score_min=score_min, progress=lambda n: bar.update(n))
     finally:
         bar.close()
     write_json(r, json_out, force=True)
