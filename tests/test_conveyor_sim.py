@@ -126,7 +126,7 @@ def test_report_fractions_by_hand():
 
     def rec(held, held_class, label, placed, err=0.002, outcome="released"):
         return {"outcome": outcome, "held": held, "held_class": held_class, "label": label, "placed": placed, "score": 1.0,
-                "dest": {"kind": "bin", "slot": label * 4, "xy": [0.0, 0.0]},
+                "dest": {"kind": "bin", "slot": label * 4, "name": f"bin{label}.0", "xy": [0.0, 0.0]},
                 "correct": placed and held_class == label, "place_error_m": err, "nearest_class": held_class,
                 "loc_error_m": 0.001 * (held + 1), "loc_error_xyz_m": [0.001 * (held + 1), 0, 0], "sim_s": 4.0,
                 "wall_s": 1.0}
@@ -201,7 +201,7 @@ def test_destinations_and_judge_by_hand():
     assert np.allclose(c.xy, [-0.165, -0.45]) and np.allclose(pk.destination(1).xy, [-0.055, -0.45])
     srt = TaskState("sort")
     b = srt.destination(0)
-    assert np.allclose(b.xy, [0.10, 0.50])  # the first of the bin's four places
+    assert np.allclose(b.xy, [0.10, 0.50]) and b.name == "bin0.0"  # the first of the bin's four places
     assert judge(b, np.array([0.05 + 0.085, 0.45 - 0.085, 0.13]), 0.11, bin_xy=(0.05, 0.45))[0]
     assert not judge(b, np.array([0.05 + 0.095, 0.45, 0.13]), 0.11, bin_xy=(0.05, 0.45))[0]  # on the wall
     with pytest.raises(Exception, match="unknown task"):

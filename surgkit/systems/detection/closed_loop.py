@@ -260,7 +260,8 @@ class ConveyorLoop:
                 if ok and r["dest"].kind == "stack":  # the next level stands on what is really there
                     stack_top = highest_z(self.scene, k)
                 r.update({"placed": ok, "place_error_m": e, "correct": ok and r["held_class"] == r["label"]})
-                r["dest"] = {"kind": r["dest"].kind, "slot": r["dest"].slot, "xy": r["dest"].xy.tolist()}
+                r["dest"] = {"kind": r["dest"].kind, "slot": r["dest"].slot, "name": r["dest"].name,
+                             "xy": r["dest"].xy.tolist()}
         return {"presented": presented, "distractors": distract, "records": recs,
                 "sim_s": self.scene.time_s - t_setup}
 
@@ -313,7 +314,7 @@ def _pick_line(wave: int, r: dict) -> dict:
            "loc_mm": round(1000 * r["loc_error_m"], 2)}
     if r["outcome"] == "released":
         out.update({"placed": bool(r["placed"]), "correct": bool(r["correct"]),
-                    "place_mm": round(1000 * r["place_error_m"], 2), "dest": f"{r['dest']['kind']}{r['dest']['slot']}"})
+                    "place_mm": round(1000 * r["place_error_m"], 2), "dest": r["dest"]["name"]})
     return out
 
 

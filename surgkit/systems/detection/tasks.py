@@ -97,6 +97,14 @@ class Destination:
     kind: str  # "bin", "stack", "cell"
     slot: int = 0
 
+    @property
+    def name(self) -> str:
+        """``bin<class>.<place>``, ``stack<level>`` or ``cell<row>.<column>``."""
+        if self.kind == "stack":
+            return f"stack{self.slot}"
+        per = 4  # places per bin, cells per row (Stations.cols)
+        return f"{self.kind}{self.slot // per}.{self.slot % per}"
+
 
 @dataclass
 class TaskState:
