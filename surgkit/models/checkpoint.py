@@ -2,7 +2,7 @@
 
 A checkpoint (``model.pt`` inside a run directory) holds the weights, the model
 name and config, the normalisation statistics, the feature names, the data file
-(path + sha256 prefix) and split it was trained on, the seed, the git commit, and
+(path, full-content sha256, size/mtime/inode) and split it was trained on, the seed, the git commit, and
 optionally optimiser/scheduler/RNG state so that ``--resume`` continues exactly.
 
 The file is read with ``torch.load(weights_only=True)``: it may hold only tensors and plain data
@@ -13,6 +13,7 @@ that plain form, and refuses anything else when the run starts rather than when 
 from __future__ import annotations
 
 import hashlib
+import os
 import subprocess
 import warnings
 from collections import OrderedDict
@@ -36,14 +37,58 @@ def git_commit() -> str:
         return "unknown"
 
 
-def file_digest(path: str | Path, limit: int = 1 << 24) -> str:
-    """sha256 of the first ``limit`` bytes plus the size: cheap and enough to tell files apart."""
+_DIGESTS: dict[tuple, str] = {}
+DIGEST_CHUNK = 1 << 22
+
+
+def _stat_key(p: Path) -> tuple:
+    st = os.stat(p)
+    return (os.path.realpath(p), st.st_dev, st.st_ino, st.st_size, st.st_mtime_ns)
+
+
+def file_digest(path: str | Path, cached: bool = True) -> str:
+    """sha256 of the whole file (hex), read in 4 MiB blocks.
+
+    Remembered within a process by (path, device, inode, size, mtime), so a trainer that saves a
+    checkpoint every epoch reads its data file once; a new process always reads the file again,
+    so ``--resume`` sees an edit of the same size late in the file even with its mtime put back.
+
+    :param cached: use the in-process memo (``False``: always read the file, as ``--resume`` does).
+    """
+    p = Path(path)
+    key = _stat_key(p)
+    if cached and key in _DIGESTS:
+        return _DIGESTS[key]
+    h = hashlib.sha256()
+    with open(p, "rb") as f:
+        while block := f.read(DIGEST_CHUNK):
+            h.update(block)
+    _DIGESTS[key] = h.hexdigest()
+    return _DIGESTS[key]
+
+
+def legacy_digest(path: str | Path, limit: int = 1 << 24) -> str:
+    """The digest checkpoints before the full-content one stored (16 hex digits of the sha256 of
+    the first 16 MiB and the size); only for comparing with such a checkpoint."""
     p = Path(path)
     h = hashlib.sha256()
     with open(p, "rb") as f:
         h.update(f.read(limit))
     h.update(str(p.stat().st_size).encode())
     return h.hexdigest()[:16]
+
+
+def digest_matches(path: str | Path, stored: str | None) -> bool:
+    """Whether ``path`` has the content a checkpoint's ``data.digest`` (new or legacy) recorded."""
+    if not stored:
+        return False
+    return (legacy_digest(path) if len(stored) == 16 else file_digest(path, cached=False)) == stored
+
+
+def data_stat(path: str | Path) -> dict:
+    """(size, mtime_ns, inode) of the data file, stored beside its digest for reports."""
+    st = os.stat(path)
+    return {"size": int(st.st_size), "mtime_ns": int(st.st_mtime_ns), "inode": int(st.st_ino)}
 
 
 def resolve(path: str | Path) -> Path:
@@ -124,8 +169,9 @@ def save(path: str | Path, *, model_name: str, config: Any, state_dict: dict, da
     cfg = plain(config, "config") if is_dataclass(config) else dict(config or {})
     data_info = None
     if data_file is not None:
-        data_info = {"path": str(Path(data_file).resolve()), "digest": file_digest(data_file)
-                     if Path(data_file).exists() else None}
+        there = Path(data_file).exists()
+        data_info = {"path": str(Path(data_file).resolve()), "digest": file_digest(data_file) if there else None,
+                     "stat": data_stat(data_file) if there else None}
     payload = {
         "kind": CHECKPOINT_KIND,
         "version": CHECKPOINT_VERSION,

@@ -56,8 +56,8 @@ def pick_by_free_run(runs: Sequence[str | Path], data: str | Path, out: str | Pa
         raise SurgkitError("cannot read the data file", path=data, field="--data") from None
     for s, p in zip(srcs, payloads):
         want = (p.get("data") or {}).get("digest")
-        if want and want != digest:
-            raise SurgkitError(f"this file's digest {digest} is not the {want} that {s} trained on, so its "
+        if want and not ckpt.digest_matches(data, want):
+            raise SurgkitError(f"this file's digest {digest[:16]} is not the {want[:16]} that {s} trained on, so its "
                                "validation episodes are not the ones the run was held out on",
                                path=data, field="data.digest")
     eps = [e for e in load_episodes(data, valid) if e.operator == "autocamera"]

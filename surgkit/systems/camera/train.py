@@ -209,8 +209,13 @@ def train(model_name: str, data: str | Path, out: str | Path, *, seed: int = 0, 
     out = Path(out)
     model_path = out / "model.pt"
     state = payload = None
+    if resume and not model_path.exists():  # killed before its first checkpoint: start from the beginning
+        resume = False
     if resume:
         payload = ckpt.load(model_path, expect_model=model_name)
+        from surgkit.train.resume import check_data
+
+        check_data(payload, data, model_path)
         state = payload.get("train_state")
         if not state:
             raise SurgkitError("checkpoint has no training state to resume", path=model_path, field="train_state")
@@ -307,6 +312,8 @@ def train(model_name: str, data: str | Path, out: str | Path, *, seed: int = 0, 
         write_curves(out, history, model_name, cfg.loss)
 
     out.mkdir(parents=True, exist_ok=True)
+    if not resume:  # --force: the old run's model.pt must not be resumed after this run is killed early
+        model_path.unlink(missing_ok=True)
     model.train()
     budget = engine.TimeBudget(cfg.max_minutes)
     out_of_time = None

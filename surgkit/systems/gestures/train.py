@@ -20,7 +20,6 @@ restore the best-validation weights, and use large batches (512).
 """
 from __future__ import annotations
 
-import json
 import time
 from dataclasses import asdict, dataclass
 from pathlib import Path
@@ -33,9 +32,9 @@ from surgkit.data.format import SurgFile, open_file
 from surgkit.core.device import resolve_device
 from surgkit.core.errors import SurgkitError
 from surgkit.systems.gestures import features as G
-from surgkit.core.fileio import write_text_atomic
 from surgkit.metrics.classification import macro_f1
 from surgkit.models import checkpoint as ckpt
+from surgkit.train.resume import check_data, check_manifest, check_settings, merge_folds
 
 MANIFEST = "gesture_run.json"
 MODEL_NAME = "gesture_lstm"
@@ -182,6 +181,14 @@ def recalibrate_bn(model, x, batch_size: int) -> None:
     model.eval()
 
 
+def _finished_summary(model_path: Path, epoch: int) -> dict | None:
+    """The summary stored in a run's final ``model.pt`` when it was written after ``epoch`` epochs."""
+    if not model_path.exists():
+        return None
+    summary = ckpt.load(model_path, expect_model=MODEL_NAME)["extra"].get("summary")
+    return summary if summary and summary.get("epochs") == epoch else None
+
+
 def train_model(data: Path, eids: Sequence[str], out_dir: Path, *, arms: tuple[str, ...], label: str,
                 window: int, standardise: bool, relative: bool, tc: TrainConfig, seed: int,
                 split: str | None, resume: bool, log: Callable[[str], None] | None = None) -> dict:
@@ -222,13 +229,24 @@ def train_model(data: Path, eids: Sequence[str], out_dir: Path, *, arms: tuple[s
     out_dir.mkdir(parents=True, exist_ok=True)
     last_path = out_dir / "last.pt"
     epoch, history, train_s, seen = 0, [], 0.0, 0
-    if resume and last_path.exists():
+    if not resume:  # --force (or a fresh directory): a last.pt of an earlier run must not be resumed later
+        last_path.unlink(missing_ok=True)
+    if resume and last_path.exists():  # killed before the first checkpoint: start from the beginning
         p = ckpt.load(last_path, expect_model=MODEL_NAME)
+        check_data(p, data, last_path)
+        check_settings(p["extra"].get("train_config", {}), asdict(tc), last_path)
+        check_settings({"seed": p.get("seed"), "split": p.get("split"), "train_episodes": p["extra"].get(
+            "train_episodes"), "feature_spec": p["extra"].get("feature_spec")},
+            {"seed": seed, "split": split, "train_episodes": list(eids), "feature_spec": ckpt.plain(spec.to_dict())},
+            last_path, may_change=(), what="run")
         ts = p["train_state"] or {}
         model.load_state_dict(p["state_dict"])
         epoch, history = E.restore_train_state(ts, optimizer=opt, scheduler=sched, selector=select, device=device,
                                                path=last_path)
         train_s, seen = ts.get("train_s", 0.0), ts.get("windows_seen", 0)
+        done = _finished_summary(out_dir / "model.pt", epoch)
+        if done is not None and (epoch >= tc.epochs or select.stopped):
+            return done  # a finished run: nothing to train, nothing rewritten
     xt, yt = torch.from_numpy(xtr).to(device), torch.from_numpy(ytr).to(device)
     xv, yv = torch.from_numpy(xva).to(device), torch.from_numpy(yva).to(device)
     lossf = torch.nn.CrossEntropyLoss()
@@ -333,6 +351,8 @@ def train(data: str | Path, out: str | Path, *, fold: str | None = None, all_fol
                 "seed": seed, "window": window, "standardise": standardise, "arm": arm,
                 "fusion": fusion, "smooth_s": smooth_s,
                 "train_config": asdict(tc), "folds": {}}
+    if resume:
+        check_manifest(mpath, manifest, data)  # refuse other data or settings before training anything
     for name, p in plan.items():
         if not p["train"]:
             raise SurgkitError(f"fold {name} has no training episodes", path=data, field="mask")
@@ -347,5 +367,6 @@ def train(data: str | Path, out: str | Path, *, fold: str | None = None, all_fol
             entry["models"][key] = str((d / "model.pt").relative_to(out))
             entry["summary"][key] = s
         manifest["folds"][name] = entry
-        write_text_atomic(mpath, json.dumps(manifest, indent=2) + "\n")
+        manifest = merge_folds(mpath, manifest, name, resume)
     return manifest
+
