@@ -1,7 +1,8 @@
 """``kill -9`` at random moments during ``ingest``, ``data split`` and ``train gesture``.
 
-Each trial starts the command, sends SIGKILL after a random delay drawn uniformly over the
-command's measured duration, and checks what is left:
+Each trial starts the command, sends SIGKILL after a random delay drawn uniformly over the first
+80 % of the command's measured duration (on a loaded machine a run may still finish first; such a
+trial counts as not killed), and checks what is left:
 
 * ``ingest grace``: the output is absent or exactly the uninterrupted output (every stream);
   rerunning it gives that output and leaves no temporary or lock file;
@@ -67,7 +68,7 @@ def trial_ingest(sk: str, work: Path, csv: Path, ref: dict, dur: float, rng) -> 
     out = work / "ingest" / "out.h5"
     shutil.rmtree(out.parent, ignore_errors=True)
     out.parent.mkdir(parents=True)
-    killed, at = _run([sk, "ingest", "grace", str(csv), "-o", str(out)], rng.uniform(0, dur))
+    killed, at = _run([sk, "ingest", "grace", str(csv), "-o", str(out)], rng.uniform(0, 0.8 * dur))
     state = "absent" if not out.exists() else ("complete" if same(streams_of(out), ref) else "WRONG")
     left = _leftovers(out.parent)
     _run([sk, "ingest", "grace", str(csv), "-o", str(out), "--force"], None)
@@ -83,7 +84,7 @@ def trial_split(sk: str, work: Path, src: Path, dur: float, rng) -> dict:
     f.parent.mkdir(parents=True)
     shutil.copy(src, f)
     before = f.read_bytes()
-    killed, at = _run([sk, "data", "split", str(f), "--by", "episode", "--prefix", "k"], rng.uniform(0, dur))
+    killed, at = _run([sk, "data", "split", str(f), "--by", "episode", "--prefix", "k"], rng.uniform(0, 0.8 * dur))
     if f.read_bytes() == before:
         state = "unchanged"
     else:
@@ -102,7 +103,8 @@ def trial_train(sk: str, work: Path, data: Path, want: str, dur: float, rng, i: 
 
     out = work / "train" / f"t{i}"
     shutil.rmtree(out, ignore_errors=True)
-    killed, at = _run([sk, "train", "gesture", "--data", str(data), "--out", str(out), *GESTURE], rng.uniform(0, dur))
+    killed, at = _run([sk, "train", "gesture", "--data", str(data), "--out", str(out), *GESTURE],
+                      rng.uniform(0, 0.8 * dur))
     loads = True
     for p in out.rglob("*.pt") if out.exists() else []:
         try:

@@ -88,11 +88,19 @@ def check_contained(h5: h5py.File, path: str | Path) -> None:
             why = f"a user-defined link (type {kind})"
         raise SurgkitError(f"refused: {why}; a surgkit file never points outside itself", path=path, field=f"/{n}")
 
-    datasets: list[tuple[str, h5py.Dataset]] = []
-    # hard links only: soft links were checked above to end at these objects
-    h5.visititems(lambda name, obj: datasets.append((name, obj)) if isinstance(obj, h5py.Dataset) else None)
-    for name, obj in datasets:
-        dcpl = obj.id.get_create_plist()
+    objects: list[tuple[bytes, int]] = []
+    # hard links only (soft links were checked above to end at these objects); the low-level
+    # calls are ~5x faster than Group.visititems, which builds a Python object per node
+    h5py.h5o.visit(h5.id, lambda name, info: objects.append((name, info.type)), info=True)
+    for raw, kind in objects:
+        if kind != h5py.h5o.TYPE_DATASET:
+            continue
+        name = raw.decode(errors="replace")
+        dset = h5py.h5d.open(h5.id, raw)
+        try:
+            dcpl = dset.get_create_plist()
+        finally:
+            dset.close()
         if dcpl.get_layout() == h5py.h5d.VIRTUAL:
             raise SurgkitError("refused: a virtual dataset (its elements are read from other files)", path=path,
                                field=f"/{name}")
