@@ -27,6 +27,7 @@ import errno
 import fcntl
 import glob
 import os
+import re
 import secrets
 import shutil
 import sys
@@ -62,11 +63,18 @@ def _pid_alive(pid: int) -> bool:
     return True
 
 
-def _temp_owner(path: Path, tmp: Path) -> int | None:
-    """The pid in a temporary file name of ``path`` (None: not one of ours, or an old unnamed one)."""
+_OURS = re.compile(r"(\d+)\.[0-9a-f]{8}")  # .<name>.<pid>.<token>.tmp
+_LEGACY = re.compile(r"[a-z0-9_]{8}")  # tempfile.mkstemp's .<name>.XXXXXXXX.tmp (older surgkit)
+
+
+def _temp_owner(path: Path, tmp: Path) -> int | None | bool:
+    """The pid in a temporary file name of ``path``; None for an older surgkit's name without one;
+    False when the name is not a temporary file of ``path`` (e.g. one of ``path.bak``)."""
     rest = tmp.name[len(f".{path.name}."):-len(".tmp")]
-    pid = rest.split(".", 1)[0]
-    return int(pid) if pid.isdigit() and "." in rest else None
+    m = _OURS.fullmatch(rest)
+    if m:
+        return int(m.group(1))
+    return None if _LEGACY.fullmatch(rest) else False
 
 
 def stale_temps(path: str | Path) -> list[tuple[Path, int | None]]:
@@ -79,6 +87,8 @@ def stale_temps(path: str | Path) -> list[tuple[Path, int | None]]:
     for s in sorted(glob.glob(os.path.join(glob.escape(str(path.parent)), f".{glob.escape(path.name)}.*.tmp"))):
         tmp = Path(s)
         pid = _temp_owner(path, tmp)
+        if pid is False:
+            continue
         if pid is None or (pid != os.getpid() and not _pid_alive(pid)):
             out.append((tmp, pid))
     return out
