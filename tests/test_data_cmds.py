@@ -315,7 +315,7 @@ def test_info_json_counts(good):
             assert cam["kind"] == "stills" and cam["encodings"] == {"png": 3} and cam["depth_unit_m"] == 1e-4
             fy = 4.0 / np.tan(np.radians(30.0))  # (H / 2) / tan(fovy / 2) with H = 8, fovy = 60 deg
             assert cam["geometry"]["fx"] == pytest.approx(fy) and cam["geometry"]["fy"] == pytest.approx(fy)
-            assert (cam["geometry"]["cx"], cam["geometry"]["cy"]) == (5.0, 4.0)
+            assert (cam["geometry"]["cx"], cam["geometry"]["cy"]) == (4.5, 3.5)  # ((W - 1) / 2, (H - 1) / 2): the pixel-centre convention
     assert d["cameras"]["main"]["kind"] == "stills" and d["cameras"]["main"]["encodings"] == {"png": 18}
     total = sum(sum(ep["label_counts"]["gesture_right"].values()) for ep in d["episodes"])
     assert sum(d["label_counts"]["gesture_right"].values()) == total
