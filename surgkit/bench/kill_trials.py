@@ -155,9 +155,10 @@ def main(argv: list[str] | None = None) -> dict:
                      ("data_split", lambda i: trial_split(sk, work, work / "split_src.h5", t_split, rng)),
                      ("train_gesture", lambda i: trial_train(sk, work, data, want, t_train, rng, i))):
         rows = []
-        for i in range(a.train_trials if name == "train_gesture" else a.trials):
+        n = a.train_trials if name == "train_gesture" else a.trials
+        for i in range(n):
             rows.append(fn(i))
-            print(f"{name} {i + 1}/{a.trials}: {rows[-1]}", file=sys.stderr)
+            print(f"{name} {i + 1}/{n}: {rows[-1]}", file=sys.stderr)
         rep[name] = {"trials": len(rows), "killed": sum(r["killed"] for r in rows), "ok": sum(r["ok"] for r in rows),
                      "rows": rows}
     text = json.dumps(rep, indent=2)
