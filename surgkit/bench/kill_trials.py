@@ -130,7 +130,6 @@ def main(argv: list[str] | None = None) -> dict:
     ap.add_argument("--json-out", type=Path, default=None)
     a = ap.parse_args(argv)
     from surgkit.bench.write_race import streams_of, write_csv
-    from surgkit.systems.gestures import synth
 
     sk = str(Path(sys.executable).with_name("surgkit"))
     rng = np.random.default_rng(a.seed)
@@ -142,7 +141,8 @@ def main(argv: list[str] | None = None) -> dict:
     _, t_ingest = _run([sk, "ingest", "grace", str(csv), "-o", str(work / "ref.h5")], None)
     ref = streams_of(work / "ref.h5")
     data = work / "syn.h5"
-    synth.write(data, users=3, trials=1, seed=1, stitches=3)
+    # through the CLI: the bench layer does not import a system
+    _run([sk, "synth", "suturing", "-o", str(data), "--users", "3", "--trials", "1", "--seed", "1", "--stitches", "3"], None)
     shutil.copy(data, work / "split_timing.h5")
     _, t_split = _run([sk, "data", "split", str(work / "split_timing.h5"), "--by", "episode", "--prefix", "k"], None)
     _, t_train = _run([sk, "train", "gesture", "--data", str(data), "--out", str(work / "full"), *GESTURE], None)

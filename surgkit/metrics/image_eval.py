@@ -24,7 +24,7 @@ from surgkit.metrics import detection, keypoints
 from surgkit.metrics.predictions import read_box_predictions, read_keypoint_predictions
 
 
-def _scope(f: SurgFile, split: str | None, episodes: Sequence[str] | None) -> tuple[str, np.ndarray | None]:
+def image_scope(f: SurgFile, split: str | None, episodes: Sequence[str] | None) -> tuple[str, np.ndarray | None]:
     """(episode id, image indices or None for all) from ``--split`` and ``--episode``."""
     from surgkit.data.splits import image_split, image_split_names
 
@@ -111,7 +111,7 @@ def evaluate_map(checkpoint: Any = None, data: str | Path | None = None, split: 
         raise SurgkitError(f"must be in [0, 1], got {score_threshold}", field="--score-threshold")
     png = _png_path(plot, json_out, "_pr.png", force)
     with SurgFile(data) as f:
-        eid, subset = _scope(f, split, episodes)
+        eid, subset = image_scope(f, split, episodes)
         gt = coco_ground_truth(f, eid, images=subset)
         n_all = len(image_sizes(f, eid, annotated_camera(f, eid, episode_annotations(f, eid))))
     run_info: dict[str, Any] = {}
@@ -265,7 +265,7 @@ def evaluate_pd(checkpoint: Any = None, data: str | Path | None = None, split: s
     thresholds = keypoints.parse_thresholds(pd_px)
     png = _png_path(plot, json_out, "_hist.png", force)
     with SurgFile(data) as f:
-        eid, subset = _scope(f, split, episodes)
+        eid, subset = image_scope(f, split, episodes)
         ann = episode_annotations(f, eid)
         if ann is None or ann.keypoints_px is None:
             raise SurgkitError(f"episode {eid!r} has no keypoint annotations", path=data,

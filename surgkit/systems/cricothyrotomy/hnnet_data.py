@@ -75,9 +75,9 @@ def keypoint_labels(f, eid: str, path: str | Path) -> tuple[str, np.ndarray, np.
 
 def scope(f, split: str | None, episode: str | None = None) -> tuple[str, np.ndarray | None]:
     """(episode, image indices or None for all) of a split, as ``eval --metric pd`` scopes it."""
-    from surgkit.metrics.image_eval import _scope
+    from surgkit.metrics.image_eval import image_scope
 
-    return _scope(f, split, [episode] if episode else None)
+    return image_scope(f, split, [episode] if episode else None)
 
 
 def load_images(path: str | Path, split: str | None = "train", *, episode: str | None = None,
