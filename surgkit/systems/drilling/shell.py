@@ -78,19 +78,29 @@ class ShellModel:
         self._severed = False
 
     # -- removal
-    def step(self, c: np.ndarray, dt: float) -> StepResult:
-        """Erode the shell under a burr centred at ``c`` (m) for ``dt`` seconds."""
+    def _footprint(self, c: np.ndarray):
+        """The cells under a burr centred at ``c`` (m): ``((iy0, iy1, ix0, ix1), rho^2, z of the
+        sphere's lower surface)`` over that window, or None when the burr is off the map."""
         cfg = self.cfg
         rb = cfg.burr_radius_m
         cx, cy, cz = (float(v) for v in c)
         x0 = self.xs[0] - cfg.cell_m / 2
         ix0, ix1 = max(0, int((cx - rb - x0) / cfg.cell_m)), min(self.n, int((cx + rb - x0) / cfg.cell_m) + 1)
         iy0, iy1 = max(0, int((cy - rb - x0) / cfg.cell_m)), min(self.n, int((cy + rb - x0) / cfg.cell_m) + 1)
-        if ix0 >= ix1 or iy0 >= iy1 or cz - rb > float(self.top0.max()):
-            return StepResult(0.0, 0.0, 0.0, 0.0)
+        if ix0 >= ix1 or iy0 >= iy1:
+            return None
         rho2 = (self.xs[iy0:iy1, None] - cy) ** 2 + (self.xs[None, ix0:ix1] - cx) ** 2
+        return (iy0, iy1, ix0, ix1), rho2, cz - np.sqrt(np.maximum(rb * rb - rho2, 0.0))
+
+    def step(self, c: np.ndarray, dt: float) -> StepResult:
+        """Erode the shell under a burr centred at ``c`` (m) for ``dt`` seconds."""
+        cfg = self.cfg
+        rb = cfg.burr_radius_m
+        fp = None if float(c[2]) - rb > float(self.top0.max()) else self._footprint(c)
+        if fp is None:
+            return StepResult(0.0, 0.0, 0.0, 0.0)
+        (iy0, iy1, ix0, ix1), rho2, zb = fp
         inside = rho2 < rb * rb
-        zb = cz - np.sqrt(np.maximum(rb * rb - rho2, 0.0))
         top = self.top[iy0:iy1, ix0:ix1]
         bot = self.bottom[iy0:iy1, ix0:ix1]
         delta = np.where(inside, np.maximum(top - np.maximum(zb, bot), 0.0), 0.0)
@@ -129,14 +139,10 @@ class ShellModel:
         (its lower surface at or below the inner surface there)."""
         cfg = self.cfg
         rb = cfg.burr_radius_m
-        cx, cy, cz = (float(v) for v in c)
-        x0 = self.xs[0] - cfg.cell_m / 2
-        ix0, ix1 = max(0, int((cx - rb - x0) / cfg.cell_m)), min(self.n, int((cx + rb - x0) / cfg.cell_m) + 1)
-        iy0, iy1 = max(0, int((cy - rb - x0) / cfg.cell_m)), min(self.n, int((cy + rb - x0) / cfg.cell_m) + 1)
-        if ix0 >= ix1 or iy0 >= iy1:
+        fp = self._footprint(c)
+        if fp is None:
             return False
-        rho2 = (self.xs[iy0:iy1, None] - cy) ** 2 + (self.xs[None, ix0:ix1] - cx) ** 2
-        zb = cz - np.sqrt(np.maximum(rb * rb - rho2, 0.0))
+        (iy0, iy1, ix0, ix1), rho2, zb = fp
         top, bot = self.top[iy0:iy1, ix0:ix1], self.bottom[iy0:iy1, ix0:ix1]
         return bool(((rho2 < rb * rb) & (top - bot <= cfg.through_eps_m) & (zb <= bot)).any())
 
