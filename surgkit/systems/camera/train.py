@@ -300,6 +300,10 @@ def train(model_name: str, data: str | Path, out: str | Path, *, seed: int = 0, 
                      (None if init is None else init.get("path"))}
 
     def save(epoch: int) -> None:
+        # the curves first, the checkpoint last: a kill between the two leaves the previous
+        # checkpoint, and --resume reruns this epoch and writes both again; in the other order a
+        # kill after the last checkpoint would leave curves a finished run never rewrites
+        write_curves(out, history, model_name, cfg.loss)
         ts = engine.train_state(epoch=epoch, history=history, optimizer=opt, model=model, selector=selector,
                                 ema=ema, np_rng=rng, device=device, train_config=asdict(cfg))
         extra = dict(summary_extra, best_epoch=selector.best_epoch, loss=cfg.loss, select=cfg.select,
@@ -309,7 +313,6 @@ def train(model_name: str, data: str | Path, out: str | Path, *, seed: int = 0, 
         ckpt.save(model_path, model_name=model_name, config=mcfg, state_dict=selector.best_state, data_file=data,
                   split=split_name, seed=seed, norm=norm or None, features=task.features, extra=extra,
                   train_state=ts, force=True)
-        write_curves(out, history, model_name, cfg.loss)
 
     out.mkdir(parents=True, exist_ok=True)
     if not resume:  # --force: the old run's model.pt must not be resumed after this run is killed early
