@@ -40,6 +40,7 @@ from surgkit.systems.camera.data import GRUData
 from surgkit.systems.camera.losses import frame_loss, loss_sum
 from surgkit.systems.camera.rollouts import free_run_chunks, self_rollout
 from surgkit.systems.camera.teacher import expert_labels
+from surgkit.train.distributed import shard, world
 
 
 @dataclass
@@ -241,10 +242,14 @@ class FitOptions:
     rollout_weight: float = 1.0
 
 
-def fit_segments(model, opt, b: Segments, o: FitOptions) -> tuple[float, int]:
+def fit_segments(model, opt, b: Segments, o: FitOptions, sync=None) -> tuple[float, int]:
     """One TBPTT pass over a segment batch, an optimizer step per chunk, the state carried and
     detached between chunks; the loss on the scored rows, frame-weighted. Returns the reported
-    loss's (sum, count)."""
+    loss's (sum, count).
+
+    :param sync: the trainer's :class:`~surgkit.train.distributed.GradientSync` (its weight is
+        the batch's row count, or its frame weights' sum).
+    """
     import torch
 
     dev = next(model.parameters()).device
@@ -267,6 +272,8 @@ def fit_segments(model, opt, b: Segments, o: FitOptions) -> tuple[float, int]:
         loss = frame_loss(err, o.loss, None if wb is None else wb[:, c0:c1][:, m])
         opt.zero_grad(set_to_none=True)
         loss.backward()
+        if sync is not None:  # the loss is a (weighted) mean: weigh the rank by what it averaged
+            sync.weight = len(b.x) if wb is None else float(wb[:, c0:c1][:, m].sum())
         opt.step()
         t_, c_ = loss_sum(err.detach() * scale, o.loss)
         tot += t_
@@ -274,9 +281,27 @@ def fit_segments(model, opt, b: Segments, o: FitOptions) -> tuple[float, int]:
     return tot, cnt
 
 
-def fit(model, opt, batch: Segments | ClosedLoop, o: FitOptions, rng: np.random.Generator) -> tuple[float, int]:
-    """Fit one batch the way its kind needs; returns the reported loss's (sum, count)."""
+def fit(model, opt, batch: Segments | ClosedLoop, o: FitOptions, rng: np.random.Generator,
+        sync=None) -> tuple[float, int]:
+    """Fit one batch the way its kind needs; returns the reported loss's (sum, count).
+
+    Under ``torchrun`` (:mod:`surgkit.train.distributed`) each rank fits its rows of a segment
+    batch, and a rank left without rows takes part in each of the batch's steps idle. A
+    closed-loop batch runs whole on every rank (its fed-back noise is drawn for the whole
+    batch from the shared stream), so its steps are the same everywhere and only rank 0
+    reports its loss.
+    """
     if isinstance(batch, ClosedLoop):
-        return free_run_chunks(model, opt, batch.x, batch.ctx, o.window, o.tbptt, o.keyhole, batch.target,
-                               o.leash_m, weight=o.rollout_weight, noise_m=o.noise_m, rng=rng, loss_kind=o.loss)
-    return fit_segments(model, opt, batch, o)
+        if sync is not None:
+            sync.weight = 1.0
+        tot, cnt = free_run_chunks(model, opt, batch.x, batch.ctx, o.window, o.tbptt, o.keyhole, batch.target,
+                                   o.leash_m, weight=o.rollout_weight, noise_m=o.noise_m, rng=rng, loss_kind=o.loss)
+        return (tot, cnt) if world().main else (0.0, 0)
+    rows = shard(len(batch.x))
+    if len(rows) < len(batch.x):
+        if len(rows) == 0:
+            for _ in range(int(sum(bool(o.scored[c:c + o.tbptt].any()) for c in range(0, batch.x.shape[1], o.tbptt)))):
+                sync.idle_step(opt)
+            return 0.0, 0
+        batch = Segments(batch.x[rows], batch.y[rows], None if batch.w is None else batch.w[rows])
+    return fit_segments(model, opt, batch, o, sync)

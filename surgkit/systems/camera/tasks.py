@@ -19,6 +19,7 @@ from surgkit.systems.camera.batches import (DaggerExpert, DaggerGap, ExpertRun, 
 from surgkit.systems.camera.data import ECM, TOOLS, CameraEpisode, GRUData
 from surgkit.systems.camera.losses import frame_loss, loss_sum
 from surgkit.systems.camera.rollouts import free_run_chunks
+from surgkit.train.distributed import GradientSync, shard
 
 
 def _slices(n: int, bs: int):
@@ -37,6 +38,7 @@ class DenseTask:
 
     features = list(TOOLS)
     valid_zero = None
+    sync = GradientSync()  # the trainer's, under torchrun
 
     def __init__(self, model, cfg, tr_eps: Sequence[CameraEpisode], va_eps: Sequence[CameraEpisode]):
         self.model, self.cfg = model, cfg
@@ -69,11 +71,15 @@ class DenseTask:
             sel = np.resize(sel, n_target)
         tot, cnt = 0.0, 0
         for sl in _slices(len(sel), cfg.batch_size):
-            i = sel[sl]
+            i = sel[sl][shard(sl.stop - sl.start)]  # this rank's rows of the global batch (all of them alone)
+            if len(i) == 0:
+                self.sync.idle_step(opt)
+                continue
             xb, yb = torch.from_numpy(self.xtr[i]).to(dev), torch.from_numpy(self.ytr[i]).to(dev)
             loss = frame_loss(model.raw(xb) - model.target_units(yb), cfg.loss)  # paper: MSE
             opt.zero_grad(set_to_none=True)
             loss.backward()
+            self.sync.weight = len(i)
             opt.step()
             with torch.no_grad():
                 t_, c_ = loss_sum(model(xb) - yb, cfg.loss)
@@ -124,6 +130,7 @@ class GRUTask:
     """
 
     features = [*TOOLS, ECM + "(t-1)"]
+    sync = GradientSync()  # the trainer's, under torchrun
 
     def __init__(self, model, cfg, tr_eps: Sequence[CameraEpisode], va_eps: Sequence[CameraEpisode], *,
                  expert: bool, keyhole: np.ndarray | None, fine_tune: bool, seed: int, data_path=None):
@@ -189,7 +196,7 @@ class GRUTask:
         n_seg = self.batches.n_segments(n_target, self.k_scored)
         tot, cnt = 0.0, 0
         for batch in self.batches.epoch(self.model, rng, epoch, n_seg):
-            t_, c_ = fit(self.model, opt, batch, self.fit_options, rng)
+            t_, c_ = fit(self.model, opt, batch, self.fit_options, rng, self.sync)
             tot += t_
             cnt += c_
         return tot, cnt, n_seg * self.k_scored

@@ -201,7 +201,7 @@ def train(model_name: str, data: str | Path, out: str | Path, *, seed: int = 0, 
     from surgkit.models import checkpoint as ckpt
     from surgkit.models import registry
     from surgkit.systems.camera.tasks import DenseTask, GRUTask
-    from surgkit.train import engine
+    from surgkit.train import distributed, engine
 
     if model_name not in ("dense", "gru"):
         raise SurgkitError(f"unknown camera model {model_name!r}; choose dense or gru", field="model")
@@ -226,8 +226,10 @@ def train(model_name: str, data: str | Path, out: str | Path, *, seed: int = 0, 
     elif model_path.exists() and not force:
         raise SurgkitError("run directory already has a model.pt; pass --force to overwrite or --resume", path=out)
     device = resolve_device(cfg.device)
+    world = distributed.init(device)  # one process unless started by torchrun
+    device = distributed.rank_device(device)
     torch.set_num_threads(max(1, cfg.threads))
-    log = log or (lambda msg: None)
+    log = log if log is not None and world.main else (lambda msg: None)
     init = None
     if init_from is not None and not resume:  # fine-tune: start from another run's best weights
         init = ckpt.load(init_from, expect_model=model_name)
@@ -273,8 +275,10 @@ def train(model_name: str, data: str | Path, out: str | Path, *, seed: int = 0, 
                                field="--init-from") from None
         norm = init.get("norm") or {}  # the weights were trained with these statistics: keep them
     model.to(device)
+    distributed.broadcast_weights(model)
 
     opt = torch.optim.Adam(model.parameters(), lr=cfg.lr)
+    task.sync = distributed.GradientSync(model, opt)  # a pre-step hook: the EMA (post-step) averages synced steps
     ema = engine.EMA(model, opt, cfg.ema) if cfg.ema > 0 else None  # the average is validated and kept
     selector = engine.Selector("min", cfg.patience, initial_state=model.state_dict())
     history: list[dict] = []
@@ -300,6 +304,8 @@ def train(model_name: str, data: str | Path, out: str | Path, *, seed: int = 0, 
                      (None if init is None else init.get("path"))}
 
     def save(epoch: int) -> None:
+        if not world.main:  # one writer: rank 0 takes the lock and publishes
+            return
         # the curves first, the checkpoint last: a kill between the two leaves the previous
         # checkpoint, and --resume reruns this epoch and writes both again; in the other order a
         # kill after the last checkpoint would leave curves a finished run never rewrites
@@ -314,8 +320,9 @@ def train(model_name: str, data: str | Path, out: str | Path, *, seed: int = 0, 
                   split=split_name, seed=seed, norm=norm or None, features=task.features, extra=extra,
                   train_state=ts, force=True)
 
-    out.mkdir(parents=True, exist_ok=True)
-    if not resume:  # --force: the old run's model.pt must not be resumed after this run is killed early
+    if world.main:
+        out.mkdir(parents=True, exist_ok=True)
+    if not resume and world.main:  # --force: the old run's model.pt must not be resumed after this run is killed early
         model_path.unlink(missing_ok=True)
     model.train()
     budget = engine.TimeBudget(cfg.max_minutes)
@@ -331,6 +338,7 @@ def train(model_name: str, data: str | Path, out: str | Path, *, seed: int = 0, 
         lr_now = engine.geometric_lr(epoch, lr=cfg.lr, lr_final=cfg.lr_final, epochs=cfg.epochs)
         engine.set_lr(opt, lr_now)
         tot, cnt, n_windows = task.train_epoch(opt, rng, epoch, n_target)
+        tot, cnt = distributed.all_sum(tot, cnt)  # each rank fitted its rows of every batch
         t_train = time.perf_counter() - t0
         vl = valid_loss()
         candidate = epoch >= cfg.select_from

@@ -34,6 +34,7 @@ from surgkit.core.errors import SurgkitError
 from surgkit.systems.gestures import features as G
 from surgkit.metrics.classification import macro_f1
 from surgkit.models import checkpoint as ckpt
+from surgkit.train.distributed import world
 from surgkit.train.resume import check_data, check_manifest, check_settings, merge_folds
 
 MANIFEST = "gesture_run.json"
@@ -199,10 +200,14 @@ def train_model(data: Path, eids: Sequence[str], out_dir: Path, *, arms: tuple[s
     import torch
 
     from surgkit.systems.gestures.models import lstm as M
+    from surgkit.train import distributed as D
     from surgkit.train import engine as E
 
     device = resolve_device(tc.device)
+    world = D.init(device)  # one process unless started by torchrun
+    device = D.rank_device(device)
     torch.set_num_threads(max(1, tc.threads))
+    log = log if world.main else None
     f = open_file(data)
     names = f.label_names(eids[0], label)
     if not names:
@@ -222,14 +227,16 @@ def train_model(data: Path, eids: Sequence[str], out_dir: Path, *, arms: tuple[s
     torch.manual_seed(seed)
     model = M.Model(cfg).to(device)
     opt = torch.optim.Adam(model.parameters(), lr=tc.lr)
+    sync = D.GradientSync(model, opt)
     sched = torch.optim.lr_scheduler.ReduceLROnPlateau(opt, mode="min", factor=0.5, patience=tc.lr_patience,
                                                        min_lr=tc.lr_min)
     # early stopping and the kept weights follow the monitored quantity; the lr follows the loss
     select = E.Selector("min" if tc.monitor == "loss" else "max", patience=tc.es_patience, min_delta=1e-5)
-    out_dir.mkdir(parents=True, exist_ok=True)
+    if world.main:
+        out_dir.mkdir(parents=True, exist_ok=True)
     last_path = out_dir / "last.pt"
     epoch, history, train_s, seen = 0, [], 0.0, 0
-    if not resume:  # --force (or a fresh directory): a last.pt of an earlier run must not be resumed later
+    if not resume and world.main:  # --force (or a fresh directory): a last.pt of an earlier run must not be resumed later
         last_path.unlink(missing_ok=True)
     if resume and last_path.exists():  # killed before the first checkpoint: start from the beginning
         p = ckpt.load(last_path, expect_model=MODEL_NAME)
@@ -247,6 +254,7 @@ def train_model(data: Path, eids: Sequence[str], out_dir: Path, *, arms: tuple[s
         done = _finished_summary(out_dir / "model.pt", epoch)
         if done is not None and (epoch >= tc.epochs or select.stopped):
             return done  # a finished run: nothing to train, nothing rewritten
+    D.broadcast_weights(model)
     xt, yt = torch.from_numpy(xtr).to(device), torch.from_numpy(ytr).to(device)
     xv, yv = torch.from_numpy(xva).to(device), torch.from_numpy(yva).to(device)
     lossf = torch.nn.CrossEntropyLoss()
@@ -262,15 +270,23 @@ def train_model(data: Path, eids: Sequence[str], out_dir: Path, *, arms: tuple[s
             perm = np.random.default_rng([seed, epoch]).permutation(len(xt))
             tot = 0.0
             for i in range(0, len(perm), tc.batch_size):
-                b = torch.from_numpy(perm[i:i + tc.batch_size]).to(device)
-                if len(b) < 2:  # batch norm needs two samples
+                rows = perm[i:i + tc.batch_size]
+                if -(-len(rows) // world.size) < 2:  # batch norm needs two samples (on some rank)
                     continue
+                rows = rows[D.shard(len(rows))]  # this rank's rows of the global batch
+                if len(rows) < 2:
+                    sync.idle_step(opt)
+                    continue
+                b = torch.from_numpy(rows).to(device)
                 logits = model(xt[b])
                 loss = lossf(logits, yt[b])
                 tot += float(loss.detach()) * len(b)
                 opt.zero_grad()
+                # the L1 term is added on every rank, so the weighted mean keeps it once
                 (loss + model.l1_penalty()).backward()
+                sync.weight = len(b)
                 opt.step()
+            (tot,) = D.all_sum(tot)
             recalibrate_bn(model, xt, tc.batch_size)
             dt = time.perf_counter() - t0
             model.eval()
@@ -288,9 +304,11 @@ def train_model(data: Path, eids: Sequence[str], out_dir: Path, *, arms: tuple[s
             improved = select.update(vl if tc.monitor == "loss" else vf1, epoch, model.state_dict())
             progress.epoch(E.format_epoch(epoch, tc.epochs, {k: row[k] for k in ("train_loss", "val_loss",
                                                                                   "val_macro_f1", "lr")}, improved))
-            ckpt.save(last_path, state_dict=model.state_dict(), extra=extra, **common,
-                      train_state=E.train_state(epoch=epoch, history=history, optimizer=opt, scheduler=sched,
-                                                selector=select, device=device, train_s=train_s, windows_seen=seen))
+            if world.main:  # one writer: rank 0 takes the lock and publishes
+                ckpt.save(last_path, state_dict=model.state_dict(), extra=extra, **common,
+                          train_state=E.train_state(epoch=epoch, history=history, optimizer=opt, scheduler=sched,
+                                                    selector=select, device=device, train_s=train_s,
+                                                    windows_seen=seen))
     if select.best_state is not None:
         model.load_state_dict(select.best_state)
     wps = seen / train_s if train_s else 0.0
@@ -299,6 +317,8 @@ def train_model(data: Path, eids: Sequence[str], out_dir: Path, *, arms: tuple[s
                "best_val_loss": best_row.get("val_loss"), "best_val_macro_f1": best_row.get("val_macro_f1"),
                "train_seconds": round(train_s, 2), "train_windows_per_s": round(wps, 1),
                "n_train_windows": int(len(xt)), "n_val_windows": int(len(xv)), "label_names": names}
+    if not world.main:
+        return summary
     ckpt.save(out_dir / "model.pt", state_dict=model.state_dict(), extra={**extra, "summary": summary}, **common)
     E.write_csv(out_dir / "loss.csv", history, ["epoch", "train_loss", "val_loss", "lr", "seconds"],
                 {"train_loss": ".6f", "val_loss": ".6f", "lr": ".2e", "seconds": ".3f"})
@@ -367,6 +387,7 @@ def train(data: str | Path, out: str | Path, *, fold: str | None = None, all_fol
             entry["models"][key] = str((d / "model.pt").relative_to(out))
             entry["summary"][key] = s
         manifest["folds"][name] = entry
-        manifest = merge_folds(mpath, manifest, name, resume)
+        if world().main:  # under torchrun rank 0 alone writes
+            manifest = merge_folds(mpath, manifest, name, resume)
     return manifest
 
