@@ -33,12 +33,12 @@ bench: bench-ingest
 
 ## bench-write-race (docs/SAFETY.md): 100 rounds of two `ingest` processes on one output without --force
 ## (one exits 0, the other 2, the output is the winner's); bench-kill: kill -9 at random moments during
-## ingest, data split and train gesture (20 trials each), then rerun/--resume
+## ingest, data split, train gesture and train gru (20 trials each), then rerun/--resume
 .PHONY: bench-write-race bench-kill
 bench-write-race: venv
 	$(PY) -m surgkit.bench.write_race --runs 100 --work data/write_race --json-out data/write_race.json
 bench-kill: venv
-	$(PY) -m surgkit.bench.kill_trials --trials 20 --train-trials 20 --work data/kill_trials --json-out data/kill_trials.json
+	$(PY) -m surgkit.bench.kill_trials --trials 20 --train-trials 20 --gru-trials 20 --work data/kill_trials --json-out data/kill_trials.json
 
 clean-demo:
 	rm -rf data/demo checkpoints/demo

@@ -9,10 +9,15 @@ trial counts as not killed), and checks what is left:
 * ``data split``: the file is byte-identical to before, or holds the new splits and otherwise
   the same episodes (never partial); it always opens;
 * ``train gesture``: every checkpoint present loads; ``--resume`` reaches final weights whose
-  sha256 equals the uninterrupted run's, with no temporary file left.
+  sha256 equals the uninterrupted run's, with no temporary file left;
+* ``train gru``: the same, plus ``eval`` equal apart from paths and timings, a kill inside each
+  epoch's checkpoint write, a finished run and an empty run folder resumed
+  (:mod:`surgkit.bench.kill_gru`).
 
-    python -m surgkit.bench.kill_trials --trials 20 --train-trials 20 --work data/kill_trials \
-        --json-out data/kill_trials.json
+A count of 0 skips that command (and its reference run).
+
+    python -m surgkit.bench.kill_trials --trials 20 --train-trials 20 --gru-trials 20 \
+        --work data/kill_trials --json-out data/kill_trials.json
 """
 from __future__ import annotations
 
@@ -121,10 +126,16 @@ def trial_train(sk: str, work: Path, data: Path, want: str, dur: float, rng, i: 
             "left_by_kill": left, "resumed_weights_equal": equal, "ok": loads and equal and not _leftovers(out)}
 
 
+def _without_rows(v):
+    """The report without its per-trial rows (the summary printed on stdout)."""
+    return {k: _without_rows(x) for k, x in v.items() if k != "rows"} if isinstance(v, dict) else v
+
+
 def main(argv: list[str] | None = None) -> dict:
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("--trials", type=int, default=20, help="trials of ingest and of data split")
     ap.add_argument("--train-trials", type=int, default=20, help="trials of train gesture")
+    ap.add_argument("--gru-trials", type=int, default=20, help="random-kill trials of train gru")
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--work", type=Path, default=Path("data/kill_trials"))
     ap.add_argument("--json-out", type=Path, default=None)
@@ -136,34 +147,44 @@ def main(argv: list[str] | None = None) -> dict:
     work = a.work
     shutil.rmtree(work, ignore_errors=True)
     work.mkdir(parents=True)
-    csv = work / "user1_1.csv"
-    write_csv(csv, 20000, seed=0)
-    _, t_ingest = _run([sk, "ingest", "grace", str(csv), "-o", str(work / "ref.h5")], None)
-    ref = streams_of(work / "ref.h5")
-    data = work / "syn.h5"
-    # through the CLI: the bench layer does not import a system
-    _run([sk, "synth", "suturing", "-o", str(data), "--users", "3", "--trials", "1", "--seed", "1", "--stitches", "3"], None)
-    shutil.copy(data, work / "split_timing.h5")
-    _, t_split = _run([sk, "data", "split", str(work / "split_timing.h5"), "--by", "episode", "--prefix", "k"], None)
-    _, t_train = _run([sk, "train", "gesture", "--data", str(data), "--out", str(work / "full"), *GESTURE], None)
-    want = weights_sha(work / "full" / "louo_2" / "left" / "model.pt")
-    rep: dict = {"seed": a.seed,
-                 "uninterrupted_s": {"ingest": round(t_ingest, 1), "split": round(t_split, 1),
-                                     "train": round(t_train, 1)}}
-    shutil.copy(data, work / "split_src.h5")
-    for name, fn in (("ingest", lambda i: trial_ingest(sk, work, csv, ref, t_ingest, rng)),
-                     ("data_split", lambda i: trial_split(sk, work, work / "split_src.h5", t_split, rng)),
-                     ("train_gesture", lambda i: trial_train(sk, work, data, want, t_train, rng, i))):
+    rep: dict = {"seed": a.seed, "uninterrupted_s": {}}
+    todo = []
+    if a.trials:
+        csv = work / "user1_1.csv"
+        write_csv(csv, 20000, seed=0)
+        _, t_ingest = _run([sk, "ingest", "grace", str(csv), "-o", str(work / "ref.h5")], None)
+        ref = streams_of(work / "ref.h5")
+        todo += [("ingest", a.trials, lambda i: trial_ingest(sk, work, csv, ref, t_ingest, rng))]
+    if a.trials or a.train_trials:
+        data = work / "syn.h5"
+        # through the CLI: the bench layer does not import a system
+        _run([sk, "synth", "suturing", "-o", str(data), "--users", "3", "--trials", "1", "--seed", "1", "--stitches",
+              "3"], None)
+    if a.trials:
+        shutil.copy(data, work / "split_timing.h5")
+        _, t_split = _run([sk, "data", "split", str(work / "split_timing.h5"), "--by", "episode", "--prefix", "k"],
+                          None)
+        shutil.copy(data, work / "split_src.h5")
+        todo += [("data_split", a.trials, lambda i: trial_split(sk, work, work / "split_src.h5", t_split, rng))]
+        rep["uninterrupted_s"].update(ingest=round(t_ingest, 1), split=round(t_split, 1))
+    if a.train_trials:
+        _, t_train = _run([sk, "train", "gesture", "--data", str(data), "--out", str(work / "full"), *GESTURE], None)
+        want = weights_sha(work / "full" / "louo_2" / "left" / "model.pt")
+        todo += [("train_gesture", a.train_trials, lambda i: trial_train(sk, work, data, want, t_train, rng, i))]
+        rep["uninterrupted_s"]["train"] = round(t_train, 1)
+    for name, n, fn in todo:
         rows = []
-        n = a.train_trials if name == "train_gesture" else a.trials
         for i in range(n):
             rows.append(fn(i))
             print(f"{name} {i + 1}/{n}: {rows[-1]}", file=sys.stderr)
         rep[name] = {"trials": len(rows), "killed": sum(r["killed"] for r in rows), "ok": sum(r["ok"] for r in rows),
                      "rows": rows}
+    if a.gru_trials:
+        from surgkit.bench import kill_gru
+
+        rep["train_gru"] = kill_gru.run(sk, work, a.gru_trials, rng)
     text = json.dumps(rep, indent=2)
-    print(json.dumps({k: ({kk: vv for kk, vv in v.items() if kk != "rows"} if isinstance(v, dict) else v)
-                      for k, v in rep.items()}, indent=2))
+    print(json.dumps(_without_rows(rep), indent=2))
     if a.json_out is not None:
         from surgkit.core.fileio import write_text_atomic
 
@@ -173,4 +194,5 @@ def main(argv: list[str] | None = None) -> dict:
 
 if __name__ == "__main__":
     r = main()
-    sys.exit(0 if all(r[k]["ok"] == r[k]["trials"] for k in ("ingest", "data_split", "train_gesture")) else 1)
+    sys.exit(0 if all(r[k]["ok"] == r[k]["trials"] for k in ("ingest", "data_split", "train_gesture", "train_gru")
+                      if k in r) else 1)
