@@ -40,6 +40,13 @@ bench-write-race: venv
 bench-kill: venv
 	$(PY) -m surgkit.bench.kill_trials --trials 20 --train-trials 20 --gru-trials 20 --work data/kill_trials --json-out data/kill_trials.json
 
+## fuzz (docs/SAFETY.md): every reader through the real CLI on FUZZ_EXAMPLES hypothesis-generated inputs each
+## (valid files mutated, raw bytes); data/fuzz.json counts the outcomes; fails on any crash, hang (20 s), leftover
+.PHONY: fuzz
+FUZZ_EXAMPLES ?= 10000
+fuzz: venv
+	nice -n 10 $(PY) -m surgkit.bench.fuzz --examples $(FUZZ_EXAMPLES) --json-out data/fuzz.json --keep data/fuzz_failures
+
 clean-demo:
 	rm -rf data/demo checkpoints/demo
 

@@ -13,6 +13,7 @@ import numpy as np
 
 from surgkit.core.errors import SurgkitError
 from surgkit.core.fileio import atomic_path, check_output
+from surgkit.data.h5io import layout_errors
 
 
 def parse_indices(text: str, n: int, *, field: str = "--index") -> list[int]:
@@ -52,13 +53,30 @@ def export_frames(path: str | Path, episode: str, index: str | Sequence[int], ou
     :param force: overwrite PNGs that already exist (checked for all before any is written).
     :returns: ``{"file", "episode", "camera", "kind", "frames", "written": [paths]}``.
     """
+    out_dir = Path(out_dir)
+    if out_dir.exists() and not out_dir.is_dir():
+        raise SurgkitError("output must be a folder", path=out_dir, field="-o")
+    made_dir = not out_dir.exists()
+    created: list[Path] = []
+    try:
+        with layout_errors(path, lambda: f"episodes/{episode}"):
+            r = _export(path, episode, index, out_dir, camera, force, digits, created)
+    except BaseException:
+        # all frames or none: a frame that fails to decode takes back the new PNGs written before it
+        for p in created:
+            p.unlink(missing_ok=True)
+        if made_dir and out_dir.is_dir() and not any(out_dir.iterdir()):
+            out_dir.rmdir()
+        raise
+    return r
+
+
+def _export(path, episode, index, out_dir: Path, camera, force: bool, digits: int,
+            created: list[Path]) -> dict[str, Any]:
     from surgkit.data.readers.video import import_cv2
     from surgkit.data.surgfile import SurgFile
 
     cv2 = import_cv2()
-    out_dir = Path(out_dir)
-    if out_dir.exists() and not out_dir.is_dir():
-        raise SurgkitError("output must be a folder", path=out_dir, field="-o")
     with SurgFile(path) as f:
         cams = f.cameras(episode)
         if not cams:
@@ -84,6 +102,8 @@ def export_frames(path: str | Path, episode: str, index: str | Sequence[int], ou
         written = []
         for i in sorted(set(idx)):  # ascending: a video decodes forward instead of seeking back
             rgb = np.ascontiguousarray(get(i))
+            if not names[i].exists():
+                created.append(names[i])
             with atomic_path(names[i], force=force) as tmp:
                 ok, buf = cv2.imencode(".png", rgb[..., ::-1])  # PNG is lossless; OpenCV wants BGR
                 if not ok:

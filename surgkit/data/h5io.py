@@ -5,9 +5,10 @@ The writer (:mod:`surgkit.data.format`), the reader (:mod:`surgkit.data.surgfile
 """
 from __future__ import annotations
 
+import contextlib
 import json
 from pathlib import Path
-from typing import Any
+from typing import Any, Callable, Iterator
 
 import h5py
 import numpy as np
@@ -45,6 +46,26 @@ def decode_json_value(v: Any) -> Any:
         except json.JSONDecodeError:
             return v
     return v
+
+
+LAYOUT_ERROR = "does not follow the surgkit format"
+
+
+@contextlib.contextmanager
+def layout_errors(path: str | Path, where: Callable[[], str | None] = lambda: None) -> Iterator[None]:
+    """Turn what h5py and numpy raise on a file whose layout is not the format's (a dataset where a
+    group belongs, a missing member, a scalar where an array belongs) into one SurgkitError naming the
+    file and ``where()`` (the object being read), so a damaged file is an error, never a traceback.
+
+    The readers check what they can by name first; this is the net under those checks.
+    """
+    try:
+        yield
+    except SurgkitError:
+        raise
+    except (KeyError, TypeError, AttributeError, ValueError, IndexError) as e:
+        msg = " ".join(str(e).split())[:160]
+        raise SurgkitError(f"{LAYOUT_ERROR} ({e.__class__.__name__}: {msg})", path=path, field=where()) from None
 
 
 def parse_format_version(v: Any) -> int | None:

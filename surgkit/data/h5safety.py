@@ -10,6 +10,9 @@ of them is refused before anything in it is read (:func:`check_contained`). Soft
 allowed when they resolve, inside the file, to an object reached by hard links; a soft link
 that dangles or runs through one of the above is refused too.
 
+A dataset that declares far more bytes than the file holds (:data:`MAX_EXPANSION`) is refused
+as well: it is unwritten space, and reading it would fill gigabytes of memory.
+
 The check visits every link and every dataset's creation properties (no data is read); its
 result is remembered per (file, inode, size, mtime) within a process, so a reader that
 reopens a file in every DataLoader worker pays for it once per process.
@@ -20,10 +23,17 @@ import os
 from pathlib import Path
 
 import h5py
+import numpy as np
 
 from surgkit.core.errors import SurgkitError
 
 MAX_SOFT_DEPTH = 16
+# A dataset declaring more than this many times the file's size (and over 1 GiB) is refused before it
+# is read: gzip of constant data reaches ~1000x, so such a dataset is mostly unwritten chunks (fill
+# values), and reading it would allocate and fill gigabytes for nothing (a file of 20 kB declaring
+# 10**9 frames).
+MAX_EXPANSION = 1000
+MIN_REFUSED_BYTES = 1 << 30
 _CHECKED: set[tuple] = set()
 
 
@@ -88,6 +98,7 @@ def check_contained(h5: h5py.File, path: str | Path) -> None:
             why = f"a user-defined link (type {kind})"
         raise SurgkitError(f"refused: {why}; a surgkit file never points outside itself", path=path, field=f"/{n}")
 
+    file_bytes = key[3] if key is not None else 0
     objects: list[tuple[bytes, int]] = []
     # hard links only (soft links were checked above to end at these objects); the low-level
     # calls are ~5x faster than Group.visititems, which builds a Python object per node
@@ -99,8 +110,15 @@ def check_contained(h5: h5py.File, path: str | Path) -> None:
         dset = h5py.h5d.open(h5.id, raw)
         try:
             dcpl = dset.get_create_plist()
+            space = dset.get_space()
+            declared = (int(np.prod(space.get_simple_extent_dims(), dtype=np.float64))
+                        if space.get_simple_extent_type() == h5py.h5s.SIMPLE else 1) * dset.get_type().get_size()
         finally:
             dset.close()
+        if declared > max(MIN_REFUSED_BYTES, MAX_EXPANSION * file_bytes):
+            raise SurgkitError(f"refused: the dataset declares {declared / 2 ** 30:.3g} GiB in a {file_bytes:,}-byte "
+                               f"file (over {MAX_EXPANSION}x its size: unwritten, not data)", path=path,
+                               field=f"/{name}")
         if dcpl.get_layout() == h5py.h5d.VIRTUAL:
             raise SurgkitError("refused: a virtual dataset (its elements are read from other files)", path=path,
                                field=f"/{name}")

@@ -34,6 +34,32 @@ def _cv2():
     return cv2
 
 
+def imdecode(buf: np.ndarray, flags: int) -> np.ndarray | None:
+    """``cv2.imdecode`` with libpng's and libjpeg's messages kept off stderr.
+
+    Those libraries print ("libpng error: IDAT: incorrect data check", "Corrupt JPEG data: ...")
+    straight to file descriptor 2, which ``OPENCV_LOG_LEVEL`` does not reach, so a corrupt image
+    would add a second line to the one-line error (or a stray line to a successful ingest).  The
+    decoder's verdict (an image or None) is what counts, so fd 2 points at /dev/null meanwhile.
+    """
+    cv2 = _cv2()
+    import sys
+
+    try:
+        sys.stderr.flush()
+    except (AttributeError, ValueError, OSError):
+        pass
+    saved = os.dup(2)
+    null = os.open(os.devnull, os.O_WRONLY)
+    try:
+        os.dup2(null, 2)
+        return cv2.imdecode(buf, flags)
+    finally:
+        os.dup2(saved, 2)
+        os.close(saved)
+        os.close(null)
+
+
 def sniff_encoding(data: bytes | np.ndarray) -> str | None:
     """``"png"`` or ``"jpeg"`` from the first bytes of an encoded image, None for anything else."""
     head = bytes(memoryview(data)[:8]) if not isinstance(data, np.ndarray) else data[:8].tobytes()
@@ -122,7 +148,7 @@ def decode_image(data: bytes | np.ndarray, where: Any = None) -> np.ndarray:
     """Decode PNG or JPEG bytes to RGB uint8 (H, W, 3), exactly as ``cv2.imread`` (then BGR -> RGB)."""
     cv2 = _cv2()
     buf = np.frombuffer(data, dtype=np.uint8) if not isinstance(data, np.ndarray) else data.view(np.uint8)
-    img = cv2.imdecode(buf, cv2.IMREAD_COLOR) if buf.size else None
+    img = imdecode(buf, cv2.IMREAD_COLOR) if buf.size else None
     if img is None or img.ndim != 3 or img.shape[2] != 3:
         raise SurgkitError("cannot decode image (corrupt or not an image)", path=where)
     return cv2.cvtColor(img, cv2.COLOR_BGR2RGB)
@@ -164,7 +190,7 @@ def decode_depth_units(data: bytes | np.ndarray, where: Any = None) -> np.ndarra
     """Decode a stored depth PNG to its uint16 (H, W) units."""
     cv2 = _cv2()
     buf = np.frombuffer(data, dtype=np.uint8) if not isinstance(data, np.ndarray) else data.view(np.uint8)
-    d = cv2.imdecode(buf, cv2.IMREAD_UNCHANGED) if buf.size else None
+    d = imdecode(buf, cv2.IMREAD_UNCHANGED) if buf.size else None
     if d is None or d.dtype != np.uint16 or d.ndim != 2:
         got = "nothing" if d is None else f"{d.dtype} {d.shape}"
         raise SurgkitError(f"depth entry is not a 16-bit single-channel PNG (decoded {got})", path=where,

@@ -16,11 +16,14 @@ from surgkit.core.errors import SurgkitError
 from surgkit.data import image_store
 from surgkit.data.camera_model import CameraGeometry
 from surgkit.data.format import SurgFile, json_attr, read_attr
+from surgkit.data.h5io import layout_errors
 
 
 def _read(ds: h5py.Dataset, path: Path, fld: str) -> np.ndarray:
+    if not isinstance(ds, h5py.Dataset):
+        raise SurgkitError(f"is a {type(ds).__name__}, expected a dataset", path=path, field=fld)
     try:
-        return ds[()]
+        return np.asarray(ds[()])  # a scalar dataset reads as a Python scalar or bytes
     except (OSError, ValueError, TypeError) as e:
         raise SurgkitError(f"cannot read dataset ({' '.join(str(e).split())[:120]})", path=path, field=fld) from None
 
@@ -33,12 +36,23 @@ def _num(v: Any) -> Any:
     return v
 
 
+def _plain(v: Any) -> Any:
+    """An attribute value as JSON can hold it: arrays as lists, bytes decoded, anything else
+    (complex, compound) as its text."""
+    if isinstance(v, np.ndarray):
+        v = v.tolist()
+    if isinstance(v, (list, tuple)):
+        return [_plain(x) for x in v]
+    if isinstance(v, dict):
+        return {str(k): _plain(x) for k, x in v.items()}
+    if isinstance(v, bytes):
+        return v.decode(errors="replace")
+    v = _num(v)
+    return v if v is None or isinstance(v, (str, int, float, bool)) else str(v)
+
+
 def _attrs(a: h5py.AttributeManager) -> dict[str, Any]:
-    out = {}
-    for k in a:
-        v = json_attr(a, k)
-        out[k] = v.tolist() if isinstance(v, np.ndarray) else _num(v)
-    return out
+    return {k: _plain(json_attr(a, k)) for k in a}
 
 
 def _stream_info(d: h5py.Dataset, path: Path, fld: str) -> dict[str, Any]:
@@ -119,6 +133,8 @@ def episode_info(f: SurgFile, eid: str) -> dict[str, Any]:
     g = f.group(eid)
     base = f"episodes/{eid}"
     t = _read(g["time_s"], path, f"{base}/time_s") if "time_s" in g else np.zeros(0)
+    if t.ndim != 1 or t.dtype.kind not in "fiu":
+        raise SurgkitError(f"time_s must be 1-D seconds, has {t.dtype} {t.shape}", path=path, field=f"{base}/time_s")
     n = int(len(t))
     attrs = _attrs(g.attrs)
     rate = attrs.get("rate_hz")
@@ -202,9 +218,17 @@ def info(path: str | Path) -> dict[str, Any]:
     ``images``, ``boxes``, ``keypoints``, aggregated ``label_counts``, ``streams``
     and ``cameras``, and ``splits`` {name: [episode ids]}.
     """
-    with SurgFile(path) as f:
+    where: list[str | None] = [None]
+
+    def each(f: SurgFile):
+        for eid in f.episode_ids():
+            where[0] = f"episodes/{eid}"
+            yield episode_info(f, eid)
+        where[0] = "mask"
+
+    with SurgFile(path) as f, layout_errors(path, lambda: where[0]):
         p = f.path
-        episodes = [episode_info(f, eid) for eid in f.episode_ids()]
+        episodes = list(each(f))
         splits = {name: f.split(name) for name in f.splits()}
         out: dict[str, Any] = {
             "path": str(p),

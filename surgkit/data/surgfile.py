@@ -99,10 +99,13 @@ class SurgFile:
         h5 = self.h5  # (re)opens in this process and resets the caches when needed
         g = self._nodes.get((eid,))
         if g is None:
-            try:
-                g = h5["episodes"][eid]
-            except KeyError:
-                raise SurgkitError(f"no episode {eid!r}", path=self.path, field="episode") from None
+            eps = h5["episodes"] if "episodes" in h5 else None
+            if not isinstance(eps, h5py.Group) or eid not in eps:
+                raise SurgkitError(f"no episode {eid!r}", path=self.path, field="episode")
+            g = eps[eid]
+            if not isinstance(g, h5py.Group):
+                raise SurgkitError(f"is a {type(g).__name__}, expected an episode group", path=self.path,
+                                   field=f"episodes/{eid}")
             self._nodes[(eid,)] = g
         return g
 

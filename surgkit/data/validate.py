@@ -16,6 +16,7 @@ import numpy as np
 
 from surgkit.core.errors import SurgkitError
 from surgkit.data.format import KNOWN_FORMAT_VERSIONS, json_attr, open_h5, parse_format_version, read_attr
+from surgkit.data.h5io import layout_errors
 from surgkit.data.validate_images import BOX_TOL_PX, DEPTH_BLOCK, check_annotations, check_images
 from surgkit.data.validate_report import Problem, Recorder, ValidationReport
 
@@ -39,6 +40,7 @@ class _Checker(Recorder):
         self.h5 = h5
         self.rate_tol = rate_tol
         self.max_outlier_frac = max_outlier_frac
+        self.current: str | None = None  # the episode being checked, for read errors
 
     # -- file level -------------------------------------------------------------------------------
     def file_attrs(self) -> bool:
@@ -64,6 +66,7 @@ class _Checker(Recorder):
 
     # -- episodes ---------------------------------------------------------------------------------
     def episode(self, eid: str, g: h5py.Group) -> None:
+        self.current = eid
         if not isinstance(g, h5py.Group):
             self.fail(eid, "episode", "is not a group")
             return
@@ -140,7 +143,8 @@ class _Checker(Recorder):
         if "streams" not in g:
             self.warn(eid, "streams", "episode has no streams group")
             return
-        for name, d in g["streams"].items():
+        sg = self.group(g, "streams", eid)
+        for name, d in (sg.items() if sg is not None else ()):
             fld = f"streams/{name}"
             if not isinstance(d, h5py.Dataset):
                 self.fail(eid, fld, "is not a dataset")
@@ -162,7 +166,8 @@ class _Checker(Recorder):
     def labels(self, eid: str, g: h5py.Group, n: int) -> None:
         if "labels" not in g:
             return
-        for name, d in g["labels"].items():
+        lg = self.group(g, "labels", eid)
+        for name, d in (lg.items() if lg is not None else ()):
             fld = f"labels/{name}"
             if not isinstance(d, h5py.Dataset):
                 self.fail(eid, fld, "is not a dataset")
@@ -204,7 +209,10 @@ class _Checker(Recorder):
                     return
                 found[name] = [v.decode() if isinstance(v, bytes) else str(v) for v in vals]
 
-        self.h5["mask"].visititems(visit)
+        masks = self.group(self.h5, "mask", None)
+        if masks is None:
+            return
+        masks.visititems(visit)
         self.report.splits = len(found)
         for name, members in found.items():
             missing = [m for m in members if m not in ids]
@@ -254,7 +262,9 @@ def validate_file(path: str | Path, rate_tol: float = 0.05, max_outlier_frac: fl
     if not (0 <= max_outlier_frac <= 1):
         raise SurgkitError(f"outlier fraction must be in [0, 1], got {max_outlier_frac}", field="--max-outliers")
     with open_h5(path) as h5:  # refuses links, storage and virtual datasets outside the file (h5safety)
-        rep = _Checker(path, h5, rate_tol, max_outlier_frac).run()
+        checker = _Checker(path, h5, rate_tol, max_outlier_frac)
+        with layout_errors(path, lambda: f"episodes/{checker.current}" if checker.current else None):
+            rep = checker.run()
     from surgkit.core.fileio import stale_temps
 
     for tmp, pid in stale_temps(path):  # a killed writer's leftover: the next writer removes it

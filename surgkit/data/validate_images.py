@@ -23,7 +23,8 @@ def check_images(rec: Recorder, eid: str, g: h5py.Group, n: int) -> dict[str, np
     sizes: dict[str, np.ndarray] = {}
     if "images" not in g:
         return sizes
-    for cam, ig in g["images"].items():
+    images = rec.group(g, "images", eid)
+    for cam, ig in (images.items() if images is not None else ()):
         base = f"images/{cam}"
         if not isinstance(ig, h5py.Group):
             rec.fail(eid, base, "is not a group")
@@ -262,7 +263,9 @@ def _depth(rec: Recorder, eid: str, fld: str, d: h5py.Dataset, shape: tuple[int,
 def check_annotations(rec: Recorder, eid: str, g: h5py.Group, sizes: dict[str, np.ndarray]) -> None:
     if "annotations" not in g:
         return
-    ag = g["annotations"]
+    ag = rec.group(g, "annotations", eid)
+    if ag is None:
+        return
     cam = str(read_attr(ag.attrs.get("camera", "main")))
     if "boxes_xyxy_px" in ag:
         _boxes(rec, eid, ag, cam, sizes)

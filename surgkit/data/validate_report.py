@@ -85,13 +85,24 @@ class Recorder:
         self.report.warnings.append(Problem(episode, fld, msg))
 
     def read(self, ds: h5py.Dataset, eid: str | None, fld: str, sel: Any = ()) -> np.ndarray:
-        """Read a dataset; an unreadable chunk is unreadable input (SurgkitError, exit 2)."""
+        """Read a dataset as an array; a group in its place or an unreadable chunk is unreadable input
+        (SurgkitError, exit 2)."""
+        where = f"episodes/{eid}/{fld}" if eid is not None else fld
+        if not isinstance(ds, h5py.Dataset):
+            raise SurgkitError(f"is a {type(ds).__name__}, expected a dataset", path=self.path, field=where)
         try:
-            return ds[sel]
-        except (OSError, ValueError, TypeError) as e:
-            where = f"episodes/{eid}/{fld}" if eid is not None else fld
+            return np.asarray(ds[sel])  # a scalar dataset reads as a Python scalar or bytes
+        except (OSError, ValueError, TypeError, MemoryError) as e:
             raise SurgkitError(f"cannot read dataset ({' '.join(str(e).split())[:120]})",
                                path=self.path, field=where) from None
+
+    def group(self, g: h5py.Group, name: str, eid: str | None) -> h5py.Group | None:
+        """``g[name]`` when it is a group; otherwise the problem is recorded and None returned."""
+        sub = g[name]
+        if isinstance(sub, h5py.Group):
+            return sub
+        self.fail(eid, name, f"is a {type(sub).__name__}, expected a group")
+        return None
 
     def finite(self, eid: str, fld: str, a: np.ndarray) -> None:
         if a.dtype.kind not in "fc":

@@ -152,7 +152,10 @@ def load_map(path: str | Path) -> CsvMap:
                 raise SurgkitError(f"time unit must be a time, got {tm['unit']!r}", path=p, field="time.unit")
             m.time_scale = f
         else:
-            m.time_scale = float(tm.get("scale", 1.0))
+            sc = tm.get("scale", 1.0)
+            if isinstance(sc, bool) or not isinstance(sc, (int, float)):
+                raise SurgkitError(f"scale must be a number, got {sc!r}", path=p, field="time.scale")
+            m.time_scale = float(sc)
         if not m.time_scale > 0:
             raise SurgkitError("scale must be positive", path=p, field="time.scale")
         m.time_zero = bool(tm.get("zero", True))
@@ -167,6 +170,9 @@ def load_map(path: str | Path) -> CsvMap:
     m.frame = str(ep.get("frame", "unknown"))
     m.name_pattern = ep.get("name_pattern")
     if m.name_pattern is not None:
+        if not isinstance(m.name_pattern, str):
+            raise SurgkitError(f"a regular expression is a string, got {m.name_pattern!r}", path=p,
+                               field="episode.name_pattern")
         try:
             re.compile(m.name_pattern)
         except re.error as e:

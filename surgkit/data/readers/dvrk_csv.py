@@ -25,7 +25,7 @@ import numpy as np
 
 from surgkit.core.errors import SurgkitError
 from surgkit.data.format import Episode, check_unique_ids
-from surgkit.data.readers._tables import numeric_block, read_table, require_columns
+from surgkit.data.readers._tables import numeric_block, read_table, require_columns, where
 from surgkit.data.readers.dvrk_bag import build_episode, joint_fields, pose_fields, summary, topic_prefix, twist_fields
 from surgkit.data.readers.resample import TopicSeries, check_rate, drop_nan_rows
 
@@ -34,6 +34,7 @@ POSE_COLUMNS = ["x", "y", "z", "qx", "qy", "qz", "qw"]
 TWIST_COLUMNS = ["vx", "vy", "vz", "wx", "wy", "wz"]
 _ARM_TOKEN = re.compile(r"^((?:dvrk_)?(?:psm\d+|ecm|mtm[lr]|suj))_(.+)$", re.IGNORECASE)
 _PLAIN_DECIMAL = r"\d+(?:\.\d*)?"
+MAX_TIME_S = 9_223_372_035  # the last whole second int64 nanoseconds hold (2262-04-11)
 
 
 def split_name(path: Path) -> tuple[str, str]:
@@ -56,13 +57,30 @@ def _time_ns(df, column: str, path: Path, allow_nan: bool) -> tuple[np.ndarray, 
     s = df[column].astype("string").str.strip()
     if bool(s.str.fullmatch(_PLAIN_DECIMAL).fillna(False).all()):
         parts = s.str.partition(".")
-        sec = parts[0].astype("int64").to_numpy()
-        frac = parts[2].str.slice(0, 9).str.ljust(9, "0").astype("int64").to_numpy()
+        # int64 ns end in 2262: a longer integer part would overflow (silently, in numpy)
+        long = (parts[0].str.len() > 10).to_numpy(dtype=bool)
+        sec = np.where(long, 0, pd_int(parts[0].where(~long, "0")))
+        if long.any() or (sec > MAX_TIME_S).any():
+            r = int(np.argmax(long | (sec > MAX_TIME_S)))
+            raise SurgkitError(f"time {str(s.iloc[r])[:40]} s is beyond the year 2262 (int64 nanoseconds)",
+                               path=path, field=where(path, r, column))
+        frac = pd_int(parts[2].str.slice(0, 9).str.ljust(9, "0"))
         return sec * 1_000_000_000 + frac, np.ones(len(s), dtype=bool)
     # anything else (exponents, signs, junk, blanks): the checked numeric path names bad cells
     v = numeric_block(df.assign(**{column: s}), [column], path, allow_nan=allow_nan)[:, 0]
     ok = np.isfinite(v)
+    vv = np.where(ok, v, 0.0)
+    far = ok & ((vv < 0) | (vv > MAX_TIME_S))
+    if far.any():  # stamps and bag times count from 1970; int64 nanoseconds end in 2262
+        r = int(np.argmax(far))
+        raise SurgkitError(f"time {v[r]:g} s is outside 0 .. {MAX_TIME_S} s (1970 to 2262)", path=path,
+                           field=where(path, r, column))
     return np.where(ok, np.round(np.where(ok, v, 0.0) * 1e9), 0).astype(np.int64), ok
+
+
+def pd_int(s) -> np.ndarray:
+    """A column of digit strings (at most 10 digits) as int64."""
+    return s.astype("int64").to_numpy()
 
 
 def _detect(kind: str, cols: set[str]) -> str:

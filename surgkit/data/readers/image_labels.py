@@ -79,34 +79,39 @@ def read_coco(ann: Path, files: list[Path], folder: Path, sizes: list[tuple[int,
     by_base = {f.name: i for i, f in enumerate(files)}
     cat_name: dict[Any, str] = {}
     for j, c in enumerate(doc["categories"]):
-        if "id" not in c or "name" not in c:
+        if not isinstance(c, dict) or "id" not in c or "name" not in c:
             raise SurgkitError("category needs 'id' and 'name'", path=ann, field=f"categories[{j}]")
-        cat_name[c["id"]] = str(c["name"])
+        cat_name[_coco_id(c["id"], ann, f"categories[{j}].id")] = str(c["name"])
     if not fixed:
         # COCO order (by id) defines the class indices unless --classes fixed them
         for cid in sorted(cat_name, key=lambda x: (str(type(x)), x)):
             class_index(cat_name[cid], classes, False, "", str(ann))
     img_frame: dict[Any, int] = {}
     for j, im in enumerate(doc["images"]):
-        if "id" not in im or "file_name" not in im:
+        if not isinstance(im, dict) or "id" not in im or "file_name" not in im:
             raise SurgkitError("image entry needs 'id' and 'file_name'", path=ann, field=f"images[{j}]")
         k = match_file(str(im["file_name"]), by_rel, by_base)
         if k is None:
             raise SurgkitError(f"image {im['file_name']!r} is not in {folder}", path=ann, field=f"images[{j}]")
-        img_frame[im["id"]] = k
+        img_frame[_coco_id(im["id"], ann, f"images[{j}].id")] = k
     out = Boxes()
     for j, a in enumerate(doc["annotations"]):
         where = f"annotations[{j}]"
-        if a.get("image_id") not in img_frame:
+        if not isinstance(a, dict):
+            raise SurgkitError(f"an annotation is an object, got {type(a).__name__}", path=ann, field=where)
+        if _coco_id(a.get("image_id"), ann, f"{where}.image_id") not in img_frame:
             raise SurgkitError(f"image_id {a.get('image_id')!r} is not in 'images'", path=ann, field=where)
-        if a.get("category_id") not in cat_name:
+        if _coco_id(a.get("category_id"), ann, f"{where}.category_id") not in cat_name:
             raise SurgkitError(f"unknown class id {a.get('category_id')!r}; categories are {sorted(cat_name, key=str)}",
                                path=ann, field=where)
         bb = a.get("bbox")
-        if not (isinstance(bb, list) and len(bb) == 4):
-            raise SurgkitError("bbox must be [x, y, width, height]", path=ann, field=where)
+        if not (isinstance(bb, list) and len(bb) == 4 and all(_is_number(v) for v in bb)):
+            raise SurgkitError(f"bbox must be [x, y, width, height] numbers, got {str(bb)[:60]}", path=ann, field=where)
         k = img_frame[a["image_id"]]
-        x, y, w, h = (float(v) for v in bb)
+        try:
+            x, y, w, h = (float(v) for v in bb)
+        except OverflowError:  # a JSON integer beyond float64
+            raise SurgkitError(f"bbox {str(bb)[:60]} is out of range", path=ann, field=where) from None
         where = f"{files[k].name}: box {len(out.xyxy)} ({where})"
         box = check_box([x, y, x + w, y + h], sizes[k], where, str(ann))
         out.xyxy.append(box)
@@ -114,6 +119,17 @@ def read_coco(ann: Path, files: list[Path], folder: Path, sizes: list[tuple[int,
         out.cls.append(class_index(cat_name[a["category_id"]], classes, fixed, where, str(ann)))
         out.where.append(where)
     return out
+
+
+def _is_number(v: Any) -> bool:
+    return isinstance(v, (int, float)) and not isinstance(v, bool)
+
+
+def _coco_id(v: Any, ann: Path, where: str) -> Any:
+    """A COCO id (a JSON number or string; anything else cannot be looked up)."""
+    if v is not None and not isinstance(v, (int, float, str)):
+        raise SurgkitError(f"an id is a number or a string, got {type(v).__name__}", path=ann, field=where)
+    return v
 
 
 def xml_float(obj: ET.Element, tag: str, path: Path, where: str) -> float:

@@ -50,7 +50,8 @@ from surgkit.core.errors import SurgkitError
 from surgkit.core.paths import inside
 from surgkit.core.parsing import parse_size
 from surgkit.data.format import Annotations, Episode, ImageStream
-from surgkit.data.image_codec import MAX_IMAGE_PIXELS, decode_image, encode_image, header_size_hw, sniff_encoding
+from surgkit.data.image_codec import (MAX_IMAGE_PIXELS, decode_image, encode_image, header_size_hw, imdecode,
+                                     sniff_encoding)
 from surgkit.data.readers.image_labels import Boxes, read_coco, read_keypoints, read_voc, voc_dir
 
 IMAGE_EXTS = {".jpg", ".jpeg", ".png", ".bmp", ".tif", ".tiff", ".webp"}
@@ -84,12 +85,15 @@ def read_depth(path: Path, hw: tuple[int, int], allow_nan: bool) -> np.ndarray:
             d = np.load(path, allow_pickle=False)
         except Exception as e:
             raise SurgkitError(f"cannot read depth array ({e.__class__.__name__})", path=path) from None
+        if not isinstance(d, np.ndarray) or d.dtype.kind not in "fiu":
+            raise SurgkitError(f"depth array must hold real numbers (m), got {getattr(d, 'dtype', type(d).__name__)}",
+                               path=path, field="dtype")
         d = np.asarray(d, dtype=np.float32)
         if d.ndim == 3 and d.shape[2] == 1:
             d = d[:, :, 0]
     else:
         data = np.fromfile(str(path), dtype=np.uint8)
-        d = cv2.imdecode(data, cv2.IMREAD_UNCHANGED) if data.size else None
+        d = imdecode(data, cv2.IMREAD_UNCHANGED) if data.size else None
         if d is None:
             raise SurgkitError("cannot decode depth image", path=path)
         if d.dtype != np.uint16 or d.ndim != 2:
@@ -215,6 +219,8 @@ def read_images(folder: str | Path, labels: str = "none", *, ann: str | Path | N
     if labels in ("coco", "keypoints") and not ann_p.exists():  # type: ignore[union-attr]
         raise SurgkitError("annotation file not found (pass --ann)", path=ann_p, field="--ann")
     wh = parse_size(size)
+    if wh is not None and wh[0] * wh[1] > max_pixels:  # the resize would allocate it for every image
+        raise SurgkitError(f"{wh[0]}x{wh[1]} px is above the {max_pixels / 1e6:.0f} Mpx limit per image", field="--size")
     dd = Path(depth_dir) if depth_dir is not None else None
     if dd is not None and not dd.is_dir():
         raise SurgkitError("depth folder not found", path=dd, field="--depth-dir")

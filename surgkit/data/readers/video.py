@@ -32,6 +32,7 @@ import numpy as np
 from surgkit.core.errors import SurgkitError
 from surgkit.core.fileio import atomic_path
 
+MAX_STRIDE = 100_000  # one frame in 55 minutes of 30 fps video
 ALIGN_RULE = ("t(i) = time_s[0] + offset_s + i/fps; frame_index(i) = nearest kinematics row, "
               "-1 when farther than half a kinematics period")
 
@@ -193,6 +194,11 @@ def add_video(path: str | Path, episode: str, videos: Sequence[str | Path], *, c
     from surgkit.data.format import SurgFile
 
     path = Path(path)
+    for name, v in (("--offset", offset_s), ("--max-mismatch", max_mismatch_s)):
+        if not np.isfinite(v):
+            raise SurgkitError(f"must be a finite number of seconds, got {v}", field=name)
+    if not 1 <= stride <= MAX_STRIDE:  # the encoder's frame rate fps/stride must stay a 32-bit fraction
+        raise SurgkitError(f"must be in 1..{MAX_STRIDE}, got {stride}", field="--stride")
     with SurgFile(path) as f:
         g = f.group(episode)
         if not force and "images" in g and camera in g["images"]:
