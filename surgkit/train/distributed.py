@@ -75,6 +75,11 @@ def world() -> World:
     return _world
 
 
+def world_size() -> int:
+    """The number of processes ``torchrun`` starts (from the environment, before :func:`init`)."""
+    return max(1, _env_int("WORLD_SIZE", 1))
+
+
 def init(device: "torch.device | str" = "cpu") -> World:
     """Join the process group ``torchrun`` describes in the environment (once per process).
 
@@ -150,6 +155,15 @@ def all_sum(*values: float) -> tuple[float, ...]:
     return tuple(float(v) for v in t.tolist())
 
 
+def all_sum_(t: "torch.Tensor") -> "torch.Tensor":
+    """Sum a tensor over the ranks, in place (each rank filled its own rows, zeros elsewhere)."""
+    if _world.active:
+        import torch.distributed as dist
+
+        dist.all_reduce(t)
+    return t
+
+
 def barrier() -> None:
     if _world.active:
         import torch.distributed as dist
@@ -172,13 +186,25 @@ class GradientSync:
     def __init__(self, model: "torch.nn.Module | None" = None, optimizer: "torch.optim.Optimizer | None" = None):
         self.weight = 1.0
         self.params = [] if model is None else [p for p in model.parameters() if p.requires_grad]
-        active = _world.active and optimizer is not None and self.params
-        self._handle = optimizer.register_step_pre_hook(self._sync) if active else None
+        self._active = bool(_world.active and self.params)
+        hook = self._active and optimizer is not None
+        self._handle = optimizer.register_step_pre_hook(self._sync) if hook else None
+        self._reduced = False
+
+    def reduce(self) -> None:
+        """Average the gradients now (before clipping them, or inside an L-BFGS closure); the next
+        step's hook then does not again."""
+        if self._active:
+            self._sync()
+            self._reduced = self._handle is not None
 
     def _sync(self, *_: Any) -> None:
         import torch
         import torch.distributed as dist
 
+        if self._reduced:
+            self._reduced = False
+            return
         with torch.no_grad():
             ref = self.params[0]
             parts = [(p.grad if p.grad is not None else torch.zeros_like(p)).reshape(-1) for p in self.params]

@@ -136,7 +136,7 @@ def train(data: str | Path, out: str | Path, *, cfg: TrainConfig | None = None, 
     from surgkit.models import registry
     from surgkit.systems.cricothyrotomy import predict as pr
     from surgkit.systems.cricothyrotomy.hnnet_data import load_images
-    from surgkit.train import engine
+    from surgkit.train import distributed, engine
 
     cfg = cfg or TrainConfig()
     out = Path(out)
@@ -155,7 +155,14 @@ def train(data: str | Path, out: str | Path, *, cfg: TrainConfig | None = None, 
         raise SurgkitError("run directory already has a model.pt; pass --force to overwrite or --resume", path=out)
     if min(cfg.region_steps, cfg.keypoint_steps) < 0 or cfg.batch_size < 1:
         raise SurgkitError("steps must be >= 0 and batch_size >= 1", field="keypoint_steps")
+    if cfg.batch_size < distributed.world_size():
+        raise SurgkitError(f"batch_size {cfg.batch_size} is smaller than the {distributed.world_size()} "
+                           "torchrun processes", field="batch_size")
     device = resolve_device(cfg.device)
+    world = distributed.init(device)  # one process unless started by torchrun
+    device = distributed.rank_device(device)
+    if not world.main:
+        log = lambda m: None  # noqa: E731
     torch.set_num_threads(max(1, cfg.threads))
     ds = load_images(data, split)
     mc = {**(model_config or {}), "arch": cfg.arch, "stages": cfg.stages, "sigma_px": cfg.sigma_px,
@@ -177,12 +184,14 @@ def train(data: str | Path, out: str | Path, *, cfg: TrainConfig | None = None, 
         model.load_state_dict(payload["state_dict"])
         st = payload["train_state"]
         done, history, opt_state = dict(st["done"]), list(st["history"]), st.get("optimizer")
+    distributed.broadcast_weights(model)
     t_start = time.perf_counter()
     for phase, total in phases:
         sub = model.region if phase == "region" else model.keypoint
         opt = torch.optim.Adam(sub.parameters(), lr=cfg.lr, weight_decay=cfg.weight_decay)
         if opt_state is not None and opt_state.get("phase") == phase and done[phase] < total:
             opt.load_state_dict(opt_state["state"])
+        sync = distributed.GradientSync(sub, opt)
         if model.region is not None:
             model.region.train(phase == "region")
         model.keypoint.train(phase == "keypoint")
@@ -190,6 +199,11 @@ def train(data: str | Path, out: str | Path, *, cfg: TrainConfig | None = None, 
         for step in range(done[phase], total):
             rng = np.random.default_rng([int(seed), 0 if phase == "region" else 1, step])
             imgs, xy = _batch(ds, rng, cfg.batch_size, cfg.hflip)
+            # the RoI jitter is drawn for the whole global batch, before each rank takes its rows of it
+            jit = (rng.integers(-cfg.roi_jitter, cfg.roi_jitter + 1, (len(xy), 2))
+                   if phase == "keypoint" and mcfg.arch == "hnnet" else None)
+            rows = distributed.shard(len(xy))  # this rank's rows of the global batch
+            imgs, xy = imgs[rows], xy[rows]
             engine.set_lr(opt, lr_at(step, total, cfg.lr))
             x = model.normalise(pr.to_tensor(imgs, device))
             if phase == "region":
@@ -202,7 +216,7 @@ def train(data: str | Path, out: str | Path, *, cfg: TrainConfig | None = None, 
                     with torch.no_grad():
                         _, feat = pr.run_region(model, x)
                     cells = hm.cell_of(xy, ds.image_hw, mcfg.grid)
-                    cells = np.clip(cells + rng.integers(-cfg.roi_jitter, cfg.roi_jitter + 1, cells.shape), 0, mcfg.grid - 1)
+                    cells = np.clip(cells + jit[rows], 0, mcfg.grid - 1)
                     crops, fr, wins = pr.crop_inputs(model, x, feat, cells)
                     heats = model.keypoint(crops, fr)
                 else:
@@ -213,18 +227,21 @@ def train(data: str | Path, out: str | Path, *, cfg: TrainConfig | None = None, 
                 raise SurgkitError(f"the loss is not finite at {phase} step {step} (lower lr)", field="lr")
             opt.zero_grad(set_to_none=True)
             loss.backward()
+            sync.weight = len(rows)
             opt.step()
-            run_loss, n_run = run_loss + float(loss.detach()), n_run + 1
+            run_loss, n_run = run_loss + float(loss.detach()) * len(rows), n_run + len(rows)
             done[phase] = step + 1
             if done[phase] % cfg.save_every == 0 or done[phase] == total:
+                run_loss, n_run = distributed.all_sum(run_loss, n_run)
                 row = {"phase": phase, "step": done[phase], "loss": run_loss / n_run, "lr": lr_at(step, total, cfg.lr),
                        "seconds": time.perf_counter() - t0}
                 history.append(row)
-                _save(path, model, mcfg, data, split, seed, cfg, done, history, {"phase": phase, "state": opt.state_dict()},
-                      ds, ckpt, engine, out)
+                if world.main:  # one writer: rank 0 takes the lock and publishes
+                    _save(path, model, mcfg, data, split, seed, cfg, done, history,
+                          {"phase": phase, "state": opt.state_dict()}, ds, ckpt, engine, out)
                 log(f"{phase} step {done[phase]}/{total}  loss {row['loss']:.4g}  ({row['seconds']:.0f} s)")
                 run_loss, n_run, t0 = 0.0, 0, time.perf_counter()
-    if payload is None and not history:
+    if payload is None and not history and world.main:
         _save(path, model, mcfg, data, split, seed, cfg, done, history, None, ds, ckpt, engine, out)
     losses = {ph: [h["loss"] for h in history if h["phase"] == ph] for ph in ("region", "keypoint")}
     return {"run": str(out), "model": MODEL, "arch": cfg.arch, "stages": cfg.stages, "steps": dict(done),

@@ -177,7 +177,7 @@ def train(data: str | Path, out: str | Path, *, cfg: TrainConfig | None = None, 
     from surgkit.models import registry
     from surgkit.systems.detection import data as ddata
     from surgkit.systems.detection.predict import score_items
-    from surgkit.train import engine
+    from surgkit.train import distributed, engine
 
     cfg = cfg or TrainConfig()
     augment = augment or AugmentConfig()
@@ -200,7 +200,14 @@ def train(data: str | Path, out: str | Path, *, cfg: TrainConfig | None = None, 
         raise SurgkitError("select = 'map50' needs valid_fraction > 0", field="select")
     if cfg.epochs < 1 or cfg.batch_size < 1:
         raise SurgkitError("epochs and batch_size must be >= 1", field="epochs")
+    if cfg.batch_size < distributed.world_size():
+        raise SurgkitError(f"batch_size {cfg.batch_size} is smaller than the {distributed.world_size()} torchrun "
+                           "processes", field="batch_size")
     device = resolve_device(cfg.device)
+    world = distributed.init(device)  # one process unless started by torchrun
+    device = distributed.rank_device(device)
+    if not world.main:
+        log = lambda m: None  # noqa: E731
     torch.set_num_threads(max(1, cfg.threads))
 
     items = ddata.split_items(data, split)
@@ -248,6 +255,7 @@ def train(data: str | Path, out: str | Path, *, cfg: TrainConfig | None = None, 
     no_decay = [p for p in params if p.ndim <= 1]  # no decay on norms and biases
     opt = torch.optim.AdamW([{"params": decay, "weight_decay": cfg.weight_decay},
                              {"params": no_decay, "weight_decay": 0.0}], lr=cfg.lr)
+    sync = distributed.GradientSync(model, opt)
     ema = engine.EMA(model, opt, cfg.ema) if cfg.ema > 0 else None
     selector = engine.Selector("max", initial_state=model.state_dict())
     history: list[dict] = []
@@ -256,6 +264,7 @@ def train(data: str | Path, out: str | Path, *, cfg: TrainConfig | None = None, 
         epoch0, history = engine.restore_train_state(state, optimizer=opt, model=model, selector=selector, ema=ema,
                                                      device=device, path=model_path)
         gen.set_state(state["loader_rng"])
+    distributed.broadcast_weights(model)
 
     def kept_weights() -> dict:
         if cfg.select == "map50":
@@ -263,6 +272,8 @@ def train(data: str | Path, out: str | Path, *, cfg: TrainConfig | None = None, 
         return {k: v.detach().clone() for k, v in (ema.weights if ema is not None else model.state_dict()).items()}
 
     def save(epoch: int) -> None:
+        if not world.main:  # one writer: rank 0 takes the lock and publishes
+            return
         ts = engine.train_state(epoch=epoch, history=history, optimizer=opt, model=model, selector=selector,
                                 ema=ema, device=device, train_config=asdict(cfg), loader_rng=gen.get_state())
         extra = {"train_images": [list(x) for x in train_items], "valid_images": [list(x) for x in valid_items],
@@ -278,7 +289,8 @@ def train(data: str | Path, out: str | Path, *, cfg: TrainConfig | None = None, 
         engine.plot_curves(out / "loss.png", history, [engine.Curve("loss", "training loss", "tab:red")],
                            ylabel="loss (sum of the four)", logy=True)
 
-    out.mkdir(parents=True, exist_ok=True)
+    if world.main:
+        out.mkdir(parents=True, exist_ok=True)
     budget = engine.TimeBudget(cfg.max_minutes)
     out_of_time = None
     for epoch in range(epoch0 + 1, cfg.epochs + 1):
@@ -293,7 +305,10 @@ def train(data: str | Path, out: str | Path, *, cfg: TrainConfig | None = None, 
             step = (epoch - 1) * steps_per_epoch + b
             lr = lr_at(step, cfg, total)
             engine.set_lr(opt, lr)
-            imgs = [im.to(device) for im in imgs]
+            # every rank loads (and augments, from the shared stream) the global batch, then fits its images of it
+            rows = distributed.shard(len(imgs))
+            imgs = [imgs[i].to(device) for i in rows]
+            targets = [targets[i] for i in rows]
             targets = [{"boxes": t["boxes"].as_subclass(torch.Tensor).to(device), "labels": t["labels"].to(device)}
                        for t in targets]
             losses = model(imgs, targets)
@@ -302,6 +317,8 @@ def train(data: str | Path, out: str | Path, *, cfg: TrainConfig | None = None, 
                 raise SurgkitError(f"the loss is not finite at step {step} (lower lr)", field="lr")
             opt.zero_grad(set_to_none=True)
             loss.backward()
+            sync.weight = len(rows)
+            sync.reduce()  # the mean gradient is the one clipped
             if cfg.grad_clip > 0:
                 torch.nn.utils.clip_grad_norm_(params, cfg.grad_clip)
             opt.step()

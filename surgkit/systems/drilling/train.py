@@ -109,6 +109,20 @@ class _Batches:
                 torch.as_tensor(mask, device=self.device), idx, mask)
 
 
+def _refresh_cache(cache, flat: np.ndarray, mine: np.ndarray, mu) -> None:
+    """Write the fresh means of the frames ``flat`` (a step's global draw) into ``cache``; this rank
+    encoded those where ``mine`` is true (``mu``, in draw order), the other ranks the rest."""
+    import torch
+
+    from surgkit.train import distributed
+
+    full = cache.new_zeros((len(flat), cache.shape[1]))
+    if mu is not None:
+        full[torch.as_tensor(np.nonzero(mine)[0], device=cache.device)] = mu.detach()
+    distributed.all_sum_(full)
+    cache[torch.as_tensor(flat, device=cache.device)] = full
+
+
 def _encode_all(model, batches: _Batches, chunk: int = 256):
     import torch
 
@@ -132,6 +146,7 @@ def train(model_name: str, data: str | Path, out: str | Path, *, cfg: TrainConfi
     from surgkit.models import checkpoint, registry
     from surgkit.systems.drilling.data import check_period, estimate_period, load_demos
     from surgkit.systems.drilling.models.blocks import to_input
+    from surgkit.train import distributed
     from surgkit.train.engine import Curve, plot_curves, restore_train_state, train_state, write_csv
 
     cfg = cfg or TrainConfig()
@@ -147,7 +162,13 @@ def train(model_name: str, data: str | Path, out: str | Path, *, cfg: TrainConfi
         raise SurgkitError("nothing to resume (no model.pt)", path=out, field="--resume")
     if not resume and ckpt_path.exists() and not force:
         raise SurgkitError("run exists (use --force to overwrite, or --resume)", path=out)
+    if min(cfg.seq_batch, cfg.image_batch) < distributed.world_size():
+        raise SurgkitError(f"seq_batch and image_batch must be at least the {distributed.world_size()} torchrun "
+                           "processes", field="seq_batch")
     device = resolve_device(cfg.device)
+    world = distributed.init(device)  # one process unless started by torchrun
+    device = distributed.rank_device(device)
+    log = log if world.main else None
     torch.set_num_threads(max(1, cfg.threads))
     torch.manual_seed(seed)
     rng = np.random.default_rng(seed)
@@ -172,7 +193,9 @@ def train(model_name: str, data: str | Path, out: str | Path, *, cfg: TrainConfi
     if src is not None:
         model.load_state_dict(src["state_dict"])
     model.to(device).train()
+    distributed.broadcast_weights(model)
     opt = torch.optim.Adam(model.parameters(), lr=cfg.lr)
+    sync = distributed.GradientSync(model, opt)
     batches = _Batches(demos, np.asarray(norm["a_start"]), device)
     n_frames = len(batches.images)
 
@@ -188,9 +211,12 @@ def train(model_name: str, data: str | Path, out: str | Path, *, cfg: TrainConfi
             cache = prior["train_state"]["cache"].to(device)
         if step0 >= cfg.steps:
             raise SurgkitError(f"the run already has {step0} steps; raise steps to continue", path=out, field="steps")
-    out.mkdir(parents=True, exist_ok=True)
+    if world.main:
+        out.mkdir(parents=True, exist_ok=True)
 
     def save(step: int) -> None:
+        if not world.main:  # one writer: rank 0 takes the lock and publishes
+            return
         ts = train_state(epoch=step, history=history, optimizer=opt, np_rng=rng, device=device,
                          cache=None if cache is None else cache.detach().cpu())
         checkpoint.save(ckpt_path, model_name=model_name, config=mod_cfg, state_dict=model.state_dict(),
@@ -209,26 +235,38 @@ def train(model_name: str, data: str | Path, out: str | Path, *, cfg: TrainConfi
         for step in range(step0 + 1, cfg.steps + 1):
             if model_name == "heco":
                 eps = rng.choice(len(lengths), size=min(cfg.seq_batch, len(lengths)), replace=False)
+                rows = distributed.shard(len(eps))  # this rank's sequences of the global batch
                 a_prev, acts, mask_t, idx, mask = batches.sequences(eps)
-                z = cache[torch.as_tensor(idx, device=device)].clone()
-                fresh = None
-                if step % max(1, cfg.image_every) == 0:
+                fresh = pick = None
+                if step % max(1, cfg.image_every) == 0:  # frames drawn over the global batch
                     bb, tt = np.nonzero(mask)
                     pick = rng.choice(len(bb), size=min(cfg.image_batch, len(bb)), replace=False)
-                    b, t = bb[pick], tt[pick]
-                    flat = idx[b, t]
-                    imgs = batches.frames(flat)
-                    mu, logvar = model.encode(imgs)
-                    bt, tt_ = torch.as_tensor(b, device=device), torch.as_tensor(t, device=device)
-                    z[bt, tt_] = mu
-                    fresh = {"b": bt, "t": tt_, "mu": mu, "logvar": logvar, "x": to_input(imgs)}
-                    with torch.no_grad():
-                        cache[torch.as_tensor(flat, device=device)] = mu.detach()
+                local = np.full(len(eps), -1)
+                local[rows] = np.arange(len(rows))
+                idx_all = idx
+                rt = torch.as_tensor(rows, device=device)
+                a_prev, acts, mask_t, idx = a_prev[rt], acts[rt], mask_t[rt], idx[rows]
+                z = cache[torch.as_tensor(idx, device=device)].clone()
+                if pick is not None:
+                    mine = local[bb[pick]] >= 0  # the drawn frames in this rank's sequences
+                    b, t = local[bb[pick][mine]], tt[pick][mine]
+                    mu = None
+                    if len(b):
+                        imgs = batches.frames(idx[b, t])
+                        mu, logvar = model.encode(imgs)
+                        bt, tt_ = torch.as_tensor(b, device=device), torch.as_tensor(t, device=device)
+                        z[bt, tt_] = mu
+                        fresh = {"b": bt, "t": tt_, "mu": mu, "logvar": logvar, "x": to_input(imgs)}
+                    with torch.no_grad():  # every rank's cache takes every rank's fresh means
+                        _refresh_cache(cache, idx_all[bb[pick], tt[pick]], mine, mu)
                 losses = model.sequence_losses(z, a_prev, acts, mask_t, fresh)
+                sync.weight = len(rows)
             else:
                 flat = rng.choice(n_frames, size=min(cfg.image_batch, n_frames), replace=False)
+                flat = flat[distributed.shard(len(flat))]  # this rank's frames of the global batch
                 imgs = batches.frames(flat)
                 losses = model.losses(model(imgs), imgs, batches.actions[torch.as_tensor(flat)].to(device))
+                sync.weight = len(flat)
             opt.zero_grad(set_to_none=True)
             losses["loss"].backward()
             opt.step()

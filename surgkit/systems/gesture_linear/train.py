@@ -26,6 +26,7 @@ from surgkit.core.fileio import write_text_atomic
 from surgkit.data.format import open_file
 from surgkit.models import checkpoint as ckpt
 from surgkit.systems.gesture_linear import data as D
+from surgkit.train import distributed
 from surgkit.systems.gestures import features as G
 
 MANIFEST = "gesture_linear_run.json"
@@ -63,25 +64,39 @@ def fit_one(xtr: np.ndarray, ytr: np.ndarray, n_classes: int, tc: TrainConfig, s
     from surgkit.systems.gesture_linear.models import linear as M
 
     dev = resolve_device(device)
+    distributed.init(dev)  # one process unless started by torchrun
+    dev = distributed.rank_device(dev)
     torch.manual_seed(seed)
     model = M.Model(M.Config(n_features=xtr.shape[2], n_classes=n_classes, window=xtr.shape[1])).to(dev)
-    x = torch.from_numpy(xtr).to(dev)
-    y = torch.from_numpy(ytr).to(dev)
+    distributed.broadcast_weights(model)
     counts = np.bincount(ytr, minlength=n_classes).astype(np.float64)
     w = np.where(counts > 0, len(ytr) / (n_classes * np.maximum(counts, 1)), 0.0) if tc.balanced else np.ones(n_classes)
+    rows = distributed.shard(len(ytr))  # under torchrun each rank evaluates the full-batch loss on its rows
+    x = torch.from_numpy(xtr[rows]).to(dev)
+    y = torch.from_numpy(ytr[rows]).to(dev)
+    w_rows = float(w[ytr[rows]].sum())  # the class-weighted mean's denominator on this rank
     lossf = torch.nn.CrossEntropyLoss(weight=torch.tensor(w, dtype=torch.float32, device=dev))
     opt = torch.optim.LBFGS(model.parameters(), max_iter=tc.max_iter, line_search_fn="strong_wolfe",
                             tolerance_grad=1e-7, tolerance_change=1e-10)
+    # no step hook: L-BFGS evaluates the closure several times per step, so the closure averages
+    sync = distributed.GradientSync(model)
+
+    def data_loss(value: float) -> float:
+        tot, wt = distributed.all_sum(value * w_rows, w_rows)
+        return tot / wt
 
     def closure():
         opt.zero_grad()
-        loss = lossf(model(x), y) + tc.l2 * model.fc.weight.pow(2).sum()
-        loss.backward()
-        return loss
+        fit = lossf(model(x), y)
+        penalty = tc.l2 * model.fc.weight.pow(2).sum()
+        (fit + penalty).backward()
+        sync.weight = w_rows
+        sync.reduce()
+        return torch.tensor(data_loss(float(fit.detach())) + float(penalty.detach()))
 
     opt.step(closure)
     with torch.no_grad():
-        final = float(lossf(model(x), y))
+        final = data_loss(float(lossf(model(x), y)))
     return model.cpu().eval(), final
 
 
@@ -133,13 +148,17 @@ def train(data: str | Path, out: str | Path, *, split: str | None = None, arm: s
         majority = int(np.bincount(y, minlength=len(names)).argmax())
         summary = {"frames": int(len(y)), "train_loss": round(loss, 6), "majority_class": names[majority],
                    "train_seconds": round(time.perf_counter() - t0, 3), "label_names": list(names)}
+        manifest["models"][key] = f"{key}/model.pt"
+        manifest["summary"][key] = summary
+        if not distributed.world().main:  # under torchrun rank 0 alone writes
+            continue
         ckpt.save(out / key / "model.pt", model_name=MODEL_NAME, config=model.cfg, state_dict=model.state_dict(),
                   data_file=data, split=split, seed=seed, norm={"mean": spec.mean, "std": spec.std},
                   features=spec.columns, force=True,
                   extra={"label": label, "label_names": list(names), "feature_spec": spec.to_dict(),
                          "majority_code": majority, "train_episodes": list(eids), "train_config": asdict(tc),
                          "summary": summary})
-        manifest["models"][key] = f"{key}/model.pt"
-        manifest["summary"][key] = summary
+    if not distributed.world().main:
+        return manifest
     write_text_atomic(out / MANIFEST, json.dumps(manifest, indent=2) + "\n", force=True)
     return manifest
