@@ -44,8 +44,15 @@ bench-kill: venv
 ## (valid files mutated, raw bytes); data/fuzz.json counts the outcomes; fails on any crash, hang (20 s), leftover
 .PHONY: fuzz
 FUZZ_EXAMPLES ?= 10000
+FUZZ_JOBS ?= 1
 fuzz: venv
-	nice -n 10 $(PY) -m surgkit.bench.fuzz --examples $(FUZZ_EXAMPLES) --json-out data/fuzz.json --keep data/fuzz_failures
+	nice -n 10 $(PY) -m surgkit.bench.fuzz --examples $(FUZZ_EXAMPLES) --jobs $(FUZZ_JOBS) --json-out data/fuzz.json --keep data/fuzz_failures
+
+## bench-ddp (docs/SCALE.md): every torch trainer on 1 process and under `torchrun --nproc-per-node 2` (same global
+## batch): throughput ratio, final scores, weight difference; `sim camera --workers 2` JSON vs --workers 1
+.PHONY: bench-ddp
+bench-ddp: venv
+	$(PY) -m surgkit.bench.ddp --nproc 2 --work data/ddp --json-out data/ddp.json
 
 clean-demo:
 	rm -rf data/demo checkpoints/demo
