@@ -206,6 +206,7 @@ def fuzz_reader(name: str, examples: int, seed: int = 0, *, timeout_s: float = T
 
     build = READERS[name]
     counts: Counter = Counter()
+    build_errors: list[str] = []
     net = [0]  # errors raised by the layout net (h5io.layout_errors) rather than a named check
     failures: list[dict] = []
     # a RAM disk where there is one: every ingest fsyncs its output, which a disk makes slow
@@ -225,7 +226,11 @@ def fuzz_reader(name: str, examples: int, seed: int = 0, *, timeout_s: float = T
                 d.mkdir()
                 tmp.mkdir()
                 try:
-                    case = build(data, d)
+                    try:
+                        case = build(data, d)
+                    except Exception:  # the generator's own failure is not an input: counted apart
+                        build_errors.append(traceback.format_exc()[-1500:])
+                        return
                     outcome, detail = run_case(case, d, tmp, timeout_s)
                     counts[outcome] += 1
                     if outcome == "error" and LAYOUT_ERROR in detail:
@@ -257,8 +262,21 @@ def fuzz_reader(name: str, examples: int, seed: int = 0, *, timeout_s: float = T
         shutil.rmtree(base, ignore_errors=True)
     total = sum(counts.values())
     return {"inputs": total, "outcomes": dict(sorted(counts.items())), "failures": sum(counts[f] for f in FAILURES),
-            "errors_from_layout_net": net[0],
+            "errors_from_layout_net": net[0], "inputs_not_built": len(build_errors),
+            "first_build_errors": build_errors[:3],
             "first_failures": failures, "hypothesis_runs": runs}
+
+
+def _timed(name: str, a: argparse.Namespace) -> dict:
+    t0 = time.monotonic()
+    r = fuzz_reader(name, a.examples, a.seed, timeout_s=a.timeout, keep=a.keep)
+    r["seconds"] = round(time.monotonic() - t0, 1)
+    r["inputs_per_s"] = round(r["inputs"] / max(r["seconds"], 1e-9), 1)
+    if a.json_out is not None:  # each reader's counts as soon as it is done, whatever happens to the others
+        from surgkit.core.jsonio import write_json
+
+        write_json({name: r}, a.json_out.parent / f"{a.json_out.stem}.d" / f"{name}.json", force=True)
+    return r
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -273,6 +291,7 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--timeout", type=float, default=TIMEOUT_S, help="seconds per input before it counts as a hang")
     ap.add_argument("--json-out", type=Path, default=None, help="write the counts here")
     ap.add_argument("--max-memory-gib", type=int, default=8, help="address-space limit of the run (GiB)")
+    ap.add_argument("--jobs", type=int, default=1, help="readers fuzzed side by side, one process each")
     ap.add_argument("--keep", type=Path, default=None, help="copy the first failing inputs of each reader here")
     a = ap.parse_args(argv)
     names = [n.strip() for n in a.readers.split(",") if n.strip()]
@@ -290,11 +309,18 @@ def main(argv: list[str] | None = None) -> int:
               "hypothesis_version": hypothesis.__version__, "outcome_rule": "ok | error (exit 2, one error: line) | "
               "invalid (data validate: exit 1, report, one error: line); failures: " + ", ".join(FAILURES),
               "readers": {}}
-    for name in names:
-        t0 = time.monotonic()
-        r = fuzz_reader(name, a.examples, a.seed, timeout_s=a.timeout, keep=a.keep)
-        r["seconds"] = round(time.monotonic() - t0, 1)
-        r["inputs_per_s"] = round(r["inputs"] / max(r["seconds"], 1e-9), 1)
+    report["jobs"] = a.jobs
+    if a.jobs > 1:  # one reader per process; fork keeps the imports and the memory limit
+        import multiprocessing as mp
+        from concurrent.futures import ProcessPoolExecutor
+
+        pool = ProcessPoolExecutor(a.jobs, mp_context=mp.get_context("fork"))
+        # the slowest reader first, so that it does not run alone at the end
+        futures = {n: pool.submit(_timed, n, a) for n in sorted(names, key=lambda n: n != "bag")}
+        results = (futures[n].result() for n in names)
+    else:
+        results = (_timed(n, a) for n in names)
+    for name, r in zip(names, results):
         report["readers"][name] = r
         print(f"{name}: {r['inputs']} inputs, {r['outcomes']}, {r['seconds']} s", flush=True)
         for f in r["first_failures"]:

@@ -272,29 +272,32 @@ def _mutate_h5(data, p: Path) -> None:
         for _ in range(data.draw(st.integers(1, 3), label="h5 ops")):
             names: list[str] = []
             h5.visit(names.append)
-            name = data.draw(st.sampled_from(["/", *names]), label="object")
-            obj = h5[name]
-            op = data.draw(st.sampled_from(["attr", "attr", "del_attr", "delete", "replace", "replace", "link",
-                                            "group"]), label="h5 op")
-            if op == "attr":
-                keys = list(obj.attrs) + ["format_version", "rate_hz", "names", "unit", "kind", "columns"]
-                obj.attrs[data.draw(st.sampled_from(keys), label="attr")] = _h5_value(data)
-            elif op == "del_attr" and len(obj.attrs):
-                del obj.attrs[data.draw(st.sampled_from(list(obj.attrs)), label="attr")]
-            elif op == "delete" and name != "/":
-                del h5[name]
-            elif op == "replace" and name != "/":
-                del h5[name]
-                v = _h5_value(data)
-                if isinstance(v, np.ndarray) and data.draw(st.integers(0, 9), label="declared huge") == 0:
-                    h5.create_dataset(name, shape=(10 ** 9,) + v.shape[1:], dtype=v.dtype, chunks=True)
-                else:
-                    h5[name] = v
-            elif op == "link" and name != "/":
-                del h5[name]
-                h5[name] = h5py.SoftLink(data.draw(st.sampled_from(["/", "/nope", "/episodes", name])))
-            elif op == "group" and isinstance(obj, h5py.Group):
-                obj.create_group(data.draw(st.sampled_from(["x", "ep2", "images", "mask", "streams"]), label="group"))
+            try:  # h5py refuses some edits (a name that exists, an odd value): skip those
+                name = data.draw(st.sampled_from(["/", *names]), label="object")
+                obj = h5[name]
+                op = data.draw(st.sampled_from(["attr", "attr", "del_attr", "delete", "replace", "replace", "link",
+                                                "group"]), label="h5 op")
+                if op == "attr":
+                    keys = list(obj.attrs) + ["format_version", "rate_hz", "names", "unit", "kind", "columns"]
+                    obj.attrs[data.draw(st.sampled_from(keys), label="attr")] = _h5_value(data)
+                elif op == "del_attr" and len(obj.attrs):
+                    del obj.attrs[data.draw(st.sampled_from(list(obj.attrs)), label="attr")]
+                elif op == "delete" and name != "/":
+                    del h5[name]
+                elif op == "replace" and name != "/":
+                    del h5[name]
+                    v = _h5_value(data)
+                    if isinstance(v, np.ndarray) and data.draw(st.integers(0, 9), label="declared huge") == 0:
+                        h5.create_dataset(name, shape=(10 ** 9,) + v.shape[1:], dtype=v.dtype, chunks=True)
+                    else:
+                        h5[name] = v
+                elif op == "link" and name != "/":
+                    del h5[name]
+                    h5[name] = h5py.SoftLink(data.draw(st.sampled_from(["/", "/nope", "/episodes", name])))
+                elif op == "group" and isinstance(obj, h5py.Group):
+                    obj.create_group(data.draw(st.sampled_from(["x", "ep2", "images", "mask", "streams"]), label="group"))
+            except (ValueError, KeyError, TypeError, OSError):
+                pass
 
 
 def h5(data, d: Path) -> Case:

@@ -57,13 +57,14 @@ def layout_errors(path: str | Path, where: Callable[[], str | None] = lambda: No
     group belongs, a missing member, a scalar where an array belongs) into one SurgkitError naming the
     file and ``where()`` (the object being read), so a damaged file is an error, never a traceback.
 
-    The readers check what they can by name first; this is the net under those checks.
+    The readers check what they can by name first; this is the net under those checks.  (h5py
+    raises RuntimeError where the HDF5 library finds damaged metadata.)
     """
     try:
         yield
     except SurgkitError:
         raise
-    except (KeyError, TypeError, AttributeError, ValueError, IndexError) as e:
+    except (KeyError, TypeError, AttributeError, ValueError, IndexError, RuntimeError) as e:
         msg = " ".join(str(e).split())[:160]
         raise SurgkitError(f"{LAYOUT_ERROR} ({e.__class__.__name__}: {msg})", path=path, field=where()) from None
 

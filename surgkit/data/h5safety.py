@@ -70,12 +70,20 @@ def _resolve_soft(h5: h5py.File, target: str, name: str, path: Path, depth: int 
 
 
 def check_contained(h5: h5py.File, path: str | Path) -> None:
-    """Raise a one-line :class:`SurgkitError` when ``h5`` links, stores or maps data outside itself.
+    """Raise a one-line :class:`SurgkitError` when ``h5`` links, stores or maps data outside itself,
+    or when its structure cannot be walked (damaged metadata).
 
     :param h5: the open file.
     :param path: its path, for the message and the per-process cache.
     """
-    path = Path(path)
+    try:
+        _check_contained(h5, Path(path))
+    except (RuntimeError, OSError, ValueError, KeyError) as e:  # what h5py raises on damaged metadata
+        msg = " ".join(str(e).split())[:160]
+        raise SurgkitError(f"not a readable HDF5 file (damaged structure: {msg})", path=path) from None
+
+
+def _check_contained(h5: h5py.File, path: Path) -> None:
     key = _key(path)
     if key is not None and key in _CHECKED:
         return

@@ -79,10 +79,11 @@ class Recorder:
         self.report = ValidationReport(path=str(path))
 
     def fail(self, episode: str | None, fld: str, msg: str) -> None:
-        self.report.problems.append(Problem(episode, fld, msg))
+        # one line each: a value quoted in the message (a numpy array's repr) may span several
+        self.report.problems.append(Problem(episode, fld, " ".join(str(msg).split())[:500]))
 
     def warn(self, episode: str | None, fld: str, msg: str) -> None:
-        self.report.warnings.append(Problem(episode, fld, msg))
+        self.report.warnings.append(Problem(episode, fld, " ".join(str(msg).split())[:500]))
 
     def read(self, ds: h5py.Dataset, eid: str | None, fld: str, sel: Any = ()) -> np.ndarray:
         """Read a dataset as an array; a group in its place or an unreadable chunk is unreadable input

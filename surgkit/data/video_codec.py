@@ -67,6 +67,9 @@ def open_input(src: str | Path | IO[bytes], *, name: str | Path | None = None):
         c.close()
         raise SurgkitError("file has no video stream", path=where)
     s = c.streams.video[0]
+    if s.codec_context is None:  # a damaged header: the stream names no codec FFmpeg knows
+        c.close()
+        raise SurgkitError("the video stream has no decoder (unknown or damaged codec header)", path=where)
     s.codec_context.options = {**dict(s.codec_context.options or {}), **limit}
     w, h = int(s.codec_context.width or 0), int(s.codec_context.height or 0)
     try:

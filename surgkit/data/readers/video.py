@@ -33,6 +33,7 @@ from surgkit.core.errors import SurgkitError
 from surgkit.core.fileio import atomic_path
 
 MAX_STRIDE = 100_000  # one frame in 55 minutes of 30 fps video
+MAX_OFFSET_S = 1e6  # 11.6 days between kinematics and video is a wrong number, not an offset
 ALIGN_RULE = ("t(i) = time_s[0] + offset_s + i/fps; frame_index(i) = nearest kinematics row, "
               "-1 when farther than half a kinematics period")
 
@@ -195,8 +196,8 @@ def add_video(path: str | Path, episode: str, videos: Sequence[str | Path], *, c
 
     path = Path(path)
     for name, v in (("--offset", offset_s), ("--max-mismatch", max_mismatch_s)):
-        if not np.isfinite(v):
-            raise SurgkitError(f"must be a finite number of seconds, got {v}", field=name)
+        if not abs(v) <= MAX_OFFSET_S:  # also NaN: frame times and the mismatch in frames must stay numbers
+            raise SurgkitError(f"must be a number of seconds within +-{MAX_OFFSET_S:g}, got {v}", field=name)
     if not 1 <= stride <= MAX_STRIDE:  # the encoder's frame rate fps/stride must stay a 32-bit fraction
         raise SurgkitError(f"must be in 1..{MAX_STRIDE}, got {stride}", field="--stride")
     with SurgFile(path) as f:
