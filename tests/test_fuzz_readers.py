@@ -27,42 +27,67 @@ def test_reader_survives_fuzzing(reader):
     assert r["outcomes"].get("ok", 0) > 0, r["outcomes"]
 
 
-def _case(tmp_path: Path, argv: list[str], **kw) -> tuple[str, str]:
+def _grace_csv(path: Path, n: int = 3) -> Path:
+    from surgkit.data.readers.grace import KINEMATIC_COLUMNS, LABELLED_COLUMNS
+
+    rows = [",".join(LABELLED_COLUMNS)]
+    for i in range(n):
+        rows.append(",".join(["NH", "NP", str(100 + i)] + ["0.5"] * len(KINEMATIC_COLUMNS) + ["0.0"]))
+    path.write_text("\n".join(rows) + "\n")
+    return path
+
+
+@pytest.fixture
+def case_dirs(tmp_path):
     d, tmp = tmp_path / "in", tmp_path / "tmp"
-    d.mkdir(exist_ok=True)
-    tmp.mkdir(exist_ok=True)
-    return F.run_case(FI.Case([a.replace("IN", str(d)) for a in argv], **kw), d, tmp)
+    d.mkdir()
+    tmp.mkdir()
+    return d, tmp
 
 
-def test_outcome_rule_itself(tmp_path):
-    """The classifier tells the outcomes apart on hand-made cases."""
-    (tmp_path / "in").mkdir()
-    (tmp_path / "in" / "bad.csv").write_text("x\n1\n")
-    out = tmp_path / "in" / "o.h5"
-    assert _case(tmp_path, ["ingest", "grace", "IN/bad.csv", "-o", "IN/o.h5"], out=out)[0] == "error"
-    assert _case(tmp_path, ["ingest", "grace", "IN/missing.csv", "-o", "IN/o.h5"], out=out)[0] == "error"
-    # a file left behind after an error is a leftover
-    (tmp_path / "in" / "o.h5").write_bytes(b"partial")
-    outcome, detail = _case(tmp_path, ["data", "validate", "IN/bad.csv"])
-    assert outcome == "error"
-    (tmp_path / "in" / "o.h5").unlink()
+def test_outcome_rule(case_dirs, monkeypatch):
+    """The classifier tells the outcomes apart on hand-made cases, through the real CLI."""
+    import os
+
+    from surgkit.core.errors import SurgkitError
+    from surgkit.data.readers import grace
+
+    d, tmp = case_dirs
+    good = _grace_csv(d / "user1_1.csv")
+    (d / "bad.csv").write_text("x\n1\n")
+    out = d / "o.h5"
+    outcome, _ = F.run_case(FI.Case(["ingest", "grace", str(good), "-o", str(out)], out=out), d, tmp)
+    assert outcome == "ok" and out.exists()
+    outcome, detail = F.run_case(FI.Case(["ingest", "grace", str(d / "bad.csv"), "-o", str(d / "o3.h5")]), d, tmp)
+    assert outcome == "error" and detail.startswith("error: ") and "bad.csv" in detail
+
+    def boom(*a, **k):
+        raise ValueError("a bug")
+
+    monkeypatch.setattr(grace, "ingest_grace", boom)
+    outcome, detail = F.run_case(FI.Case(["ingest", "grace", str(good), "-o", str(d / "o4.h5")]), d, tmp)
+    assert outcome == "crash" and "ValueError: a bug" in detail
+
+    def noisy(*a, **k):  # a C library's line on fd 2 next to the one-line error
+        os.write(2, b"libpng error: IDAT: incorrect data check\n")
+        raise SurgkitError("refused", path=good)
+
+    monkeypatch.setattr(grace, "ingest_grace", noisy)
+    outcome, detail = F.run_case(FI.Case(["ingest", "grace", str(good), "-o", str(d / "o5.h5")]), d, tmp)
+    assert outcome == "crash" and "libpng error" in detail
 
 
-def test_leftover_and_timeout_are_failures(tmp_path, monkeypatch):
+def test_leftover_modified_and_timeout_are_failures(case_dirs, monkeypatch):
     import time
 
     from surgkit.data.readers import grace
 
-    def slow(*a, **k):
-        time.sleep(5)
+    d, tmp = case_dirs
+    good = _grace_csv(d / "user1_1.csv")
+    case = FI.Case(["ingest", "grace", str(good), "-o", str(d / "o.h5")], out=d / "o.h5")
 
-    monkeypatch.setattr(grace, "ingest_grace", slow)
-    (tmp_path / "in").mkdir()
-    (tmp_path / "in" / "a.csv").write_text("x\n1\n")
-    d, tmp = tmp_path / "in", tmp_path / "tmp"
-    tmp.mkdir()
-    case = FI.Case(["ingest", "grace", str(d / "a.csv"), "-o", str(d / "o.h5")], out=d / "o.h5")
-    assert F.run_case(case, d, tmp, timeout_s=0.2)[0] == "timeout"
+    monkeypatch.setattr(grace, "ingest_grace", lambda *a, **k: time.sleep(5))
+    assert F.run_case(case, d, tmp, timeout_s=0.2) == ("timeout", "ran past 0.2 s")
 
     def litter(paths, out, **k):
         Path(out).with_suffix(".tmp").write_text("x")
@@ -71,3 +96,12 @@ def test_leftover_and_timeout_are_failures(tmp_path, monkeypatch):
     monkeypatch.setattr(grace, "ingest_grace", litter)
     outcome, detail = F.run_case(case, d, tmp)
     assert outcome == "leftover" and "o.tmp" in detail
+    (d / "o.tmp").unlink()
+
+    def touch_input(paths, out, **k):
+        Path(paths[0]).write_text("changed")
+        raise grace.SurgkitError("refused", path=out)
+
+    monkeypatch.setattr(grace, "ingest_grace", touch_input)
+    outcome, detail = F.run_case(case, d, tmp)
+    assert outcome == "modified" and "user1_1.csv" in detail
