@@ -12,7 +12,8 @@ level, so a C library's message counts too.  Each input gets one outcome:
 and these are failures:
 
 * ``crash``: an exception out of ``run_cli``, another exit code, or other stderr;
-* ``timeout``: the command ran past :data:`TIMEOUT_S` seconds;
+* ``timeout``: the command ran past :data:`TIMEOUT_S` seconds (a hang inside C code, where
+  the alarm cannot interrupt it, ends the whole run after three times that, with a traceback);
 * ``leftover``: the folder holds something other than the inputs and, after ``ok``, the one
   output (a ``.tmp``, a lock, a partial output), or a temporary file was left in ``TMPDIR``;
 * ``modified``: an input (the file ``ingest video --into`` edits, on an error) changed.
@@ -24,6 +25,7 @@ from __future__ import annotations
 
 import argparse
 import contextlib
+import faulthandler
 import functools
 import hashlib
 import io
@@ -138,6 +140,8 @@ def run_case(case: FI.Case, d: Path, tmp: Path, timeout_s: float = TIMEOUT_S) ->
     old_tmp, tempfile.tempdir = tempfile.tempdir, str(tmp)
     old = signal.signal(signal.SIGALRM, _alarm)
     t0 = time.monotonic()
+    # the alarm needs Python code to run; a hang inside C code ends the whole run instead, loudly
+    faulthandler.dump_traceback_later(3 * timeout_s + 10, exit=True, file=sys.__stderr__)
     with _captured() as cap:
         try:
             signal.setitimer(signal.ITIMER_REAL, timeout_s)
@@ -154,6 +158,7 @@ def run_case(case: FI.Case, d: Path, tmp: Path, timeout_s: float = TIMEOUT_S) ->
             code = "exception"
             detail = traceback.format_exc()
         finally:
+            faulthandler.cancel_dump_traceback_later()
             signal.signal(signal.SIGALRM, old)
             tempfile.tempdir = old_tmp
     dt = time.monotonic() - t0
@@ -267,6 +272,18 @@ def fuzz_reader(name: str, examples: int, seed: int = 0, *, timeout_s: float = T
             "first_failures": failures, "hypothesis_runs": runs}
 
 
+def markdown_table(report: dict) -> str:
+    """The per-reader counts of a ``--json-out`` report as a Markdown table (docs/SAFETY.md)."""
+    cols = ["ok", "error", "invalid", *FAILURES]
+    lines = ["| Reader | Inputs | " + " | ".join(cols) + " | layout net | inputs/s |",
+             "|---" * (len(cols) + 4) + "|"]
+    for name, r in report["readers"].items():
+        o = r["outcomes"]
+        lines.append(f"| {name} | {r['inputs']:,} | " + " | ".join(f"{o.get(c, 0):,}" for c in cols)
+                     + f" | {r.get('errors_from_layout_net', 0):,} | {r.get('inputs_per_s', 0):g} |")
+    return "\n".join(lines)
+
+
 def _timed(name: str, a: argparse.Namespace) -> dict:
     t0 = time.monotonic()
     r = fuzz_reader(name, a.examples, a.seed, timeout_s=a.timeout, keep=a.keep)
@@ -293,7 +310,13 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--max-memory-gib", type=int, default=8, help="address-space limit of the run (GiB)")
     ap.add_argument("--jobs", type=int, default=1, help="readers fuzzed side by side, one process each")
     ap.add_argument("--keep", type=Path, default=None, help="copy the first failing inputs of each reader here")
+    ap.add_argument("--table", type=Path, default=None, help="print the Markdown table of this report and exit")
     a = ap.parse_args(argv)
+    if a.table is not None:
+        import json
+
+        print(markdown_table(json.loads(a.table.read_text())))
+        return 0
     names = [n.strip() for n in a.readers.split(",") if n.strip()]
     unknown = [n for n in names if n not in READERS]
     if unknown:
