@@ -3,10 +3,13 @@
 A tiny run (a 1.5 min ``synth camera`` file, 4 epochs of 300 windows, ``--threads 1``) is trained
 once uninterrupted, then scored with ``eval --metric euclid`` on ``gru/test``. Then:
 
-* **random kills**: SIGKILL after a delay drawn uniformly from half the reference run's time to
-  its first checkpoint up to its whole duration, so about a third of the kills land before the
-  first checkpoint and the rest in the middle of training (a run that finishes first counts as
-  not killed);
+* **random kills**, timed by the run's own progress so that the load on the machine does not
+  push them before the first checkpoint or past the end: an anchor is drawn uniformly among the
+  start and the first three checkpoints, and SIGKILL follows it after a delay uniform over 90 %
+  of the reference run's time from that anchor to the next checkpoint. Anchored at the start, the
+  kill lands before the first checkpoint (unless this run starts faster than the reference);
+  anchored at the k-th checkpoint, somewhere in epoch k + 1 or its checkpoint write. A run that
+  finishes first counts as not killed;
 * **kills in the middle of a checkpoint write**, one per epoch: the CLI runs with ``os.fsync``
   wrapped (in the child process only, by this bench) so that right after the temporary
   ``.model.pt.*.tmp`` of the k-th checkpoint is complete and synced, before it is published, it
@@ -33,6 +36,8 @@ import subprocess
 import sys
 import time
 from pathlib import Path
+
+import numpy as np
 
 DATA = ["--minutes", "1.5", "--seed", "5", "--episode-seconds", "10"]
 GRU = ["--epochs", "4", "--windows-per-epoch", "300", "--valid-windows", "200", "--batch-size", "4",
@@ -62,19 +67,30 @@ runpy.run_path(sys.argv[0], run_name="__main__")
 """
 
 
-def _watch(cmd: list[str], *, delay: float | None = None, until=None, first: Path | None = None,
+def _watch(cmd: list[str], *, delay: float | None = None, after: int = 0, until=None, ckpt: Path | None = None,
            env: dict | None = None, timeout: float = 900.0) -> dict:
-    """Run ``cmd``; SIGKILL it after ``delay`` s or as soon as ``until()``; note when ``first`` appears."""
+    """Run ``cmd``; SIGKILL it ``delay`` s after the ``after``-th publication of ``ckpt`` (0: the
+    start), or as soon as ``until()``. Returns whether it was killed, when, and when each
+    checkpoint was published (a new inode of ``ckpt``: every publish is a rename or link)."""
     t0 = time.perf_counter()
     p = subprocess.Popen(cmd, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True,
                          env=None if env is None else {**os.environ, **env})
-    seen = None
+    published: list[float] = []
+    ino = None
     killed = False
     while p.poll() is None:
         now = time.perf_counter() - t0
-        if first is not None and seen is None and first.exists():
-            seen = now
-        if (delay is not None and now >= delay) or (until is not None and until()) or now > timeout:
+        if ckpt is not None:
+            try:
+                st = ckpt.stat()
+                if (st.st_ino, st.st_mtime_ns) != ino:
+                    ino = (st.st_ino, st.st_mtime_ns)
+                    published.append(now)
+            except FileNotFoundError:
+                pass
+        anchor = 0.0 if after == 0 else (published[after - 1] if len(published) >= after else None)
+        if (delay is not None and anchor is not None and now >= anchor + delay) or (until is not None and until()) \
+                or now > timeout:
             p.send_signal(signal.SIGKILL)
             killed = True
             break
@@ -83,7 +99,7 @@ def _watch(cmd: list[str], *, delay: float | None = None, until=None, first: Pat
     err = p.stderr.read()
     if not killed and p.returncode != 0:
         raise RuntimeError(f"{' '.join(cmd)} failed ({p.returncode}): {err}")
-    return {"killed": killed, "at_s": time.perf_counter() - t0, "first_s": seen}
+    return {"killed": killed, "at_s": time.perf_counter() - t0, "published_s": published}
 
 
 def weights_sha(model_pt: Path) -> str:
@@ -126,8 +142,10 @@ class Bench:
         self.data = self.work / "cam.h5"
         _watch([sk, "synth", "camera", "-o", str(self.data), *DATA])
         self.ref = self.work / "ref"
-        r = _watch(self.train_cmd(self.ref), first=self.ref / "model.pt")
-        self.duration_s, self.first_checkpoint_s = r["at_s"], r["first_s"]
+        r = _watch(self.train_cmd(self.ref), ckpt=self.ref / "model.pt")
+        self.duration_s, self.published_s = r["at_s"], r["published_s"]
+        if len(self.published_s) != EPOCHS:
+            raise RuntimeError(f"the reference run published {len(self.published_s)} checkpoints, not {EPOCHS}")
         self.sha = weights_sha(self.ref / "model.pt")
         self.curves = curves(self.ref)
         self.png = (self.ref / "loss.png").read_bytes()
@@ -175,18 +193,19 @@ class Bench:
                                                  "eval_png_equal")) and not row["left_after_resume"]
         return row
 
-    def trial(self, name: str, *, delay: float | None = None, pause_at: int | None = None) -> dict:
+    def trial(self, name: str, *, delay: float | None = None, after: int = 0, pause_at: int | None = None) -> dict:
         out = self.work / name
         shutil.rmtree(out, ignore_errors=True)
         if pause_at is None:
-            r = _watch(self.train_cmd(out), delay=delay)
+            r = _watch(self.train_cmd(out), delay=delay, after=after, ckpt=out / "model.pt")
         else:
             mark = self.work / f"{name}.paused"
             mark.unlink(missing_ok=True)
             r = _watch([sys.executable, "-c", PAUSE, *self.train_cmd(out)], until=mark.exists,
                        env={"PAUSE_AT": str(pause_at), "PAUSE_MARK": str(mark), "OMP_NUM_THREADS": "1"})
             mark.unlink(missing_ok=True)
-        row = {"killed": r["killed"], "at_s": round(r["at_s"], 2), **self.after_kill(out)}
+        row = {"killed": r["killed"], "at_s": round(r["at_s"], 2), "after_checkpoint": None if pause_at else after,
+               "delay_s": None if delay is None else round(delay, 2), **self.after_kill(out)}
         row.update(self.resume_matches(out, name))
         row["ok"] = row["checkpoint_loads"] and row["curves_whole"] and row["resumed_ok"]
         if pause_at is not None:  # the previous checkpoint is whole, the new one unpublished
@@ -212,10 +231,11 @@ def run(sk: str, work: Path, trials: int, rng, log=lambda m: print(m, file=sys.s
     """The reference, ``trials`` random kills, one kill inside each epoch's checkpoint write, and the
     finished-run and no-checkpoint resumes; ``ok`` counts the cases that passed of ``trials`` in all."""
     b = Bench(sk, work)
-    lo, hi = 0.5 * (b.first_checkpoint_s or 0.0), b.duration_s
+    gaps = np.diff([0.0, *b.published_s])  # start -> checkpoint 1, checkpoint k -> k + 1
     rows = []
     for i in range(trials):
-        rows.append(b.trial(f"t{i}", delay=float(rng.uniform(lo, hi))))
+        after = int(rng.integers(0, EPOCHS))
+        rows.append(b.trial(f"t{i}", after=after, delay=float(rng.uniform(0, 0.9 * gaps[after]))))
         log(f"train_gru {i + 1}/{trials}: {rows[-1]}")
     writes = []
     for k in range(1, EPOCHS + 1):
@@ -224,10 +244,12 @@ def run(sk: str, work: Path, trials: int, rng, log=lambda m: print(m, file=sys.s
     fin, empty = b.finished(), b.no_checkpoint()
     log(f"train_gru finished run: {fin}; no checkpoint: {empty}")
     killed = [r for r in rows if r["killed"]]
-    return {"uninterrupted_s": round(b.duration_s, 1), "first_checkpoint_s": round(b.first_checkpoint_s or 0, 1),
-            "kill_window_s": [round(lo, 1), round(hi, 1)], "weights_sha256": b.sha,
+    return {"uninterrupted_s": round(b.duration_s, 1), "checkpoints_s": [round(t, 1) for t in b.published_s],
+            "weights_sha256": b.sha,
             "random": {"trials": len(rows), "killed": len(killed),
                        "before_first_checkpoint": sum(r["epochs_saved"] == 0 for r in killed),
+                       "mid_training": sum(0 < r["epochs_saved"] < EPOCHS for r in killed),
+                       "after_last_checkpoint": sum(r["epochs_saved"] == EPOCHS for r in killed),
                        "in_checkpoint_write": sum(r["in_checkpoint_write"] for r in killed),
                        "ok": sum(r["ok"] for r in rows), "rows": rows},
             "mid_checkpoint_write": {"trials": len(writes), "ok": sum(r["ok"] for r in writes), "rows": writes},
