@@ -114,17 +114,6 @@ def test_three_frame_episode_gives_strict_json(tmp_path, data):
     assert "n/a" in stdout
 
 
-_TIMING = {"wall_s", "ticks_per_s", "realtime_factor", "workers"}
-
-
-def _without_timings(o):
-    if isinstance(o, dict):
-        return {k: _without_timings(v) for k, v in o.items() if k not in _TIMING}
-    if isinstance(o, list):
-        return [_without_timings(v) for v in o]
-    return o
-
-
 def test_workers_give_the_same_json_as_one(tmp_path, data):
     outs = []
     for w in (1, 2):
@@ -135,4 +124,6 @@ def test_workers_give_the_same_json_as_one(tmp_path, data):
         outs.append(json.loads(out.read_text()))
     assert outs[0]["workers"] == 1 and outs[1]["workers"] == 2
     assert outs[0]["ecm_path_m"] > 0  # the camera moved, so equal figures are not trivially equal
-    assert _without_timings(outs[0]) == _without_timings(outs[1])
+    from surgkit.sim.metrics import without_timings
+
+    assert without_timings(outs[0]) == without_timings(outs[1])

@@ -28,6 +28,7 @@ import sys
 import time
 from pathlib import Path
 from surgkit.core.jsonio import write_json
+from surgkit.sim.metrics import without_timings
 
 PY = [sys.executable, "-m", "surgkit"]
 ENV_DROP = ("RANK", "WORLD_SIZE", "LOCAL_RANK", "LOCAL_WORLD_SIZE", "MASTER_ADDR", "MASTER_PORT")
@@ -175,18 +176,6 @@ def bench_trainer(name: str, work: Path, nproc: int) -> dict:
             "wall_ratio": rows[1]["wall_s"] / rows[nproc]["wall_s"], "max_weight_diff": _max_diff(a, b)}
 
 
-TIMING = {"wall_s", "ticks_per_s", "realtime_factor", "workers"}
-
-
-def strip(d):
-    """``d`` without its timings (at any depth): what must not depend on the worker count."""
-    if isinstance(d, dict):
-        return {k: strip(v) for k, v in d.items() if k not in TIMING}
-    if isinstance(d, list):
-        return [strip(v) for v in d]
-    return d
-
-
 def bench_sim_workers(work: Path, nproc: int) -> dict:
     data = _data_camera(work)
     outs = {}
@@ -195,7 +184,8 @@ def bench_sim_workers(work: Path, nproc: int) -> dict:
         _, wall = _run([*PY, "sim", "camera", "--controller", "autocamera", "--data", str(data), "--seconds", "10",
                         "--workers", str(n), "--json-out", str(j), "--force"])
         outs[n] = (json.loads(j.read_text()), wall)
-    return {"episodes": len(outs[1][0].get("episodes", [])), "equal": strip(outs[1][0]) == strip(outs[nproc][0]),
+    equal = without_timings(outs[1][0]) == without_timings(outs[nproc][0])
+    return {"episodes": len(outs[1][0].get("episodes", [])), "equal": equal,
             "wall_s": {str(n): round(outs[n][1], 2) for n in outs}}
 
 

@@ -146,3 +146,16 @@ def combine(figs: Sequence[dict[str, Any]]) -> dict[str, Any]:
     else:
         out["zoom_m"] = _stats(np.array([]))
     return out
+
+
+TIMING_KEYS = frozenset({"wall_s", "ticks_per_s", "realtime_factor", "workers"})
+
+
+def without_timings(figures: Any) -> Any:
+    """``figures`` (a run's JSON, nested) without the keys that measure this machine's speed or
+    the worker count: what must be the same for ``--workers 1`` and ``--workers N``."""
+    if isinstance(figures, dict):
+        return {k: without_timings(v) for k, v in figures.items() if k not in TIMING_KEYS}
+    if isinstance(figures, list):
+        return [without_timings(v) for v in figures]
+    return figures
