@@ -319,12 +319,14 @@ def train_model(data: Path, eids: Sequence[str], out_dir: Path, *, arms: tuple[s
                "n_train_windows": int(len(xt)), "n_val_windows": int(len(xv)), "label_names": names}
     if not world.main:
         return summary
-    ckpt.save(out_dir / "model.pt", state_dict=model.state_dict(), extra={**extra, "summary": summary}, **common)
+    # model.pt is the last write: its summary marks the model finished, and --resume never writes a
+    # finished model's files again, so curves written after it would be lost to a kill in between
     E.write_csv(out_dir / "loss.csv", history, ["epoch", "train_loss", "val_loss", "lr", "seconds"],
                 {"train_loss": ".6f", "val_loss": ".6f", "lr": ".2e", "seconds": ".3f"})
     if history:
         E.plot_curves(out_dir / "loss.png", history,
                       [E.Curve("train_loss", "train"), E.Curve("val_loss", "validation")], ylabel="cross-entropy")
+    ckpt.save(out_dir / "model.pt", state_dict=model.state_dict(), extra={**extra, "summary": summary}, **common)
     return summary
 
 
