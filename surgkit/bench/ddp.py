@@ -73,11 +73,9 @@ def _json_tail(stdout: str) -> dict:
 # each: (make data, train args, the model.pt to compare, throughput and score from the run)
 
 def _data_camera(work: Path) -> Path:
-    from surgkit.systems.camera.synth import generate
-
     p = work / "camera.h5"
     if not p.exists():
-        generate(p, minutes=2.0, seed=5, episode_seconds=20.0)
+        _run([*PY, "synth", "camera", "-o", str(p), "--minutes", "2", "--seed", "5", "--episode-seconds", "20"])
     return p
 
 
