@@ -20,8 +20,9 @@ class SurgkitError(Exception):
             parts.append(str(path))
         if field is not None:
             parts.append(str(field))
-        prefix = ": ".join(parts)
-        # Keep it to one line whatever the caller passed.
+        # Keep it to one line whatever the caller passed: a field named after a user's key or a
+        # file name may hold a line break too.
+        prefix = " ".join(": ".join(parts).splitlines())
         message = " ".join(str(message).split())
         super().__init__(f"{prefix}: {message}" if prefix else message)
         self.path = path

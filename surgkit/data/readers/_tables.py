@@ -202,7 +202,10 @@ def numeric_block(df, columns: Sequence, path: Path, *, allow_nan: bool = False,
         first: tuple[int, object] | None = None
         for c in bad_cols:
             raw = sub[c]
-            num = pd.to_numeric(raw, errors="coerce")
+            try:
+                num = pd.to_numeric(raw, errors="coerce")
+            except OverflowError:  # an integer beyond float64 in an object column: cell by cell
+                num = pd.Series([_float_or_nan(v) for v in raw], index=raw.index)
             bad = num.isna().to_numpy() & raw.notna().to_numpy()
             if bad.any():
                 r = int(np.argmax(bad))
@@ -213,7 +216,7 @@ def numeric_block(df, columns: Sequence, path: Path, *, allow_nan: bool = False,
             val = str(sub[c].iloc[r])
             raise SurgkitError(f"not a number: {val[:40]!r}", path=path,
                                field=where(path, r, c, header=header, comment=comment))
-        sub = sub.apply(pd.to_numeric, errors="coerce")
+        sub = sub.apply(lambda col: _to_numeric(col))
     arr = sub.to_numpy(dtype=np.float64, na_value=np.nan)
     finite = np.isfinite(arr)
     if not finite.all():
@@ -236,6 +239,22 @@ def numeric_block(df, columns: Sequence, path: Path, *, allow_nan: bool = False,
             raise SurgkitError(f"missing or NaN value ({n_nan} in the file); pass --allow-nan to keep NaNs",
                                path=path, field=loc)
     return arr
+
+
+def _float_or_nan(v) -> float:
+    try:
+        return float(v)
+    except (TypeError, ValueError, OverflowError):
+        return float("nan")
+
+
+def _to_numeric(col):
+    import pandas as pd
+
+    try:
+        return pd.to_numeric(col, errors="coerce")
+    except OverflowError:
+        return pd.Series([_float_or_nan(v) for v in col], index=col.index, dtype=np.float64)
 
 
 def as_label_strings(values):

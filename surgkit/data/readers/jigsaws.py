@@ -142,28 +142,30 @@ def orthonormalise(rot9: np.ndarray, tol: float = 1e-7, max_iter: int = 12) -> n
     # (9, N): each matrix entry contiguous in memory, so the arithmetic streams.
     x = np.array(np.asarray(rot9, dtype=np.float64).T, order="C", copy=True)
     cof = np.empty_like(x)
-    for _ in range(max_iter):
-        a, b, c, d, e, f, g, h, i = x
-        cof[0] = e * i - f * h
-        cof[1] = f * g - d * i
-        cof[2] = d * h - e * g
-        cof[3] = c * h - b * i
-        cof[4] = a * i - c * g
-        cof[5] = b * g - a * h
-        cof[6] = b * f - c * e
-        cof[7] = c * d - a * f
-        cof[8] = a * e - b * d
-        det = a * cof[0] + b * cof[1] + c * cof[2]
-        bad = ~(det > 1e-6)  # singular, a reflection, or NaN: no nearby rotation
-        if bad.any():
-            r = int(np.argmax(bad))
-            raise RotationError(r, f"rotation matrix has determinant {det[r]:.3g}, expected about 1")
-        cof /= det
-        cof -= x
-        cof *= 0.5  # now the Newton step (X^-T - X) / 2
-        x += cof
-        if x.shape[1] == 0 or float(np.max(np.abs(cof))) < tol:
-            return np.ascontiguousarray(x.T)
+    # huge entries overflow to inf/NaN on the way: the determinant check catches them, quietly
+    with np.errstate(all="ignore"):
+        for _ in range(max_iter):
+            a, b, c, d, e, f, g, h, i = x
+            cof[0] = e * i - f * h
+            cof[1] = f * g - d * i
+            cof[2] = d * h - e * g
+            cof[3] = c * h - b * i
+            cof[4] = a * i - c * g
+            cof[5] = b * g - a * h
+            cof[6] = b * f - c * e
+            cof[7] = c * d - a * f
+            cof[8] = a * e - b * d
+            det = a * cof[0] + b * cof[1] + c * cof[2]
+            bad = ~(det > 1e-6)  # singular, a reflection, or NaN: no nearby rotation
+            if bad.any():
+                r = int(np.argmax(bad))
+                raise RotationError(r, f"rotation matrix has determinant {det[r]:.3g}, expected about 1")
+            cof /= det
+            cof -= x
+            cof *= 0.5  # now the Newton step (X^-T - X) / 2
+            x += cof
+            if x.shape[1] == 0 or float(np.max(np.abs(cof))) < tol:
+                return np.ascontiguousarray(x.T)
     r = int(np.argmax(np.max(np.abs(cof), axis=0)))
     raise RotationError(r, "rotation matrix is too far from orthonormal to correct")
 

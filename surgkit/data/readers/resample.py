@@ -173,10 +173,13 @@ def slerp_quat(t_src: np.ndarray, quat_xyzw: np.ndarray, t_dst: np.ndarray, *, w
     from scipy.spatial.transform import Rotation, Slerp
 
     q = np.asarray(quat_xyzw, dtype=np.float64)
-    norms = np.linalg.norm(q, axis=1)
-    if np.any(norms < 1e-9):
-        i = int(np.argmax(norms < 1e-9))
-        raise SurgkitError(f"zero-length quaternion in message {i}", path=source or None, field=where or None)
+    with np.errstate(over="ignore"):
+        norms = np.linalg.norm(q, axis=1)
+    bad = ~(norms >= 1e-9) | ~np.isfinite(norms)  # components near 1e155 and up overflow the length to inf
+    if np.any(bad):
+        i = int(np.argmax(bad))
+        raise SurgkitError(f"quaternion of length {norms[i]:g} in message {i}", path=source or None,
+                           field=where or None)
     q = q / norms[:, None]
     out = Slerp(t_src, Rotation.from_quat(q))(t_dst).as_quat()  # scipy uses scalar-last (x, y, z, w)
     ref = q[np.clip(np.searchsorted(t_src, t_dst, side="right") - 1, 0, len(t_src) - 1)]
