@@ -36,6 +36,7 @@ import subprocess
 import sys
 import time
 from pathlib import Path
+from typing import Sequence
 
 import numpy as np
 
@@ -47,15 +48,16 @@ TIMING_COLUMNS = ("windows_per_s", "seconds")  # loss.csv columns that measure t
 EVAL_VOLATILE = ("checkpoint", "data", "histogram_png", "seconds")  # paths and the wall time
 
 # runs the surgkit console script with os.fsync wrapped: after the PAUSE_AT-th fsync of a
-# checkpoint's temporary file (complete and synced, not yet published) it writes PAUSE_MARK and
-# sleeps, so the bench can SIGKILL it exactly there
+# temporary file of one of the outputs PAUSE_NAMES (complete and synced, not yet published) it
+# writes PAUSE_MARK and sleeps, so the bench can SIGKILL it exactly there
 PAUSE = """
 import os, runpy, sys, time
 real, at, mark, seen = os.fsync, int(os.environ["PAUSE_AT"]), os.environ["PAUSE_MARK"], [0]
+names = tuple("." + n + "." for n in os.environ["PAUSE_NAMES"].split(","))
 def fsync(fd):
     real(fd)
     name = os.path.basename(os.readlink(f"/proc/self/fd/{fd}"))
-    if name.startswith(".model.pt.") and name.endswith(".tmp"):
+    if name.startswith(names) and name.endswith(".tmp"):
         seen[0] += 1
         if seen[0] == at:
             with open(mark, "w") as f:
@@ -67,24 +69,24 @@ runpy.run_path(sys.argv[0], run_name="__main__")
 """
 
 
-def _watch(cmd: list[str], *, delay: float | None = None, after: int = 0, until=None, ckpt: Path | None = None,
+def _watch(cmd: list[str], *, delay: float | None = None, after: int = 0, until=None, watch: Sequence[Path] = (),
            env: dict | None = None, timeout: float = 900.0) -> dict:
-    """Run ``cmd``; SIGKILL it ``delay`` s after the ``after``-th publication of ``ckpt`` (0: the
-    start), or as soon as ``until()``. Returns whether it was killed, when, and when each
-    checkpoint was published (a new inode of ``ckpt``: every publish is a rename or link)."""
+    """Run ``cmd``; SIGKILL it ``delay`` s after the ``after``-th publication of one of the files
+    ``watch`` (0: the start), or as soon as ``until()``. Returns whether it was killed, when, and
+    when each publication happened (a new inode of the file: every publish is a rename or link)."""
     t0 = time.perf_counter()
     p = subprocess.Popen(cmd, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True,
                          env=None if env is None else {**os.environ, **env})
     published: list[float] = []
-    ino = None
+    ino: dict[Path, tuple] = {}
     killed = False
     while p.poll() is None:
         now = time.perf_counter() - t0
-        if ckpt is not None:
+        for w in watch:
             try:
-                st = ckpt.stat()
-                if (st.st_ino, st.st_mtime_ns) != ino:
-                    ino = (st.st_ino, st.st_mtime_ns)
+                st = w.stat()
+                if (st.st_ino, st.st_mtime_ns) != ino.get(w):
+                    ino[w] = (st.st_ino, st.st_mtime_ns)
                     published.append(now)
             except FileNotFoundError:
                 pass
@@ -102,11 +104,11 @@ def _watch(cmd: list[str], *, delay: float | None = None, after: int = 0, until=
     return {"killed": killed, "at_s": time.perf_counter() - t0, "published_s": published}
 
 
-def weights_sha(model_pt: Path) -> str:
+def weights_sha(model_pt: Path, expect_model: str = "gru") -> str:
     """sha256 over the kept state dict's names and tensor bytes, loaded by surgkit's loader."""
     from surgkit.models import checkpoint as ckpt
 
-    sd = ckpt.load(model_pt, expect_model="gru")["state_dict"]
+    sd = ckpt.load(model_pt, expect_model=expect_model)["state_dict"]
     h = hashlib.sha256()
     for k in sorted(sd):
         h.update(k.encode())
@@ -133,7 +135,15 @@ def snapshot(folder: Path) -> dict:
 
 
 class Bench:
-    """The reference run and the checks every trial makes against it."""
+    """The reference run and the checks every trial makes against it.
+
+    A subclass for another trainer (:mod:`surgkit.bench.kill_gesture`) sets ``WRITES`` (the
+    outputs whose temporary files the mid-write kills stop in) and ``WHOLE``, and overrides
+    ``__init__`` (the reference, ``published_s`` and ``n_writes``), ``train_cmd``, ``watched``,
+    ``evaluate``, ``after_kill``, ``resume_matches``, ``paused_ok`` and ``phases``."""
+
+    WRITES: tuple[str, ...] = ("model.pt",)
+    WHOLE: tuple[str, ...] = ("checkpoint_loads", "curves_whole")  # the after_kill checks a trial needs
 
     def __init__(self, sk: str, work: Path):
         self.sk, self.work = sk, work / "gru"
@@ -142,8 +152,8 @@ class Bench:
         self.data = self.work / "cam.h5"
         _watch([sk, "synth", "camera", "-o", str(self.data), *DATA])
         self.ref = self.work / "ref"
-        r = _watch(self.train_cmd(self.ref), ckpt=self.ref / "model.pt")
-        self.duration_s, self.published_s = r["at_s"], r["published_s"]
+        r = _watch(self.train_cmd(self.ref), watch=self.watched(self.ref))
+        self.duration_s, self.published_s, self.n_writes = r["at_s"], r["published_s"], EPOCHS
         if len(self.published_s) != EPOCHS:
             raise RuntimeError(f"the reference run published {len(self.published_s)} checkpoints, not {EPOCHS}")
         self.sha = weights_sha(self.ref / "model.pt")
@@ -153,6 +163,10 @@ class Bench:
 
     def train_cmd(self, out: Path, *extra: str) -> list[str]:
         return [self.sk, "train", "gru", "--data", str(self.data), "--out", str(out), *GRU, *extra]
+
+    def watched(self, out: Path) -> list[Path]:
+        """The files whose publications anchor the random kills."""
+        return [out / "model.pt"]
 
     def evaluate(self, run: Path, name: str) -> tuple[dict, str]:
         js = self.work / "eval" / f"{name}.json"
@@ -197,20 +211,32 @@ class Bench:
         out = self.work / name
         shutil.rmtree(out, ignore_errors=True)
         if pause_at is None:
-            r = _watch(self.train_cmd(out), delay=delay, after=after, ckpt=out / "model.pt")
+            r = _watch(self.train_cmd(out), delay=delay, after=after, watch=self.watched(out))
         else:
             mark = self.work / f"{name}.paused"
             mark.unlink(missing_ok=True)
             r = _watch([sys.executable, "-c", PAUSE, *self.train_cmd(out)], until=mark.exists,
-                       env={"PAUSE_AT": str(pause_at), "PAUSE_MARK": str(mark), "OMP_NUM_THREADS": "1"})
+                       env={"PAUSE_AT": str(pause_at), "PAUSE_MARK": str(mark), "PAUSE_NAMES": ",".join(self.WRITES),
+                            "OMP_NUM_THREADS": "1"})
             mark.unlink(missing_ok=True)
         row = {"killed": r["killed"], "at_s": round(r["at_s"], 2), "after_checkpoint": None if pause_at else after,
                "delay_s": None if delay is None else round(delay, 2), **self.after_kill(out)}
         row.update(self.resume_matches(out, name))
-        row["ok"] = row["checkpoint_loads"] and row["curves_whole"] and row["resumed_ok"]
-        if pause_at is not None:  # the previous checkpoint is whole, the new one unpublished
-            row["ok"] = row["ok"] and row["killed"] and row["in_checkpoint_write"] and row["epochs_saved"] == pause_at - 1
+        row["ok"] = all(row[k] for k in self.WHOLE) and row["resumed_ok"]
+        if pause_at is not None:
+            row["ok"] = row["ok"] and row["killed"] and row["in_checkpoint_write"] and self.paused_ok(row, pause_at)
         return row
+
+    def paused_ok(self, row: dict, k: int) -> bool:
+        """Killed inside the k-th write: the previous checkpoint is whole, the new one unpublished."""
+        return row["epochs_saved"] == k - 1
+
+    def phases(self, killed: list[dict]) -> dict:
+        """How many random kills landed in each phase of the run."""
+        return {"before_first_checkpoint": sum(r["epochs_saved"] == 0 for r in killed),
+                "mid_training": sum(0 < r["epochs_saved"] < EPOCHS for r in killed),
+                "after_last_checkpoint": sum(r["epochs_saved"] == EPOCHS for r in killed),
+                "in_checkpoint_write": sum(r["in_checkpoint_write"] for r in killed)}
 
     def finished(self) -> dict:
         before = snapshot(self.ref)
@@ -227,30 +253,28 @@ class Bench:
         return {**row, "ok": row["resumed_ok"]}
 
 
-def run(sk: str, work: Path, trials: int, rng, log=lambda m: print(m, file=sys.stderr)) -> dict:
-    """The reference, ``trials`` random kills, one kill inside each epoch's checkpoint write, and the
-    finished-run and no-checkpoint resumes; ``ok`` counts the cases that passed of ``trials`` in all."""
-    b = Bench(sk, work)
-    gaps = np.diff([0.0, *b.published_s])  # start -> checkpoint 1, checkpoint k -> k + 1
+def run(sk: str, work: Path, trials: int, rng, log=lambda m: print(m, file=sys.stderr), bench=Bench,
+        name: str = "train_gru") -> dict:
+    """The reference, ``trials`` random kills, one kill inside each of the ``n_writes`` writes, and
+    the finished-run and no-checkpoint resumes; ``ok`` counts the cases that passed of ``trials`` in all."""
+    b = bench(sk, work)
+    n = len(b.published_s)
+    gaps = np.diff([0.0, *b.published_s])  # start -> publication 1, publication k -> k + 1
     rows = []
     for i in range(trials):
-        after = int(rng.integers(0, EPOCHS))
+        after = int(rng.integers(0, n))
         rows.append(b.trial(f"t{i}", after=after, delay=float(rng.uniform(0, 0.9 * gaps[after]))))
-        log(f"train_gru {i + 1}/{trials}: {rows[-1]}")
+        log(f"{name} {i + 1}/{trials}: {rows[-1]}")
     writes = []
-    for k in range(1, EPOCHS + 1):
+    for k in range(1, b.n_writes + 1):
         writes.append(b.trial(f"w{k}", pause_at=k))
-        log(f"train_gru mid-checkpoint-write {k}/{EPOCHS}: {writes[-1]}")
+        log(f"{name} mid-write {k}/{b.n_writes}: {writes[-1]}")
     fin, empty = b.finished(), b.no_checkpoint()
-    log(f"train_gru finished run: {fin}; no checkpoint: {empty}")
+    log(f"{name} finished run: {fin}; no checkpoint: {empty}")
     killed = [r for r in rows if r["killed"]]
     return {"uninterrupted_s": round(b.duration_s, 1), "checkpoints_s": [round(t, 1) for t in b.published_s],
             "weights_sha256": b.sha,
-            "random": {"trials": len(rows), "killed": len(killed),
-                       "before_first_checkpoint": sum(r["epochs_saved"] == 0 for r in killed),
-                       "mid_training": sum(0 < r["epochs_saved"] < EPOCHS for r in killed),
-                       "after_last_checkpoint": sum(r["epochs_saved"] == EPOCHS for r in killed),
-                       "in_checkpoint_write": sum(r["in_checkpoint_write"] for r in killed),
+            "random": {"trials": len(rows), "killed": len(killed), **b.phases(killed),
                        "ok": sum(r["ok"] for r in rows), "rows": rows},
             "mid_checkpoint_write": {"trials": len(writes), "ok": sum(r["ok"] for r in writes), "rows": writes},
             "finished_run": fin, "no_checkpoint": empty,

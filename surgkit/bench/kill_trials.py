@@ -1,18 +1,18 @@
-"""``kill -9`` at random moments during ``ingest``, ``data split`` and ``train gesture``.
+"""``kill -9`` at random moments during ``ingest``, ``data split``, ``train gesture`` and ``train gru``.
 
-Each trial starts the command, sends SIGKILL after a random delay drawn uniformly over the first
-80 % of the command's measured duration (on a loaded machine a run may still finish first; such a
-trial counts as not killed), and checks what is left:
+An ``ingest`` or ``data split`` trial starts the command, sends SIGKILL after a random delay drawn
+uniformly over the first 80 % of the command's measured duration (on a loaded machine a run may
+still finish first; such a trial counts as not killed), and checks what is left:
 
 * ``ingest grace``: the output is absent or exactly the uninterrupted output (every stream);
   rerunning it gives that output and leaves no temporary or lock file;
 * ``data split``: the file is byte-identical to before, or holds the new splits and otherwise
   the same episodes (never partial); it always opens;
-* ``train gesture``: every checkpoint present loads; ``--resume`` reaches final weights whose
-  sha256 equals the uninterrupted run's, with no temporary file left;
-* ``train gru``: the same, plus ``eval`` equal apart from paths and timings, a kill inside each
-  epoch's checkpoint write, a finished run and an empty run folder resumed
-  (:mod:`surgkit.bench.kill_gru`).
+* ``train gesture`` and ``train gru``: kills timed by the run's own progress and kills inside
+  each checkpoint write; every checkpoint present loads, and ``--resume`` reaches final weights
+  whose sha256 equals the uninterrupted run's, the same curves and ``eval`` figures apart from
+  paths and timings, with no temporary or lock file left; a finished run and an empty run folder
+  resumed (:mod:`surgkit.bench.kill_gesture`, :mod:`surgkit.bench.kill_gru`).
 
 A count of 0 skips that command (and its reference run).
 
@@ -22,7 +22,6 @@ A count of 0 skips that command (and its reference run).
 from __future__ import annotations
 
 import argparse
-import hashlib
 import json
 import shutil
 import signal
@@ -33,8 +32,7 @@ from pathlib import Path
 
 import numpy as np
 
-GESTURE = ["--fold", "louo:2", "--arm", "left", "--seed", "3", "--batch-size", "256", "--es-patience", "50",
-           "--stride", "2", "--threads", "1", "--epochs", "3"]
+from surgkit.bench.kill_gru import leftovers as _leftovers
 
 
 def _run(cmd: list[str], delay: float | None) -> tuple[bool, float]:
@@ -50,21 +48,6 @@ def _run(cmd: list[str], delay: float | None) -> tuple[bool, float]:
         p.send_signal(signal.SIGKILL)
         p.wait()
         return True, time.perf_counter() - t0
-
-
-def _leftovers(folder: Path) -> list[str]:
-    return sorted(str(p.relative_to(folder)) for p in folder.rglob("*") if p.name.endswith((".tmp", ".lock")))
-
-
-def weights_sha(model_pt: Path) -> str:
-    import torch
-
-    sd = torch.load(model_pt, weights_only=True)["state_dict"]
-    h = hashlib.sha256()
-    for k in sorted(sd):
-        h.update(k.encode())
-        h.update(sd[k].cpu().contiguous().numpy().tobytes())
-    return h.hexdigest()
 
 
 def trial_ingest(sk: str, work: Path, csv: Path, ref: dict, dur: float, rng) -> dict:
@@ -103,29 +86,6 @@ def trial_split(sk: str, work: Path, src: Path, dur: float, rng) -> dict:
             "ok": state in ("unchanged", "split")}
 
 
-def trial_train(sk: str, work: Path, data: Path, want: str, dur: float, rng, i: int) -> dict:
-    import torch
-
-    out = work / "train" / f"t{i}"
-    shutil.rmtree(out, ignore_errors=True)
-    killed, at = _run([sk, "train", "gesture", "--data", str(data), "--out", str(out), *GESTURE],
-                      rng.uniform(0, 0.8 * dur))
-    loads = True
-    for p in out.rglob("*.pt") if out.exists() else []:
-        try:
-            torch.load(p, weights_only=True)
-        except Exception:
-            loads = False
-    d = out / "louo_2" / "left"
-    epochs = int(torch.load(d / "last.pt", weights_only=True)["train_state"]["epoch"]) if (d / "last.pt").exists() \
-        else 0
-    left = _leftovers(out) if out.exists() else []
-    _run([sk, "train", "gesture", "--data", str(data), "--out", str(out), *GESTURE, "--resume"], None)
-    equal = weights_sha(d / "model.pt") == want
-    return {"killed": killed, "at_s": round(at, 2), "epochs_saved": epochs, "checkpoints_load": loads,
-            "left_by_kill": left, "resumed_weights_equal": equal, "ok": loads and equal and not _leftovers(out)}
-
-
 def _without_rows(v):
     """The report without its per-trial rows (the summary printed on stdout)."""
     return {k: _without_rows(x) for k, x in v.items() if k != "rows"} if isinstance(v, dict) else v
@@ -134,7 +94,7 @@ def _without_rows(v):
 def main(argv: list[str] | None = None) -> dict:
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("--trials", type=int, default=20, help="trials of ingest and of data split")
-    ap.add_argument("--train-trials", type=int, default=20, help="trials of train gesture")
+    ap.add_argument("--train-trials", type=int, default=20, help="random-kill trials of train gesture")
     ap.add_argument("--gru-trials", type=int, default=20, help="random-kill trials of train gru")
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--work", type=Path, default=Path("data/kill_trials"))
@@ -155,7 +115,7 @@ def main(argv: list[str] | None = None) -> dict:
         _, t_ingest = _run([sk, "ingest", "grace", str(csv), "-o", str(work / "ref.h5")], None)
         ref = streams_of(work / "ref.h5")
         todo += [("ingest", a.trials, lambda i: trial_ingest(sk, work, csv, ref, t_ingest, rng))]
-    if a.trials or a.train_trials:
+    if a.trials:
         data = work / "syn.h5"
         # through the CLI: the bench layer does not import a system
         _run([sk, "synth", "suturing", "-o", str(data), "--users", "3", "--trials", "1", "--seed", "1", "--stitches",
@@ -167,11 +127,6 @@ def main(argv: list[str] | None = None) -> dict:
         shutil.copy(data, work / "split_src.h5")
         todo += [("data_split", a.trials, lambda i: trial_split(sk, work, work / "split_src.h5", t_split, rng))]
         rep["uninterrupted_s"].update(ingest=round(t_ingest, 1), split=round(t_split, 1))
-    if a.train_trials:
-        _, t_train = _run([sk, "train", "gesture", "--data", str(data), "--out", str(work / "full"), *GESTURE], None)
-        want = weights_sha(work / "full" / "louo_2" / "left" / "model.pt")
-        todo += [("train_gesture", a.train_trials, lambda i: trial_train(sk, work, data, want, t_train, rng, i))]
-        rep["uninterrupted_s"]["train"] = round(t_train, 1)
     for name, n, fn in todo:
         rows = []
         for i in range(n):
@@ -179,9 +134,12 @@ def main(argv: list[str] | None = None) -> dict:
             print(f"{name} {i + 1}/{n}: {rows[-1]}", file=sys.stderr)
         rep[name] = {"trials": len(rows), "killed": sum(r["killed"] for r in rows), "ok": sum(r["ok"] for r in rows),
                      "rows": rows}
-    if a.gru_trials:
-        from surgkit.bench import kill_gru
+    from surgkit.bench import kill_gesture, kill_gru
 
+    if a.train_trials:
+        rep["train_gesture"] = kill_gru.run(sk, work, a.train_trials, rng, bench=kill_gesture.Bench,
+                                            name="train_gesture")
+    if a.gru_trials:
         rep["train_gru"] = kill_gru.run(sk, work, a.gru_trials, rng)
     text = json.dumps(rep, indent=2)
     print(json.dumps(_without_rows(rep), indent=2))
