@@ -94,7 +94,7 @@ class Bench(K.Bench):
         K._watch([self.sk, "eval", "--metric", "f1", "--checkpoint", str(run), "--data", str(self.data),
                   "--json-out", str(js), "--force"])
         res = json.loads(js.read_text())
-        png = hashlib.sha256((js.parent / res["confusion_png"]).read_bytes()).hexdigest()
+        png = hashlib.sha256(Path(res["confusion_png"]).read_bytes()).hexdigest()
         return {k: v for k, v in res.items() if k not in EVAL_VOLATILE}, png
 
     def after_kill(self, out: Path) -> dict:
