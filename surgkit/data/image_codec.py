@@ -54,6 +54,8 @@ def imdecode(buf: np.ndarray, flags: int) -> np.ndarray | None:
     try:
         os.dup2(null, 2)
         return cv2.imdecode(buf, flags)
+    except cv2.error:  # e.g. a header declaring a width above OpenCV's limit: not decodable either
+        return None
     finally:
         os.dup2(saved, 2)
         os.close(saved)

@@ -180,6 +180,8 @@ def load_map(path: str | Path) -> CsvMap:
     attrs = ep.get("attrs", {})
     if not isinstance(attrs, dict):
         raise SurgkitError("expected a table of attributes", path=p, field="episode.attrs")
+    if "" in attrs:  # HDF5 has no attribute without a name
+        raise SurgkitError("an attribute needs a name", path=p, field="episode.attrs")
     m.attrs = dict(attrs)
 
     streams = raw.get("streams", {})

@@ -88,6 +88,10 @@ def read_depth(path: Path, hw: tuple[int, int], allow_nan: bool) -> np.ndarray:
         if not isinstance(d, np.ndarray) or d.dtype.kind not in "fiu":
             raise SurgkitError(f"depth array must hold real numbers (m), got {getattr(d, 'dtype', type(d).__name__)}",
                                path=path, field="dtype")
+        big = np.abs(d.astype(np.float64)) > np.finfo(np.float32).max  # would become inf as float32
+        if big.any():
+            i = np.unravel_index(int(np.argmax(big)), d.shape)
+            raise SurgkitError(f"depth {float(d[i]):g} m is out of range", path=path, field=f"index {tuple(map(int, i))}")
         d = np.asarray(d, dtype=np.float32)
         if d.ndim == 3 and d.shape[2] == 1:
             d = d[:, :, 0]
