@@ -178,6 +178,8 @@ def read_voc(ann_dir: Path, files: list[Path], sizes: list[tuple[int, int]], cla
                                "need neither", path=x) from None
         except ET.ParseError as e:
             raise SurgkitError(f"not valid XML ({e})", path=x) from None
+        except LookupError as e:  # <?xml encoding="..."?> naming an encoding Python does not have
+            raise SurgkitError(f"not valid XML ({e})", path=x, field="encoding") from None
         k = by_stem.get(x.stem)
         if k is None:
             fn = root.findtext("filename")
