@@ -7,6 +7,8 @@ from __future__ import annotations
 
 from pathlib import Path
 
+import numpy as np
+
 import pytest
 
 pytest.importorskip("hypothesis")
@@ -105,3 +107,84 @@ def test_leftover_modified_and_timeout_are_failures(case_dirs, monkeypatch):
     monkeypatch.setattr(grace, "ingest_grace", touch_input)
     outcome, detail = F.run_case(case, d, tmp)
     assert outcome == "modified" and "user1_1.csv" in detail
+
+
+# -- inputs the fuzzer found, each now one line and exit 2 ------------------------------------
+
+def _images(d: Path) -> Path:
+    from surgkit.bench.fuzz_media import IMAGES, _image_bytes
+
+    folder = d / "images"
+    folder.mkdir()
+    for stem, b in _image_bytes().items():
+        (folder / f"{stem}{IMAGES[stem][2]}").write_bytes(b)
+    return folder
+
+
+def _coco(d: Path, doc: str) -> list[str]:
+    (d / "a.json").write_text(doc)
+    return ["ingest", "images", str(_images(d)), "--labels", "coco", "--ann", str(d / "a.json"), "-o", str(d / "o.h5")]
+
+
+def _voc(d: Path, xml: str) -> list[str]:
+    folder = _images(d)
+    (d / "ann").mkdir()
+    (d / "ann" / "a_small.xml").write_bytes(xml.encode())
+    return ["ingest", "images", str(folder), "--labels", "voc", "--ann", str(d / "ann"), "-o", str(d / "o.h5")]
+
+
+def _csv_map(d: Path, toml: str) -> list[str]:
+    (d / "opA_1.csv").write_text("t,x\n0,1\n1,2\n")
+    (d / "m.toml").write_text(toml)
+    return ["ingest", "csv", str(d / "opA_1.csv"), "--map", str(d / "m.toml"), "-o", str(d / "o.h5")]
+
+
+def _dvrk(d: Path, stamp: str) -> list[str]:
+    p = d / "rec__PSM1_measured_cp.csv"
+    p.write_text("stamp_s,x,y,z,qx,qy,qz,qw\n" + "".join(f"{stamp},0,0,0,0,0,0,1\n" for _ in range(3)))
+    return ["ingest", "dvrk-csv", str(p), "-o", str(d / "o.h5")]
+
+
+FOUND = {
+    "coco entry not an object": lambda d: _coco(d, '{"images": [], "annotations": [], "categories": [true]}'),
+    "coco bbox of lists": lambda d: _coco(d, '{"images": [{"id": 1, "file_name": "a_small.png"}], "categories": '
+                                             '[{"id": 1, "name": "t"}], "annotations": [{"image_id": 1, '
+                                             '"category_id": 1, "bbox": [[1], 2, 3, 4]}]}'),
+    "coco id a list": lambda d: _coco(d, '{"images": [], "categories": [{"id": [1], "name": "t"}], "annotations": []}'),
+    "voc unknown encoding": lambda d: _voc(d, '<?xml version="1.0" encoding="hatin-1"?><annotation/>'),
+    "csv map pattern not text": lambda d: _csv_map(d, '[time]\nrate_hz = 10\n[episode]\nname_pattern = 5\n'
+                                                      '[streams.x]\ncolumn = "x"\nunit = "m"\n'),
+    "csv map key with a line break": lambda d: _csv_map(d, '[time]\nrate_hz = 10\n"a\\nb" = 1\n'),
+    "dvrk stamp beyond int64 ns": lambda d: _dvrk(d, "1" * 30),
+    "dvrk stamp 1e300": lambda d: _dvrk(d, "1e300"),
+}
+
+
+@pytest.mark.parametrize("name", list(FOUND))
+def test_found_inputs_are_one_line_errors(case_dirs, name):
+    d, tmp = case_dirs
+    argv = FOUND[name](d)
+    outcome, detail = F.run_case(FI.Case(argv, out=d / "o.h5"), d, tmp)
+    assert outcome == "error", detail
+
+
+def test_validate_info_frames_on_wrong_layout(case_dirs):
+    import h5py
+
+    from surgkit.bench.fuzz_media import _h5_bytes
+
+    d, tmp = case_dirs
+    p = d / "f.h5"
+    p.write_bytes(_h5_bytes(True))
+    with h5py.File(p, "r+") as h5:
+        del h5["episodes/ep1/labels"]
+        h5["episodes/ep1/labels"] = np.zeros(3)  # a dataset where a group belongs
+        del h5["episodes/ep1/time_s"]
+        h5["episodes/ep1/time_s"] = b"abc"  # a scalar where an array belongs
+        del h5["mask"]
+        h5["mask"] = 1
+    assert F.run_case(FI.Case(["data", "validate", str(p)]), d, tmp)[0] in ("invalid", "error")
+    assert F.run_case(FI.Case(["data", "info", str(p), "--json"]), d, tmp)[0] == "error"
+    outcome, _ = F.run_case(FI.Case(["data", "frames", str(p), "--episode", "ep1", "--index", "0", "-o",
+                                     str(d / "fr")], out_dir=d / "fr"), d, tmp)
+    assert outcome in ("ok", "error")
