@@ -98,7 +98,12 @@ def stream_fps(s, where: Any) -> float:
 
 def frame_digest(frame) -> bytes:
     """Digest of a decoded frame's pixels in its native format (bit-equality checks)."""
-    return hashlib.blake2b(np.ascontiguousarray(frame.to_ndarray()).tobytes(), digest_size=16).digest()
+    try:
+        px = frame.to_ndarray()
+    except (AssertionError, ValueError) as e:  # e.g. a damaged stream's odd width for a 4:2:0 format
+        raise SurgkitError(f"a decoded {frame.width}x{frame.height} {frame.format.name} frame cannot be read as "
+                           f"pixels ({e})", field="video") from None
+    return hashlib.blake2b(np.ascontiguousarray(px).tobytes(), digest_size=16).digest()
 
 
 @dataclass

@@ -231,6 +231,8 @@ def read_keypoints(ann: Path, files: list[Path], sizes: list[tuple[int, int]], a
         x, y, v = xyv[r]
         if not (np.isfinite(x) and np.isfinite(y) and np.isfinite(v)):
             x, y, v = 0.0, 0.0, 0.0  # allowed NaN: keypoint not labelled
+        if max(abs(x), abs(y)) > np.finfo(np.float32).max:  # stored as float32 px, even when not visible
+            raise SurgkitError(f"keypoint ({x:g}, {y:g}) is out of range", path=ann, field=f"row {r + 1}")
         vis = int(v) if coco_vis else (2 if v > 0 else 0)
         h, w = sizes[k]
         if vis > 0 and not (0 <= x <= w and 0 <= y <= h):

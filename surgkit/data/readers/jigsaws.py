@@ -76,6 +76,8 @@ def read_meta(path: Path) -> dict[str, dict]:
     out: dict[str, dict] = {}
     text = path.read_text(encoding="utf-8", errors="replace")
     for lineno, line in enumerate(text.splitlines(), 1):
+        if "\x00" in line:  # HDF5 strings cannot hold it, and no meta file has one
+            raise SurgkitError("holds a NUL character", path=path, field=f"line {lineno}")
         parts = line.split()
         if not parts:
             continue
