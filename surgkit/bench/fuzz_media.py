@@ -140,7 +140,9 @@ def _voc_xml(data, stem: str, objs: list, hit: bool) -> str:
             elif op == "drop" and parent is not None:
                 parent.remove(node)
             elif op == "dup" and parent is not None:
-                parent.append(ET.fromstring(ET.tostring(node)))
+                import copy
+
+                parent.append(copy.deepcopy(node))
             elif op == "rename":
                 node.tag = data.draw(st.sampled_from(["object", "name", "bndbox", "xmin", "x", "filename"]))
             elif op == "child":
