@@ -22,6 +22,8 @@ from surgkit.data.h5io import layout_errors
 def _read(ds: h5py.Dataset, path: Path, fld: str) -> np.ndarray:
     if not isinstance(ds, h5py.Dataset):
         raise SurgkitError(f"is a {type(ds).__name__}, expected a dataset", path=path, field=fld)
+    if ds.dtype.kind == "c":  # no surgkit dataset is complex; its min/max and casts would be wrong
+        raise SurgkitError(f"holds complex numbers ({ds.dtype}); surgkit stores real ones", path=path, field=fld)
     try:
         return np.asarray(ds[()])  # a scalar dataset reads as a Python scalar or bytes
     except (OSError, ValueError, TypeError) as e:
