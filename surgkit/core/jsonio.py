@@ -27,4 +27,6 @@ def _json_default(o: Any) -> Any:
         return o.tolist()
     if isinstance(o, Path):
         return str(o)
+    if isinstance(o, bytes):  # an HDF5 string attribute stored as bytes (data info of any file)
+        return o.decode(errors="replace")
     raise TypeError(f"not JSON serialisable: {type(o)}")

@@ -28,12 +28,12 @@ import numpy as np
 from surgkit.core.errors import SurgkitError
 
 MAX_SOFT_DEPTH = 16
-# A dataset declaring more than this many times the file's size (and over 1 GiB) is refused before it
+# A dataset declaring more than this many times the file's size (and over 64 MiB) is refused before it
 # is read: gzip of constant data reaches ~1000x, so such a dataset is mostly unwritten chunks (fill
 # values), and reading it would allocate and fill gigabytes for nothing (a file of 20 kB declaring
 # 10**9 frames).
 MAX_EXPANSION = 1000
-MIN_REFUSED_BYTES = 1 << 30
+MIN_REFUSED_BYTES = 64 << 20  # data info reads a stream as float64: 8x its bytes
 _CHECKED: set[tuple] = set()
 
 

@@ -86,6 +86,8 @@ def read_meta(path: Path) -> dict[str, dict]:
                                path=path, field=f"line {lineno}")
         try:
             scores = [int(v) for v in parts[2:]]
+            if any(abs(v) >= 2 ** 31 for v in scores):  # an HDF5 attribute holds a 32/64-bit integer
+                raise ValueError
         except ValueError:
             raise SurgkitError(f"GRS scores must be integers, got {parts[2:]}", path=path,
                                field=f"line {lineno}") from None
