@@ -46,7 +46,7 @@ bench-kill: venv
 FUZZ_EXAMPLES ?= 10000
 FUZZ_JOBS ?= 1
 fuzz: venv
-	nice -n 10 $(PY) -m surgkit.bench.fuzz --examples $(FUZZ_EXAMPLES) --jobs $(FUZZ_JOBS) --json-out data/fuzz.json --keep data/fuzz_failures
+	PYTHONPATH=tests nice -n 10 $(PY) -m fuzzing.fuzz --examples $(FUZZ_EXAMPLES) --jobs $(FUZZ_JOBS) --json-out data/fuzz.json --keep data/fuzz_failures
 
 ## bench-ddp (docs/SCALE.md): every torch trainer on 1 process and under `torchrun --nproc-per-node 2` (same global
 ## batch): throughput ratio, final scores, weight difference; `sim camera --workers 2` JSON vs --workers 1

@@ -13,8 +13,8 @@ import pytest
 
 pytest.importorskip("hypothesis")
 
-from surgkit.bench import fuzz as F  # noqa: E402
-from surgkit.bench import fuzz_inputs as FI  # noqa: E402
+from fuzzing import fuzz as F  # noqa: E402
+from fuzzing import fuzz_inputs as FI  # noqa: E402
 
 EXAMPLES = 40
 
@@ -112,7 +112,7 @@ def test_leftover_modified_and_timeout_are_failures(case_dirs, monkeypatch):
 # -- inputs the fuzzer found, each now one line and exit 2 ------------------------------------
 
 def _images(d: Path) -> Path:
-    from surgkit.bench.fuzz_media import IMAGES, _image_bytes
+    from fuzzing.fuzz_media import IMAGES, _image_bytes
 
     folder = d / "images"
     folder.mkdir()
@@ -171,7 +171,7 @@ def test_found_inputs_are_one_line_errors(case_dirs, name):
 def test_validate_info_frames_on_wrong_layout(case_dirs):
     import h5py
 
-    from surgkit.bench.fuzz_media import _h5_bytes
+    from fuzzing.fuzz_media import _h5_bytes
 
     d, tmp = case_dirs
     p = d / "f.h5"

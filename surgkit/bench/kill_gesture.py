@@ -54,9 +54,9 @@ class Bench(K.Bench):
         shutil.rmtree(self.work, ignore_errors=True)
         self.work.mkdir(parents=True)
         self.data = self.work / "syn.h5"
-        K._watch([sk, "synth", "suturing", "-o", str(self.data), *SYNTH])
+        K.watch([sk, "synth", "suturing", "-o", str(self.data), *SYNTH])
         self.ref = self.work / "ref"
-        r = K._watch(self.train_cmd(self.ref), watch=self.watched(self.ref))
+        r = K.watch(self.train_cmd(self.ref), watch=self.watched(self.ref))
         self.duration_s, self.published_s, self.n_writes = r["at_s"], r["published_s"], len(self.ORDER)
         want = len(MODELS) * (EPOCHS + 1) + 1  # each epoch's last.pt and the model.pt of each model, the manifest
         if len(self.published_s) != want:
@@ -91,7 +91,7 @@ class Bench(K.Bench):
     def evaluate(self, run: Path, name: str) -> tuple[dict, str]:
         js = self.work / "eval" / f"{name}.json"
         js.parent.mkdir(exist_ok=True)
-        K._watch([self.sk, "eval", "--metric", "f1", "--checkpoint", str(run), "--data", str(self.data),
+        K.watch([self.sk, "eval", "--metric", "f1", "--checkpoint", str(run), "--data", str(self.data),
                   "--json-out", str(js), "--force"])
         res = json.loads(js.read_text())
         png = hashlib.sha256(Path(res["confusion_png"]).read_bytes()).hexdigest()
@@ -130,7 +130,7 @@ class Bench(K.Bench):
         return row
 
     def resume_matches(self, out: Path, name: str) -> dict:
-        K._watch(self.train_cmd(out, "--resume"))
+        K.watch(self.train_cmd(out, "--resume"))
         ev, png = self.evaluate(out, name)
         got = self.result(out)
         row = {"weights_equal": got["weights"] == self.sha, "curves_equal": got["curves"] == self.outputs["curves"],

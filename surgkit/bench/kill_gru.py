@@ -69,7 +69,7 @@ runpy.run_path(sys.argv[0], run_name="__main__")
 """
 
 
-def _watch(cmd: list[str], *, delay: float | None = None, after: int = 0, until=None, watch: Sequence[Path] = (),
+def watch(cmd: list[str], *, delay: float | None = None, after: int = 0, until=None, watch: Sequence[Path] = (),
            env: dict | None = None, timeout: float = 900.0) -> dict:
     """Run ``cmd``; SIGKILL it ``delay`` s after the ``after``-th publication of one of the files
     ``watch`` (0: the start), or as soon as ``until()``. Returns whether it was killed, when, and
@@ -150,9 +150,9 @@ class Bench:
         shutil.rmtree(self.work, ignore_errors=True)
         self.work.mkdir(parents=True)
         self.data = self.work / "cam.h5"
-        _watch([sk, "synth", "camera", "-o", str(self.data), *DATA])
+        watch([sk, "synth", "camera", "-o", str(self.data), *DATA])
         self.ref = self.work / "ref"
-        r = _watch(self.train_cmd(self.ref), watch=self.watched(self.ref))
+        r = watch(self.train_cmd(self.ref), watch=self.watched(self.ref))
         self.duration_s, self.published_s, self.n_writes = r["at_s"], r["published_s"], EPOCHS
         if len(self.published_s) != EPOCHS:
             raise RuntimeError(f"the reference run published {len(self.published_s)} checkpoints, not {EPOCHS}")
@@ -171,7 +171,7 @@ class Bench:
     def evaluate(self, run: Path, name: str) -> tuple[dict, str]:
         js = self.work / "eval" / f"{name}.json"
         js.parent.mkdir(exist_ok=True)
-        _watch([self.sk, "eval", "--metric", "euclid", "--checkpoint", str(run), "--data", str(self.data),
+        watch([self.sk, "eval", "--metric", "euclid", "--checkpoint", str(run), "--data", str(self.data),
                 "--split", "gru/test", "--json-out", str(js), "--force"])
         res = json.loads(js.read_text())
         png = hashlib.sha256(Path(res["histogram_png"]).read_bytes()).hexdigest()
@@ -198,7 +198,7 @@ class Bench:
 
     def resume_matches(self, out: Path, name: str) -> dict:
         """``--resume`` to the end, then compare with the reference."""
-        _watch(self.train_cmd(out, "--resume"))
+        watch(self.train_cmd(out, "--resume"))
         ev, png = self.evaluate(out, name)
         row = {"weights_equal": weights_sha(out / "model.pt") == self.sha, "curves_equal": curves(out) == self.curves,
                "loss_png_equal": (out / "loss.png").read_bytes() == self.png, "eval_equal": ev == self.eval[0],
@@ -211,11 +211,11 @@ class Bench:
         out = self.work / name
         shutil.rmtree(out, ignore_errors=True)
         if pause_at is None:
-            r = _watch(self.train_cmd(out), delay=delay, after=after, watch=self.watched(out))
+            r = watch(self.train_cmd(out), delay=delay, after=after, watch=self.watched(out))
         else:
             mark = self.work / f"{name}.paused"
             mark.unlink(missing_ok=True)
-            r = _watch([sys.executable, "-c", PAUSE, *self.train_cmd(out)], until=mark.exists,
+            r = watch([sys.executable, "-c", PAUSE, *self.train_cmd(out)], until=mark.exists,
                        env={"PAUSE_AT": str(pause_at), "PAUSE_MARK": str(mark), "PAUSE_NAMES": ",".join(self.WRITES),
                             "OMP_NUM_THREADS": "1"})
             mark.unlink(missing_ok=True)

@@ -1,4 +1,4 @@
-"""Mutations for the reader fuzzer (:mod:`surgkit.bench.fuzz`), drawn from hypothesis strategies.
+"""Mutations for the reader fuzzer (:mod:`fuzzing.fuzz`), drawn from hypothesis strategies.
 
 Each function takes hypothesis' interactive ``data`` object (``st.data()``) and a valid value
 (bytes, a table of cells, a JSON document, an XML tree) and returns a mutated copy, so one

@@ -1,4 +1,4 @@
-"""Fuzz inputs for the image, label, video and surgkit-HDF5 readers (see :mod:`surgkit.bench.fuzz_inputs`)."""
+"""Fuzz inputs for the image, label, video and surgkit-HDF5 readers (see :mod:`fuzzing.fuzz_inputs`)."""
 from __future__ import annotations
 
 import functools
@@ -8,8 +8,8 @@ from pathlib import Path
 import numpy as np
 from hypothesis import strategies as st
 
-from surgkit.bench import fuzz_mutate as M
-from surgkit.bench.fuzz_inputs import Case, _opt
+from fuzzing import fuzz_mutate as M
+from fuzzing.fuzz_inputs import Case, _opt
 
 # stem -> (height, width, extension), small so that a decode costs nothing
 IMAGES = {"a_small": (6, 8, ".png"), "b_tall": (12, 10, ".jpg"), "c_other": (5, 7, ".bmp")}

@@ -3,7 +3,7 @@
 Each builder writes its input into a fresh folder ``d`` and returns a :class:`Case`: the
 ``surgkit`` command line that reads it and the output that command may write.  The valid
 starting points are made the way the readers' own tests make theirs (``tests/test_ingest_*``);
-the mutations come from :mod:`surgkit.bench.fuzz_mutate`.  Image, video, bag and HDF5
+the mutations come from :mod:`fuzzing.fuzz_mutate`.  Image, video, bag and HDF5
 starting files are built once per process and cached as bytes.
 """
 from __future__ import annotations
@@ -17,7 +17,7 @@ from pathlib import Path
 import numpy as np
 from hypothesis import strategies as st
 
-from surgkit.bench import fuzz_mutate as M
+from fuzzing import fuzz_mutate as M
 
 
 @dataclass

@@ -1,7 +1,7 @@
-"""Fuzz every reader through the real CLI: ``python -m surgkit.bench.fuzz`` (``make fuzz``).
+"""Fuzz every reader through the real CLI: ``PYTHONPATH=tests python -m fuzzing.fuzz`` (``make fuzz``).
 
-Each input is built by a hypothesis strategy (:mod:`surgkit.bench.fuzz_inputs`,
-:mod:`surgkit.bench.fuzz_media`) in a fresh folder, then read by the ``surgkit`` command that
+Each input is built by a hypothesis strategy (:mod:`fuzzing.fuzz_inputs`,
+:mod:`fuzzing.fuzz_media`) in a fresh folder, then read by the ``surgkit`` command that
 reads it, run in-process (``run_cli``) with stdout and stderr captured at the file-descriptor
 level, so a C library's message counts too.  Each input gets one outcome:
 
@@ -40,8 +40,8 @@ from collections import Counter
 from pathlib import Path
 from typing import Callable
 
-from surgkit.bench import fuzz_inputs as FI
-from surgkit.bench import fuzz_media as FM
+from fuzzing import fuzz_inputs as FI
+from fuzzing import fuzz_media as FM
 from surgkit.data.h5io import LAYOUT_ERROR
 
 TIMEOUT_S = 20.0
