@@ -72,38 +72,21 @@ def _json_tail(stdout: str) -> dict:
 # --- the trainers -----------------------------------------------------------------------------
 # each: (make data, train args, the model.pt to compare, throughput and score from the run)
 
-def _data_camera(work: Path) -> Path:
-    p = work / "camera.h5"
+SYNTH = {  # the small file each trainer reads: name -> the `synth` command that makes it
+    "camera": ["camera", "--minutes", "2", "--seed", "5", "--episode-seconds", "20"],
+    "suturing": ["suturing", "--users", "3", "--trials", "2", "--stitches", "4", "--seed", "1"],
+    "neck": ["neck", "--seed", "4", "--subjects", "2", "--images", "24"],
+    "drilling": ["drilling", "--seed", "2", "--demos", "4"],
+    "conveyor": ["conveyor", "--seed", "3", "--images", "48"],
+}
+
+
+def _data(work: Path, name: str) -> Path:
+    """``work/<name>.h5``, made by ``surgkit synth`` the first time."""
+    p = work / f"{name}.h5"
     if not p.exists():
-        _run([*PY, "synth", "camera", "-o", str(p), "--minutes", "2", "--seed", "5", "--episode-seconds", "20"])
-    return p
-
-
-def _data_suturing(work: Path) -> Path:
-    p = work / "suturing.h5"
-    if not p.exists():
-        _run([*PY, "synth", "suturing", "-o", str(p), "--users", "3", "--trials", "2", "--stitches", "4", "--seed", "1"])
-    return p
-
-
-def _data_neck(work: Path) -> Path:
-    p = work / "neck.h5"
-    if not p.exists():
-        _run([*PY, "synth", "neck", "-o", str(p), "--seed", "4", "--subjects", "2", "--images", "24"])
-    return p
-
-
-def _data_drilling(work: Path) -> Path:
-    p = work / "drilling.h5"
-    if not p.exists():
-        _run([*PY, "synth", "drilling", "-o", str(p), "--seed", "2", "--demos", "4"])
-    return p
-
-
-def _data_conveyor(work: Path) -> Path:
-    p = work / "conveyor.h5"
-    if not p.exists():
-        _run([*PY, "synth", "conveyor", "-o", str(p), "--seed", "3", "--images", "48"])
+        kind, *args = SYNTH[name]
+        _run([*PY, "synth", kind, "-o", str(p), *args])
     return p
 
 
@@ -119,37 +102,37 @@ def _gesture_score(run: Path, stdout: str) -> tuple[float, float]:
 
 
 TRAINERS: dict[str, dict] = {
-    "gru": {"data": _data_camera, "model": "model.pt", "score": "best valid loss (m^2)", "rate": "windows/s",
+    "gru": {"data": "camera", "model": "model.pt", "score": "best valid loss (m^2)", "rate": "windows/s",
             "args": ["train", "gru", "--epochs", "3", "--batch-size", "16", "--windows-per-epoch", "20000",
                      "--valid-windows", "2000", "--lr", "1e-3", "--seed", "1", "--patience", "50"],
             "read": _camera_score},
-    "dense": {"data": _data_camera, "model": "model.pt", "score": "best valid loss (m^2)", "rate": "windows/s",
+    "dense": {"data": "camera", "model": "model.pt", "score": "best valid loss (m^2)", "rate": "windows/s",
               "args": ["train", "dense", "--epochs", "3", "--batch-size", "64", "--lr", "1e-3", "--seed", "1",
                        "--patience", "50"],
               "read": _camera_score},
-    "gesture": {"data": _data_suturing, "model": "louo_1/left/model.pt", "score": "best val macro F1",
+    "gesture": {"data": "suturing", "model": "louo_1/left/model.pt", "score": "best val macro F1",
                 "rate": "windows/s",
                 "args": ["train", "gesture", "--fold", "louo:1", "--arm", "left", "--epochs", "4", "--batch-size",
                          "128", "--stride", "1", "--es-patience", "50", "--seed", "0"],
                 "read": _gesture_score},
-    "gesture-linear": {"data": _data_suturing, "model": "left/model.pt", "score": "train loss", "rate": None,
+    "gesture-linear": {"data": "suturing", "model": "left/model.pt", "score": "train loss", "rate": None,
                        "args": ["train", "gesture-linear", "--split", "louo:1", "--arm", "left", "--seed", "0"],
                        "read": lambda run, so: (None, float(json.loads((run / "gesture_linear_run.json").read_text())
                                                          ["summary"]["left"]["train_loss"]))},
-    "hnnet": {"data": _data_neck, "model": "model.pt", "score": "final keypoint loss", "rate": None,
+    "hnnet": {"data": "neck", "model": "model.pt", "score": "final keypoint loss", "rate": None,
               "args": ["train", "hnnet", "--region-steps", "20", "--keypoint-steps", "20", "--batch-size", "8",
                        "--seed", "0"],
               "read": lambda run, so: (None, float(_json_tail(so)["final_loss"]["keypoint"]))},
-    "heco": {"data": _data_drilling, "model": "model.pt", "score": "final loss (eq. 8)", "rate": None,
+    "heco": {"data": "drilling", "model": "model.pt", "score": "final loss (eq. 8)", "rate": None,
              "args": ["train", "heco", "--steps", "20", "--seed", "3", "--set", "model.z_dim=4", "--set",
                       "model.hidden=16", "--set", "model.filters=8", "--set", "train.image_batch=16", "--set",
                       "train.seq_batch=4", "--set", "train.log_every=5"],
              "read": lambda run, so: (None, float(_json_tail(so)["final"]["loss"]))},
-    "vae": {"data": _data_drilling, "model": "model.pt", "score": "final loss", "rate": None,
+    "vae": {"data": "drilling", "model": "model.pt", "score": "final loss", "rate": None,
             "args": ["train", "vae", "--steps", "20", "--seed", "3", "--set", "model.z_dim=4", "--set",
                      "model.filters=8", "--set", "train.image_batch=16", "--set", "train.log_every=5"],
             "read": lambda run, so: (None, float(_json_tail(so)["final"]["loss"]))},
-    "detector": {"data": _data_conveyor, "model": "model.pt", "score": "final training loss", "rate": None,
+    "detector": {"data": "conveyor", "model": "model.pt", "score": "final training loss", "rate": None,
                  "args": ["train", "detector", "--epochs", "1", "--batch-size", "8", "--seed", "0"],
                  "read": lambda run, so: (None, float(_json_tail(so)["final_loss"]))},
 }
@@ -157,7 +140,7 @@ TRAINERS: dict[str, dict] = {
 
 def bench_trainer(name: str, work: Path, nproc: int) -> dict:
     t = TRAINERS[name]
-    data = t["data"](work)
+    data = _data(work, t["data"])
     rows = {}
     for n in (1, nproc):
         run = work / f"{name}_n{n}"
@@ -175,7 +158,7 @@ def bench_trainer(name: str, work: Path, nproc: int) -> dict:
 
 
 def bench_sim_workers(work: Path, nproc: int) -> dict:
-    data = _data_camera(work)
+    data = _data(work, "camera")
     outs = {}
     for n in (1, nproc):
         j = work / f"sim_camera_w{n}.json"
