@@ -188,3 +188,15 @@ def test_validate_info_frames_on_wrong_layout(case_dirs):
     outcome, _ = F.run_case(FI.Case(["data", "frames", str(p), "--episode", "ep1", "--index", "0", "-o",
                                      str(d / "fr")], out_dir=d / "fr"), d, tmp)
     assert outcome in ("ok", "error")
+
+
+def test_damaged_data_under_the_layout_net_is_one_error(tmp_path):
+    """h5py raises OSError where HDF5 cannot decode damaged data (an attribute running past the end
+    of the file, found by the fuzzer in `data info --json`): the net makes it one SurgkitError."""
+    from surgkit.core.errors import SurgkitError
+    from surgkit.data.h5io import LAYOUT_ERROR, layout_errors
+
+    with pytest.raises(SurgkitError, match=LAYOUT_ERROR) as e:
+        with layout_errors(tmp_path / "f.h5", lambda: "/episodes/a/streams/x"):
+            raise OSError("Can't synchronously read data (address of object past end of allocation)")
+    assert "\n" not in str(e.value) and "OSError" in str(e.value) and "f.h5" in str(e.value)

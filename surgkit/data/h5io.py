@@ -58,13 +58,14 @@ def layout_errors(path: str | Path, where: Callable[[], str | None] = lambda: No
     file and ``where()`` (the object being read), so a damaged file is an error, never a traceback.
 
     The readers check what they can by name first; this is the net under those checks.  (h5py
-    raises RuntimeError where the HDF5 library finds damaged metadata.)
+    raises RuntimeError where the HDF5 library finds damaged metadata, and OSError where it cannot
+    decode damaged data, such as an attribute whose bytes run past the end of the file.)
     """
     try:
         yield
     except SurgkitError:
         raise
-    except (KeyError, TypeError, AttributeError, ValueError, IndexError, RuntimeError) as e:
+    except (KeyError, TypeError, AttributeError, ValueError, IndexError, RuntimeError, OSError) as e:
         msg = " ".join(str(e).split())[:160]
         raise SurgkitError(f"{LAYOUT_ERROR} ({e.__class__.__name__}: {msg})", path=path, field=where()) from None
 
