@@ -156,17 +156,22 @@ def table_file(data, rows: list[list[str]], sep: str = ",") -> bytes:
 
 # ------------------------------------------------------------------------------------ JSON / TOML
 
+def _nested(data, leaves, depth: int, size: int, key_size: int, max_leaves: int, label: str) -> Any:
+    """A leaf (``depth <= 0``) or a tree of lists and string-keyed tables over ``leaves``."""
+    if depth <= 0:
+        return data.draw(leaves, label="leaf")
+    return data.draw(st.recursive(leaves, lambda kids: st.one_of(st.lists(kids, max_size=size),
+                                                                 st.dictionaries(st.text(max_size=key_size), kids,
+                                                                                 max_size=size)),
+                                  max_leaves=max_leaves), label=label)
+
+
 def json_value(data, depth: int = 2) -> Any:
     """A JSON value of any type (numbers include NaN and infinities, which Python's json writes)."""
     leaves = st.one_of(st.none(), st.booleans(), st.integers(-2 ** 70, 2 ** 70),
                        st.floats(allow_nan=True, allow_infinity=True), st.text(max_size=12),
                        st.sampled_from(TOKENS))
-    if depth <= 0:
-        return data.draw(leaves, label="leaf")
-    return data.draw(st.recursive(leaves, lambda kids: st.one_of(st.lists(kids, max_size=4),
-                                                                 st.dictionaries(st.text(max_size=8), kids,
-                                                                                 max_size=4)),
-                                  max_leaves=8), label="json value")
+    return _nested(data, leaves, depth, 4, 8, 8, "json value")
 
 
 def _paths(doc: Any, here: tuple = ()) -> list[tuple]:
@@ -214,12 +219,7 @@ def toml_value(data, depth: int = 1) -> Any:
     """A value TOML can hold (no null), including nan and inf."""
     leaves = st.one_of(st.booleans(), st.integers(-2 ** 63, 2 ** 63 - 1), st.floats(allow_nan=True, allow_infinity=True),
                        st.text(max_size=12), st.sampled_from(TOKENS))
-    if depth <= 0:
-        return data.draw(leaves, label="leaf")
-    return data.draw(st.recursive(leaves, lambda kids: st.one_of(st.lists(kids, max_size=3),
-                                                                 st.dictionaries(st.text(max_size=6), kids,
-                                                                                 max_size=3)),
-                                  max_leaves=6), label="toml value")
+    return _nested(data, leaves, depth, 3, 6, 6, "toml value")
 
 
 def _toml_scalar(v: Any) -> str:
