@@ -45,12 +45,15 @@ from fuzzing import fuzz_media as FM
 from surgkit.data.h5io import LAYOUT_ERROR
 
 TIMEOUT_S = 20.0
-FAILURES = ("crash", "timeout", "leftover", "modified")
+FAILURES = ("crash", "timeout", "leftover", "modified", "died")
 READERS: dict[str, Callable] = {
     "grace": FI.grace, "jigsaws": FI.jigsaws, "csv-map": FI.csv_map, "dvrk-csv": FI.dvrk_csv, "bag": FI.bag,
     "images": FM.images, "coco": FM.coco, "voc": FM.voc, "keypoints-csv": FM.keypoints, "video": FM.video,
     "surgkit-h5": FM.h5,
 }
+
+
+_FATAL = None  # the stream faulthandler writes to (kept open for the life of the run)
 
 
 class FuzzTimeout(BaseException):
@@ -203,8 +206,10 @@ def run_case(case: FI.Case, d: Path, tmp: Path, timeout_s: float = TIMEOUT_S) ->
 
 
 def fuzz_reader(name: str, examples: int, seed: int = 0, *, timeout_s: float = TIMEOUT_S, derandomize: bool = False,
-                keep: Path | None = None, max_kept: int = 5) -> dict:
-    """Run ``examples`` generated inputs through reader ``name``; return its counts and the first failures."""
+                keep: Path | None = None, max_kept: int = 5, last: Path | None = None) -> dict:
+    """Run ``examples`` generated inputs through reader ``name``; return its counts and the first failures.
+
+    ``last``, if given, holds the command line of the input being run (for a process that dies)."""
     from hypothesis import HealthCheck, Phase, given, settings
     from hypothesis import seed as hseed
     from hypothesis import strategies as st
@@ -236,6 +241,8 @@ def fuzz_reader(name: str, examples: int, seed: int = 0, *, timeout_s: float = T
                     except Exception:  # the generator's own failure is not an input: counted apart
                         build_errors.append(traceback.format_exc()[-1500:])
                         return
+                    if last is not None:  # what was running, should the process die inside C code
+                        last.write_text(" ".join(case.argv) + "\n")
                     outcome, detail = run_case(case, d, tmp, timeout_s)
                     counts[outcome] += 1
                     if outcome == "error" and LAYOUT_ERROR in detail:
@@ -286,7 +293,12 @@ def markdown_table(report: dict) -> str:
 
 def _timed(name: str, a: argparse.Namespace) -> dict:
     t0 = time.monotonic()
-    r = fuzz_reader(name, a.examples, a.seed, timeout_s=a.timeout, keep=a.keep)
+    last = None if a.json_out is None else a.json_out.parent / f"{a.json_out.stem}.d" / f"{name}.last"
+    if last is not None:
+        last.parent.mkdir(parents=True, exist_ok=True)
+    r = fuzz_reader(name, a.examples, a.seed, timeout_s=a.timeout, keep=a.keep, last=last)
+    if last is not None:
+        last.unlink(missing_ok=True)
     r["seconds"] = round(time.monotonic() - t0, 1)
     r["inputs_per_s"] = round(r["inputs"] / max(r["seconds"], 1e-9), 1)
     if a.json_out is not None:  # each reader's counts as soon as it is done, whatever happens to the others
@@ -294,6 +306,63 @@ def _timed(name: str, a: argparse.Namespace) -> dict:
 
         write_json({name: r}, a.json_out.parent / f"{a.json_out.stem}.d" / f"{name}.json", force=True)
     return r
+
+
+def _children(names: list[str], a: argparse.Namespace, argv: list[str]) -> list[dict]:
+    """Each reader in its own ``python -m fuzzing.fuzz --readers NAME`` child, ``a.jobs`` at a time.
+
+    A child of its own (not a fork pool) so that a process killed inside C code (a signal, the
+    memory limit) costs that reader alone, and is reported as a failure with its last input."""
+    import json
+    import subprocess
+
+    if a.json_out is None:
+        raise SystemExit("error: --jobs above 1 needs --json-out (the children report through it)")
+    part = a.json_out.parent / f"{a.json_out.stem}.d"
+    part.mkdir(parents=True, exist_ok=True)
+    cleaned, skip = [], False
+    for x in argv:
+        if skip:
+            skip = False
+            continue
+        if x in ("--jobs", "--readers", "--json-out"):
+            skip = True
+            continue
+        if x.startswith(("--jobs=", "--readers=", "--json-out=")):
+            continue
+        cleaned.append(x)
+    order = sorted(names, key=lambda n: n != "bag")  # the slowest first, so it does not run alone at the end
+    running: dict[str, tuple[subprocess.Popen, object]] = {}
+    done: dict[str, dict] = {}
+    while order or running:
+        while order and len(running) < a.jobs:
+            n = order.pop(0)
+            (part / f"{n}.json").unlink(missing_ok=True)
+            log = open(part / f"{n}.log", "wb")
+            cmd = [sys.executable, "-m", "fuzzing.fuzz", *cleaned, "--readers", n, "--jobs", "1",
+                   "--json-out", str(part / f"{n}.json")]
+            running[n] = (subprocess.Popen(cmd, stdout=log, stderr=subprocess.STDOUT), log)
+        time.sleep(1.0)
+        for n, (proc, log) in list(running.items()):
+            if proc.poll() is None:
+                continue
+            log.close()
+            del running[n]
+            got = part / f"{n}.json"
+            if got.exists():
+                done[n] = json.loads(got.read_text())["readers"][n]
+                continue
+            lastf = part / f"{n}.d" / f"{n}.last"
+            text = (part / f"{n}.log").read_text(errors="replace")
+            at = text.find("Fatal Python error")
+            tail = text[at:at + 3000] if at >= 0 else text[-3000:]
+            done[n] = {"inputs": 0, "outcomes": {"died": 1}, "failures": 1, "errors_from_layout_net": 0,
+                       "inputs_not_built": 0, "first_build_errors": [], "hypothesis_runs": 0,
+                       "first_failures": [{"outcome": "died", "argv": (lastf.read_text().split()
+                                           if lastf.exists() else []),
+                                           "detail": f"the reader's process exited {proc.returncode}: {tail}"}],
+                       "seconds": 0.0, "inputs_per_s": 0.0}
+    return [done[n] for n in names]
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -323,6 +392,10 @@ def main(argv: list[str] | None = None) -> int:
         print(f"error: unknown reader {unknown[0]!r}; known: {list(READERS)}", file=sys.stderr)
         return 2
     os.environ.setdefault("OPENCV_LOG_LEVEL", "ERROR")
+    # a signal inside C code leaves its Python traceback, on a copy of fd 2 (each input captures fd 2)
+    global _FATAL
+    _FATAL = os.fdopen(os.dup(2), "w")
+    faulthandler.enable(file=_FATAL)
     import resource
 
     # a safety net for the machine: an input that makes a reader allocate without bound fails
@@ -333,14 +406,8 @@ def main(argv: list[str] | None = None) -> int:
               "invalid (data validate: exit 1, report, one error: line); failures: " + ", ".join(FAILURES),
               "readers": {}}
     report["jobs"] = a.jobs
-    if a.jobs > 1:  # one reader per process; fork keeps the imports and the memory limit
-        import multiprocessing as mp
-        from concurrent.futures import ProcessPoolExecutor
-
-        pool = ProcessPoolExecutor(a.jobs, mp_context=mp.get_context("fork"))
-        # the slowest reader first, so that it does not run alone at the end
-        futures = {n: pool.submit(_timed, n, a) for n in sorted(names, key=lambda n: n != "bag")}
-        results = (futures[n].result() for n in names)
+    if a.jobs > 1:
+        results = iter(_children(names, a, argv if argv is not None else sys.argv[1:]))
     else:
         results = (_timed(n, a) for n in names)
     for name, r in zip(names, results):
