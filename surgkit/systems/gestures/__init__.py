@@ -4,7 +4,8 @@ from surgkit.models.registry import System
 SYSTEM = System(
     name="gestures",
     title="seed 001: GRACE per-arm LSTM gesture recognition and camera laws",
-    models={"gesture_lstm": "surgkit.systems.gestures.models.lstm"},
+    models={"gesture_lstm": "surgkit.systems.gestures.models.lstm",
+            "gesture_mstcn": "surgkit.systems.gestures.models.mstcn"},
     metrics={"f1": "surgkit.systems.gestures.eval:evaluate"},
     controllers={"grace": "surgkit.systems.gestures.policies:make"},
     cli="surgkit.systems.gestures.cli",

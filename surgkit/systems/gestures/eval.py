@@ -117,6 +117,17 @@ def run_online(rec: GestureRecognizer, f, eid: str) -> dict[str, Any]:
     return {"raw": raw, "fused": fused, "step_s": step_s}
 
 
+def run_sequence(models: dict, f, eid: str, fusion: str, smooth_s: float, rate: float) -> dict[str, Any]:
+    """One trial through whole-trial sequence models: the same outputs as :func:`run_online`."""
+    from surgkit.systems.gestures import seqonline as SO
+
+    raw = {k: SO.run_trial(m, f, eid) for k, m in models.items()}
+    _, fused = post_process(raw, fusion, smooth_s, rate)
+    ticks = [SO.tick_times(m, f, eid) for m in models.values()]
+    step_s = np.sum(ticks, axis=0) if all(len(t) for t in ticks) else np.zeros(0)
+    return {"raw": raw, "fused": fused if fused is not None else np.full(f.n_frames(eid), -1), "step_s": step_s}
+
+
 def post_process(raw: dict[str, np.ndarray], fusion: str, smooth_s: float, rate_hz: float
                  ) -> tuple[dict[str, np.ndarray], np.ndarray | None]:
     """Re-run the causal post-processing frame by frame over recorded raw probabilities."""
@@ -168,6 +179,7 @@ def evaluate(checkpoint: str | Path, data: str | Path, split: str | None = None,
     names_of: dict[str, list[str]] = {}
     skipped = []
     steps: list[np.ndarray] = []
+    offline = False
     for fold, s in sets.items():
         user = s.get("user")
         eids = [e for e in candidates if user is None or str(f.episode_attrs(e).get("user")) == str(user)]
@@ -175,7 +187,9 @@ def evaluate(checkpoint: str | Path, data: str | Path, split: str | None = None,
             skipped.append(fold)
             continue
         models = {k: load_model(p, k, device=device) for k, p in s["models"].items()}
-        rec = GestureRecognizer(models, fusion=fusion, smooth_s=smooth_s)
+        sequence = any(m.sequence for m in models.values())
+        offline = offline or any(not m.causal for m in models.values())
+        rec = None if sequence else GestureRecognizer(models, fusion=fusion, smooth_s=smooth_s)
         rate = next(iter(models.values())).spec.rate_hz
         for k, m in models.items():
             names_of[k] = m.names
@@ -188,7 +202,8 @@ def evaluate(checkpoint: str | Path, data: str | Path, split: str | None = None,
             if {"left", "right"} <= set(models):
                 tr["fused"] = fused_truth(tr["left"], tr["right"])
             truths.append(tr)
-            outs.append(run_online(rec, f, eid))
+            outs.append(run_online(rec, f, eid) if rec is not None else
+                        run_sequence(models, f, eid, fusion, smooth_s, rate))
             steps.append(outs[-1]["step_s"])
         for fu, sm in variants:
             vname = f"{fu}+ema{sm:g}s"
@@ -220,7 +235,7 @@ def evaluate(checkpoint: str | Path, data: str | Path, split: str | None = None,
         return {k: block(v, names_of[k]) for k, v in allk.items()}
 
     main_name = f"{fusion}+ema{smooth_s:g}s"
-    result: dict[str, Any] = {"metric": "f1", "online": True, "checkpoint": str(checkpoint), "data": str(data),
+    result: dict[str, Any] = {"metric": "f1", "online": not offline, "checkpoint": str(checkpoint), "data": str(data),
                               "fusion": fusion, "smooth_s": smooth_s}
     top = pooled(main_name)
     result.update(top)
@@ -243,7 +258,9 @@ def evaluate(checkpoint: str | Path, data: str | Path, split: str | None = None,
                 "mean_accuracy": vms[k]["accuracy"]["mean"], "worst_fold_macro_f1": vworst[k]["macro_f1"]}
             for k, b in pb.items()}
     st = np.concatenate(steps) * 1e3
-    result["timing"] = {"step_ms_mean": float(st.mean()), "step_ms_p95": float(np.percentile(st, 95)),
+    # an offline model has no tick: it needs the whole trial first
+    result["timing"] = {"step_ms_mean": float(st.mean()) if len(st) else None,
+                        "step_ms_p95": float(np.percentile(st, 95)) if len(st) else None,
                         "n_steps": int(len(st)), "models_per_step": len(first["models"])}
     png = Path(plot) if plot else (Path(json_out).with_name(Path(json_out).stem + "_confusion.png")
                                    if json_out and str(json_out) != "-" else None)

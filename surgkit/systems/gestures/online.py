@@ -95,6 +95,10 @@ class LoadedModel:
     names: list[str]
     label: str
     path: str
+    sequence: bool = False  # a whole-trial model (seqtrain), not a windowed LSTM
+    causal: bool = True
+    downsample: int = 1
+    tip_origin: str = "none"
 
 
 def load_model(path: str | Path, key: str | None = None, device: str = "cpu") -> LoadedModel:
@@ -106,7 +110,7 @@ def load_model(path: str | Path, key: str | None = None, device: str = "cpu") ->
     from surgkit.core.device import resolve_device
     from surgkit.models import checkpoint as ckpt
 
-    p = ckpt.load(path, expect_model="gesture_lstm")
+    p = ckpt.load(path, expect_model=("gesture_lstm", "gesture_mstcn"))
     extra = p.get("extra") or {}
     if "feature_spec" not in extra or "label_names" not in extra:
         raise SurgkitError("gesture checkpoint lacks its feature spec or label names", path=p["path"], field="extra")
@@ -115,8 +119,12 @@ def load_model(path: str | Path, key: str | None = None, device: str = "cpu") ->
     spec = G.FeatureSpec.from_dict(extra["feature_spec"])
     if key is None:
         key = Path(p["path"]).parent.name
+    seq = p["model"] != "gesture_lstm"
     return LoadedModel(key=key, spec=spec, module=module, names=list(extra["label_names"]),
-                       label=extra.get("label", ""), path=p["path"])
+                       label=extra.get("label", ""), path=p["path"], sequence=seq,
+                       causal=bool(getattr(module.cfg, "causal", True)),
+                       downsample=int(extra.get("downsample", 1)) if seq else 1,
+                       tip_origin=str(extra.get("tip_origin", "none")) if seq else "none")
 
 
 def find_model_sets(path: str | Path) -> dict[str, dict[str, Any]]:
@@ -165,6 +173,10 @@ class GestureRecognizer:
         self.models = dict(models)
         if not self.models:
             raise SurgkitError("no gesture models to run", field="checkpoint")
+        seq = [m for m in self.models.values() if m.sequence]
+        if seq:
+            raise SurgkitError("a whole-trial sequence model does not run in the windowed recognizer",
+                               path=seq[0].path, field="model")
         rate = next(iter(self.models.values())).spec.rate_hz
         self.post = PostProcessor(fusion, smooth_s, rate)
         self.windows = {k: G.OnlineWindow(m.spec) for k, m in self.models.items()}

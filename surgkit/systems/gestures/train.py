@@ -23,7 +23,7 @@ from __future__ import annotations
 import time
 from dataclasses import asdict, dataclass
 from pathlib import Path
-from typing import Callable, Sequence
+from typing import Any, Callable, Sequence
 
 import numpy as np
 
@@ -107,6 +107,25 @@ def folds_of(f: SurgFile) -> dict[str, dict[str, list[str]]]:
         raise SurgkitError("LOUO needs at least two users (mask/louo or episode attr 'user')", path=f.path, field="user")
     return {u: {"test": ids, "train": [e for v, es in by_user.items() if v != u for e in es]}
             for u, ids in by_user.items()}
+
+
+def fold_plan(f: SurgFile, fold: str | None, all_folds: bool) -> dict[str, dict]:
+    """What to train: ``{"all": every episode}``, one ``louo_<user>`` fold, or every LOUO fold."""
+    if fold is not None and all_folds:
+        raise SurgkitError("give either --fold or --all-folds, not both", field="--fold")
+    if fold is None and not all_folds:
+        return {"all": {"train": f.episode_ids(), "test": [], "user": None}}
+    folds = folds_of(f)
+    if all_folds:
+        chosen = list(folds)
+    else:
+        if not fold.startswith("louo:"):
+            raise SurgkitError(f"--fold must look like louo:USER, got {fold!r}", field="--fold")
+        u = fold[len("louo:"):]
+        if u not in folds:
+            raise SurgkitError(f"no LOUO fold for user {u!r}; users are {sorted(folds)}", path=f.path, field="--fold")
+        chosen = [u]
+    return {f"louo_{u}": {**folds[u], "user": u} for u in chosen}
 
 
 def load_arrays(f: SurgFile, eids: Sequence[str], spec: G.FeatureSpec, label: str
@@ -333,13 +352,26 @@ def train_model(data: Path, eids: Sequence[str], out_dir: Path, *, arms: tuple[s
 def train(data: str | Path, out: str | Path, *, fold: str | None = None, all_folds: bool = False,
           arm: str = "both", window: int = 5, standardise: bool = True, relative: bool = True,
           tc: TrainConfig | None = None, seed: int = 0, resume: bool = False, force: bool = False,
-          fusion: str = "joint", smooth_s: float = 0.0, log: Callable[[str], None] | None = None) -> dict:
+          fusion: str = "joint", smooth_s: float = 0.0, log: Callable[[str], None] | None = None,
+          model: str = "lstm", seq_recipe: Any = None, seq_tc: Any = None) -> dict:
     """Train the gesture models of one fold, of every LOUO fold, or on the whole file.
 
     :param log: called with one line per epoch of every model (default: none).
+    :param model: ``lstm`` (GRACE's windowed LSTMs, trained with ``tc``) or a sequence model of
+        :data:`surgkit.systems.gestures.seqtrain.MODELS` (``seq_recipe``, ``seq_tc``; their ``arm``,
+        ``fusion`` and ``smooth_s`` replace the arguments of those names).
     """
+    from surgkit.systems.gestures import seqtrain as Q
+
     data, out = Path(data), Path(out)
     tc = tc or TrainConfig()
+    if model != "lstm":
+        if model not in Q.MODELS:
+            raise SurgkitError(f"unknown gesture model {model!r}; choose lstm or {', '.join(Q.MODELS)}",
+                               field="--model")
+        seq_recipe, seq_tc = seq_recipe or Q.SeqModelRecipe(), seq_tc or Q.SeqTrainConfig()
+        arm, fusion, smooth_s = seq_recipe.arm, seq_recipe.fusion, seq_recipe.smooth_s
+        tc = TrainConfig(device=seq_tc.device)
     if arm not in ("left", "right", "both", "joint"):
         raise SurgkitError(f"--arm must be left, right, both or joint, got {arm!r}", field="--arm")
     from surgkit.systems.gestures.online import FUSIONS
@@ -349,30 +381,18 @@ def train(data: str | Path, out: str | Path, *, fold: str | None = None, all_fol
     resolve_device(tc.device)  # an unusable device fails before any training
     if tc.monitor not in ("loss", "f1"):
         raise SurgkitError(f"--monitor must be loss or f1, got {tc.monitor!r}", field="--monitor")
-    if fold is not None and all_folds:
-        raise SurgkitError("give either --fold or --all-folds, not both", field="--fold")
     mpath = out / MANIFEST
     if mpath.exists() and not (force or resume):
         raise SurgkitError("run directory already holds a gesture run; pass --force or --resume", path=out)
     f = open_file(data)
-    if fold is None and not all_folds:
-        plan = {"all": {"train": f.episode_ids(), "test": [], "user": None}}
-    else:
-        folds = folds_of(f)
-        if all_folds:
-            chosen = list(folds)
-        else:
-            if not fold.startswith("louo:"):
-                raise SurgkitError(f"--fold must look like louo:USER, got {fold!r}", field="--fold")
-            u = fold[len("louo:"):]
-            if u not in folds:
-                raise SurgkitError(f"no LOUO fold for user {u!r}; users are {sorted(folds)}", path=data, field="--fold")
-            chosen = [u]
-        plan = {f"louo_{u}": {**folds[u], "user": u} for u in chosen}
+    plan = fold_plan(f, fold, all_folds)
     manifest = {"kind": "gesture_run", "data": str(data.resolve()), "digest": ckpt.file_digest(data),
                 "seed": seed, "window": window, "standardise": standardise, "arm": arm,
                 "fusion": fusion, "smooth_s": smooth_s,
                 "train_config": asdict(tc), "folds": {}}
+    if model != "lstm":
+        manifest.update(model=model, model_recipe=asdict(seq_recipe), train_config=asdict(seq_tc))
+        del manifest["window"], manifest["standardise"]
     if resume:
         check_manifest(mpath, manifest, data)  # refuse other data or settings before training anything
     for name, p in plan.items():
@@ -383,9 +403,13 @@ def train(data: str | Path, out: str | Path, *, fold: str | None = None, all_fol
         for key, (arms, label) in keys.items():
             d = out / name / key
             split = f"louo:{p['user']}" if p["user"] is not None else None
-            s = train_model(data, p["train"], d, arms=arms, label=label, window=window, standardise=standardise,
-                            relative=relative, tc=tc, seed=seed, split=split, resume=resume,
-                            log=None if log is None else (lambda m, pre=f"{name}/{key} ": log(pre + m)))
+            lg = None if log is None else (lambda m, pre=f"{name}/{key} ": log(pre + m))
+            if model == "lstm":
+                s = train_model(data, p["train"], d, arms=arms, label=label, window=window, standardise=standardise,
+                                relative=relative, tc=tc, seed=seed, split=split, resume=resume, log=lg)
+            else:
+                s = Q.train_seq_model(data, p["train"], d, model=model, arms=arms, label=label, recipe=seq_recipe,
+                                      tc=seq_tc, seed=seed, split=split, resume=resume, log=lg)
             entry["models"][key] = str((d / "model.pt").relative_to(out))
             entry["summary"][key] = s
         manifest["folds"][name] = entry

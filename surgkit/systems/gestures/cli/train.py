@@ -30,6 +30,8 @@ def train_gesture(
     threads: int = typer.Option(1, "--threads", min=1, help="torch CPU threads."),
     monitor: str = typer.Option("loss", "--monitor", help="Early stopping follows validation 'loss' (paper) or macro 'f1'."),
     device: str = typer.Option("cpu", "--device", help="Train on cpu or cuda."),
+    model: str = typer.Option("lstm", "--model", help="lstm (GRACE's windowed per-arm LSTMs, the paper) or mstcn (a multi-stage temporal convolutional network over whole trials; recipe in [train]/[model] of configs/gestures/*_mstcn.toml, defaults the measured best)."),
+    offline: bool = typer.Option(False, "--offline", help="--model mstcn only: see the whole trial (acausal). Default: causal, look-ahead zero (online)."),
     seed: int = typer.Option(0, "--seed", help="Random seed (weights, shuffling, dropout)."),
     resume: bool = typer.Option(False, "--resume", help="Continue an interrupted run in --out from its last finished epoch."),
     force: bool = typer.Option(False, "--force", help="Overwrite an existing run in --out."),
@@ -41,12 +43,32 @@ def train_gesture(
     from surgkit.systems.gestures.recipe import ModelRecipe
     from surgkit.systems.gestures.train import TrainConfig, train
 
-    rec = from_cli(ctx, {"train": TrainConfig, "model": ModelRecipe}, config, sets)
-    tc = TrainConfig(**rec["train"])
-    man = train(data, out, fold=fold, all_folds=all_folds, tc=tc, seed=seed, resume=resume, force=force,
-                **asdict(ModelRecipe(**rec["model"])))
+    from surgkit.core.config import explicit_options
+    from surgkit.core.errors import SurgkitError
+    from surgkit.systems.gestures import seqtrain as Q
+
+    given = explicit_options(ctx)
+    if model == "lstm":
+        if "offline" in given:
+            raise SurgkitError("--offline applies to sequence models (--model mstcn)", field="--offline")
+        rec = from_cli(ctx, {"train": TrainConfig, "model": ModelRecipe}, config, sets)
+        man = train(data, out, fold=fold, all_folds=all_folds, tc=TrainConfig(**rec["train"]), seed=seed,
+                    resume=resume, force=force, **asdict(ModelRecipe(**rec["model"])))
+    else:
+        lstm_only = [k for k in ("window", "standardise", "relative", "batch_size", "lr_patience", "es_patience",
+                                 "stride", "monitor") if k in given]
+        if lstm_only:
+            raise SurgkitError(f"--{lstm_only[0].replace('_', '-')} applies to --model lstm only",
+                               field=f"--{lstm_only[0].replace('_', '-')}")
+        rec = from_cli(ctx, {"train": Q.SeqTrainConfig, "model": Q.SeqModelRecipe}, config, sets)
+        man = train(data, out, fold=fold, all_folds=all_folds, seed=seed, resume=resume, force=force, model=model,
+                    seq_recipe=Q.SeqModelRecipe(**rec["model"]), seq_tc=Q.SeqTrainConfig(**rec["train"]))
     for name, e in man["folds"].items():
         for key, s in e["summary"].items():
+            if "final_train_loss" in s:
+                typer.echo(f"{name}/{key}: {s['epochs']} epochs, train loss {s['final_train_loss']:.3f}, "
+                           f"{s['n_trials']} trials, {s['train_seconds']:.1f} s")
+                continue
             typer.echo(f"{name}/{key}: {s['epochs']} epochs (best {s['best_epoch']}), val loss {s['best_val_loss']:.3f}, "
                        f"val macro F1 {s['best_val_macro_f1']:.3f}, "
                        f"{s['train_windows_per_s']:.0f} windows/s, {s['train_seconds']:.1f} s")

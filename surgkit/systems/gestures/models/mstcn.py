@@ -1,0 +1,132 @@
+"""A multi-stage temporal convolutional network for gesture segmentation (MS-TCN style).
+
+After Farha and Gall, "MS-TCN: Multi-Stage Temporal Convolutional Network for Action
+Segmentation" (CVPR 2019): each stage is a 1x1 input convolution, ``layers`` dilated
+residual layers (kernel 3, dilation 1, 2, 4, ... 2^(layers-1), ReLU, 1x1, dropout, skip)
+and a 1x1 classifier; every stage after the first reads the softmax of the previous
+stage's output and refines it. The loss (in :mod:`surgkit.systems.gestures.seqtrain`) is
+cross-entropy on every stage plus the truncated smoothing term of that paper's eq. 4.
+
+``causal=True`` pads every dilated convolution on the left only (2d zeros), so the output
+at step t reads steps <= t: the online variant, with a look-ahead of zero. Otherwise the
+padding is d on each side (the offline variant, which sees the whole trial).
+
+The network runs on kinematics downsampled by ``downsample`` (see :mod:`seqtrain`).
+:class:`Streamer` runs a causal model one step at a time with a ring buffer per layer and
+gives, up to float rounding, the outputs of :meth:`Model.forward` over the whole sequence.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import torch
+from torch import nn
+from torch.nn import functional as F
+
+
+@dataclass
+class Config:
+    """Architecture of the MS-TCN.
+
+    :param n_features: input columns per step.
+    :param n_classes: gestures.
+    :param channels: feature maps of every layer (MS-TCN: 64; 32 suffices for kinematics).
+    :param layers: dilated residual layers per stage (dilations 1 .. 2^(layers-1)).
+    :param stages: stages, the first on the features, the others refining (MS-TCN: 4).
+    :param dropout: dropout inside each residual layer (MS-TCN: 0.5).
+    :param causal: left padding only (online); otherwise symmetric (offline).
+    """
+
+    n_features: int = 31
+    n_classes: int = 15
+    channels: int = 32
+    layers: int = 10
+    stages: int = 4
+    dropout: float = 0.5
+    causal: bool = False
+
+
+class DilatedResidual(nn.Module):
+    def __init__(self, dilation: int, channels: int, dropout: float, causal: bool):
+        super().__init__()
+        self.dilation, self.causal = dilation, causal
+        self.conv = nn.Conv1d(channels, channels, 3, dilation=dilation)
+        self.out = nn.Conv1d(channels, channels, 1)
+        self.drop = nn.Dropout(dropout)
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        d = self.dilation
+        h = F.relu(self.conv(F.pad(x, (2 * d, 0) if self.causal else (d, d))))
+        return x + self.drop(self.out(h))
+
+
+class Stage(nn.Module):
+    def __init__(self, n_in: int, cfg: Config):
+        super().__init__()
+        self.inp = nn.Conv1d(n_in, cfg.channels, 1)
+        self.layers = nn.ModuleList([DilatedResidual(2 ** i, cfg.channels, cfg.dropout, cfg.causal)
+                                     for i in range(cfg.layers)])
+        self.cls = nn.Conv1d(cfg.channels, cfg.n_classes, 1)
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        h = self.inp(x)
+        for layer in self.layers:
+            h = layer(h)
+        return self.cls(h)
+
+
+class Model(nn.Module):
+    sequence = True  # whole trials in, one output per step (not windows)
+
+    def __init__(self, cfg: Config):
+        super().__init__()
+        self.cfg = cfg
+        self.stages = nn.ModuleList([Stage(cfg.n_features, cfg)]
+                                    + [Stage(cfg.n_classes, cfg) for _ in range(cfg.stages - 1)])
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        """(B, D, T) features -> (stages, B, n_classes, T) logits; the last stage is the prediction."""
+        outs = [self.stages[0](x)]
+        for st in self.stages[1:]:
+            outs.append(st(F.softmax(outs[-1], dim=1)))
+        return torch.stack(outs)
+
+
+class Streamer:
+    """One step at a time through a causal :class:`Model` (eval mode, no grad).
+
+    Each dilated layer keeps its last 2d+1 inputs in a ring, so a step costs the same at
+    any point of a trial, however long.
+    """
+
+    def __init__(self, model: Model):
+        if not model.cfg.causal:
+            raise ValueError("only a causal MS-TCN can run step by step")
+        self.model = model
+        self.reset()
+
+    def reset(self) -> None:
+        c = self.model.cfg
+        self.t = 0
+        self.rings = [[torch.zeros(c.channels, 2 * layer.dilation + 1) for layer in st.layers]
+                      for st in self.model.stages]
+
+    @torch.no_grad()
+    def step(self, x: torch.Tensor) -> torch.Tensor:
+        """(D,) features of the next step -> (n_classes,) logits of the last stage."""
+        h_in = x
+        for st, rings in zip(self.model.stages, self.rings):
+            h = st.inp.weight[:, :, 0] @ h_in + st.inp.bias
+            for layer, ring in zip(st.layers, rings):
+                d, size = layer.dilation, ring.shape[1]
+                ring[:, self.t % size] = h
+                w = layer.conv.weight
+                y = layer.conv.bias.clone()
+                for j, lag in enumerate((2 * d, d, 0)):  # kernel taps read t-2d, t-d, t
+                    if self.t - lag >= 0:
+                        y += w[:, :, j] @ ring[:, (self.t - lag) % size]
+                h = h + layer.out.weight[:, :, 0] @ F.relu(y) + layer.out.bias
+            logits = st.cls.weight[:, :, 0] @ h + st.cls.bias
+            h_in = F.softmax(logits, dim=0)
+        self.t += 1
+        return logits

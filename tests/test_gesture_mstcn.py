@@ -1,0 +1,161 @@
+"""MS-TCN gesture segmentation: causality, step-by-step equals whole-trial, train/eval/resume via the CLI."""
+import json
+
+import numpy as np
+import pytest
+import torch
+from conftest import run_cli
+
+from surgkit.data.format import open_file
+from surgkit.systems.gestures import seqtrain as Q
+from surgkit.systems.gestures.models import mstcn as M
+from surgkit.systems.gestures.online import load_model
+
+TINY = ["--model", "mstcn", "--set", "model.channels=8", "--set", "model.layers=4", "--set", "model.stages=2",
+        "--set", "train.downsample=3"]
+
+
+def _net(causal, seed=0, **kw):
+    torch.manual_seed(seed)
+    cfg = M.Config(n_features=5, n_classes=4, channels=8, layers=4, stages=3, causal=causal, **kw)
+    return M.Model(cfg).eval()
+
+
+def test_causal_output_ignores_the_future_and_acausal_does_not():
+    x = torch.randn(1, 5, 60)
+    y = x.clone()
+    y[:, :, 40:] += 3.0  # change only steps 40..59
+    for causal in (True, False):
+        a, b = _net(causal)(x), _net(causal)(y)
+        assert a.shape == (3, 1, 4, 60)
+        same_past = torch.allclose(a[..., :40], b[..., :40], atol=1e-6)
+        assert same_past is causal
+        assert not torch.allclose(a[..., 40:], b[..., 40:])
+
+
+def test_streamer_equals_the_whole_sequence():
+    net = _net(True, seed=3)
+    x = torch.randn(1, 5, 70)
+    whole = net(x)[-1, 0].T  # (T, K)
+    s = M.Streamer(net)
+    steps = torch.stack([s.step(x[0, :, t]) for t in range(70)])
+    torch.testing.assert_close(steps, whole, atol=1e-5, rtol=1e-5)
+    s.reset()  # a reset starts over
+    torch.testing.assert_close(s.step(x[0, :, 0]), whole[0], atol=1e-5, rtol=1e-5)
+    with pytest.raises(ValueError):
+        M.Streamer(_net(False))
+
+
+def test_smoothing_loss_hand_worked():
+    # two steps, one stage, two classes; logits chosen so the log-probabilities are known
+    lp0, lp1 = np.log([0.5, 0.5]), np.log([0.9, 0.1])
+    out = torch.tensor(np.stack([lp0, lp1]).T[None, None], dtype=torch.float32)  # (S=1, B=1, K=2, T=2)
+    y = torch.tensor([[0, 0]])
+    cfg = Q.SeqTrainConfig(smooth_weight=0.15, smooth_clip=4.0)
+    ce = -(np.log(0.5) + np.log(0.9)) / 2
+    d2 = ((lp1 - lp0) ** 2).mean()  # mean over classes of the one step difference
+    assert float(Q._loss(out, y, cfg)) == pytest.approx(ce + 0.15 * d2, rel=1e-5)
+    # truncation at tau^2: a huge jump costs at most 0.15 * 16
+    big = torch.tensor([[[[0.0, 30.0], [0.0, -30.0]]]])
+    loss = float(Q._loss(big, torch.tensor([[0, 1]]), cfg))
+    ce_big = float(torch.nn.functional.cross_entropy(big[0], torch.tensor([[0, 1]])))
+    assert loss <= ce_big + 0.15 * 16 + 1e-4
+
+
+def test_predict_averages_phases_causally():
+    net = _net(True, seed=1)
+    x = np.random.default_rng(0).normal(size=(31, 5)).astype(np.float32)
+    p = Q.predict(net, x, downsample=3, causal=True)
+    assert p.shape == (31, 4)
+    np.testing.assert_allclose(p.sum(1), 1.0, atol=1e-6)
+    # frame 0 only has phase 0 started; changing later frames cannot change it
+    x2 = x.copy()
+    x2[1:] += 5
+    np.testing.assert_allclose(Q.predict(net, x2, 3, True)[0], p[0], atol=1e-6)
+    assert not np.allclose(Q.predict(_net(False, seed=1), x2, 3, False)[0], Q.predict(_net(False, seed=1), x, 3, False)[0])
+
+
+def test_recipe_rejects_a_mean_origin_online():
+    from surgkit.core.errors import SurgkitError
+
+    with pytest.raises(SurgkitError, match="tip_origin"):
+        Q.SeqModelRecipe(offline=False, tip_origin="mean")
+    Q.SeqModelRecipe(offline=True, tip_origin="mean")
+
+
+@pytest.fixture(scope="module")
+def synth(tmp_path_factory):
+    p = tmp_path_factory.mktemp("syn") / "syn.h5"
+    code, out, err = run_cli("synth", "suturing", "-o", p, "--users", "3", "--trials", "1", "--stitches", "3",
+                             "--seed", "1")
+    assert code == 0, err
+    return p
+
+
+def test_train_eval_and_ticks_equal_the_whole_trial(synth, tmp_path):
+    out = tmp_path / "r"
+    code, o, err = run_cli("train", "gesture", "--data", synth, "--fold", "louo:1", "--out", out, "--epochs", "3",
+                           *TINY)
+    assert code == 0, err
+    man = json.loads((out / "gesture_run.json").read_text())
+    assert man["model"] == "mstcn" and set(man["folds"]["louo_1"]["models"]) == {"right", "left"}
+    j = tmp_path / "e.json"
+    code, o, err = run_cli("eval", "--metric", "f1", "--checkpoint", out, "--data", synth, "--json-out", j)
+    assert code == 0, err
+    res = json.loads(j.read_text())
+    assert res["online"] is True and res["right"]["n"] > 0 and 0 <= res["fused"]["accuracy"] <= 1
+    assert res["timing"]["n_steps"] > 0 and res["timing"]["step_ms_mean"] > 0
+    # the tick-by-tick runner gives the whole-trial probabilities
+    from surgkit.systems.gestures import features as G
+    from surgkit.systems.gestures import seqonline as SO
+
+    m = load_model(out / "louo_1" / "right" / "model.pt")
+    assert m.sequence and m.causal and m.downsample == 3
+    f = open_file(synth)
+    eid = f.split("louo:1/test")[0]
+    whole = SO.run_trial(m, f, eid)
+    runner, window = SO.TickRunner(m), G.OnlineWindow(m.spec)
+    arrays = {k: f.stream(eid, k) for k in f.stream_names(eid)}
+    ticks = np.stack([runner.step(window._row({k: a[t] for k, a in arrays.items()})) for t in range(120)])
+    np.testing.assert_allclose(ticks, whole[:120], atol=1e-4)
+
+
+def test_offline_run_is_scored_as_offline_and_refuses_ticks(synth, tmp_path):
+    out = tmp_path / "off"
+    code, o, err = run_cli("train", "gesture", "--data", synth, "--fold", "louo:1", "--out", out, "--epochs", "1",
+                           "--offline", "--set", "model.tip_origin=mean", *TINY)
+    assert code == 0, err
+    j = tmp_path / "e.json"
+    code, o, err = run_cli("eval", "--metric", "f1", "--checkpoint", out, "--data", synth, "--json-out", j)
+    assert code == 0, err
+    res = json.loads(j.read_text())
+    assert res["online"] is False and res["timing"]["step_ms_mean"] is None
+    from surgkit.core.errors import SurgkitError
+    from surgkit.systems.gestures import seqonline as SO
+
+    with pytest.raises(SurgkitError, match="offline"):
+        SO.TickRunner(load_model(out / "louo_1" / "right" / "model.pt"))
+
+
+def test_resume_continues_exactly(synth, tmp_path):
+    straight, split = tmp_path / "a", tmp_path / "b"
+    base = ["train", "gesture", "--data", synth, "--fold", "louo:1", "--seed", "2", *TINY]
+    assert run_cli(*base, "--out", straight, "--epochs", "3")[0] == 0
+    assert run_cli(*base, "--out", split, "--epochs", "2")[0] == 0
+    code, o, err = run_cli(*base, "--out", split, "--epochs", "3", "--resume")
+    assert code == 0, err
+    for key in ("right", "left"):
+        a = torch.load(straight / "louo_1" / key / "model.pt", weights_only=True)["state_dict"]
+        b = torch.load(split / "louo_1" / key / "model.pt", weights_only=True)["state_dict"]
+        for k in a:
+            torch.testing.assert_close(a[k], b[k], rtol=0, atol=0)
+
+
+def test_lstm_only_options_are_refused_with_mstcn(synth, tmp_path):
+    code, o, err = run_cli("train", "gesture", "--data", synth, "--out", tmp_path / "x", "--model", "mstcn",
+                           "--window", "10")
+    assert code == 2 and "--window" in err
+    code, o, err = run_cli("train", "gesture", "--data", synth, "--out", tmp_path / "y", "--offline")
+    assert code == 2 and "--offline" in err
+    code, o, err = run_cli("train", "gesture", "--data", synth, "--out", tmp_path / "z", "--model", "tcn9")
+    assert code == 2 and "tcn9" in err
