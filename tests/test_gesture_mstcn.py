@@ -105,6 +105,8 @@ def test_train_eval_and_ticks_equal_the_whole_trial(synth, tmp_path):
     res = json.loads(j.read_text())
     assert res["online"] is True and res["right"]["n"] > 0 and 0 <= res["fused"]["accuracy"] <= 1
     assert res["timing"]["n_steps"] > 0 and res["timing"]["step_ms_mean"] > 0
+    assert res["bootstrap"]["fused"]["n_trials"] == 1  # one held-out trial: no interval
+    assert res["worst_trial"]["fold"] == "1" and (tmp_path / "e_strip.png").stat().st_size > 1000
     # the tick-by-tick runner gives the whole-trial probabilities
     from surgkit.systems.gestures import features as G
     from surgkit.systems.gestures import seqonline as SO
@@ -159,3 +161,19 @@ def test_lstm_only_options_are_refused_with_mstcn(synth, tmp_path):
     assert code == 2 and "--offline" in err
     code, o, err = run_cli("train", "gesture", "--data", synth, "--out", tmp_path / "z", "--model", "tcn9")
     assert code == 2 and "tcn9" in err
+
+
+def test_bootstrap_over_trials():
+    from surgkit.systems.gestures import report as R
+
+    t = np.array([0, 0, 1, 1, 2, 2])
+    same = [(t, t.copy()) for _ in range(5)]
+    b = R.bootstrap(same, seed=0, n_resamples=200)
+    assert b["n_trials"] == 5 and b["accuracy"] == [1.0, 1.0] and b["edit"] == [1.0, 1.0]
+    # trials of accuracy 1 and 0 half each: the interval is inside [0, 1], holds 0.5, and is seeded
+    mixed = [(t, t.copy()) for _ in range(4)] + [(t, (t + 1) % 3) for _ in range(4)]
+    b1, b2 = R.bootstrap(mixed, seed=3, n_resamples=300), R.bootstrap(mixed, seed=3, n_resamples=300)
+    assert b1 == b2
+    lo, hi = b1["accuracy"]
+    assert 0.0 <= lo < 0.5 < hi <= 1.0
+    assert R.bootstrap(same[:1])["accuracy"] is None

@@ -180,6 +180,7 @@ def evaluate(checkpoint: str | Path, data: str | Path, split: str | None = None,
     skipped = []
     steps: list[np.ndarray] = []
     offline = False
+    fold_of_user: dict[str, str] = {}
     for fold, s in sets.items():
         user = s.get("user")
         eids = [e for e in candidates if user is None or str(f.episode_attrs(e).get("user")) == str(user)]
@@ -222,6 +223,7 @@ def evaluate(checkpoint: str | Path, data: str | Path, split: str | None = None,
         per_fold[str(user if user is not None else fold)] = {
             k: block(v, FUSED_NAMES if k == "fused" else names_of[k]) for k, v in main.items()}
         per_fold[str(user if user is not None else fold)]["episodes"] = eids
+        fold_of_user[str(user if user is not None else fold)] = fold
     if not per_fold:
         raise SurgkitError(f"no episodes to score for folds {skipped} (held-out users absent from the file?)",
                            path=data, field="user")
@@ -262,6 +264,26 @@ def evaluate(checkpoint: str | Path, data: str | Path, split: str | None = None,
     result["timing"] = {"step_ms_mean": float(st.mean()) if len(st) else None,
                         "step_ms_p95": float(np.percentile(st, 95)) if len(st) else None,
                         "n_steps": int(len(st)), "models_per_step": len(first["models"])}
+    from surgkit.systems.gestures import report as R
+
+    main_trials = var_trials[main_name]
+    result["bootstrap"] = {k: R.bootstrap([t for ft in main_trials.values() for t in ft.get(k, [])], seed=seed)
+                           for k in top}
+    head_key = "fused" if "fused" in top else ("gesture" if "gesture" in top else next(iter(top)))
+    wuser = worst[head_key]["fold"]
+    wtrials = main_trials[fold_of_user[wuser]][head_key]
+    accs = [C.accuracy(t, p) if len(t) else 1.0 for t, p in wtrials]
+    wi = int(np.argmin(accs))
+    wtrial = per_fold[wuser]["episodes"][wi]
+    result["worst_trial"] = {"block": head_key, "fold": wuser, "episode": wtrial, "accuracy": accs[wi],
+                             "n": int(len(wtrials[wi][0]))}
+    strip = (Path(json_out).with_name(Path(json_out).stem + "_strip.png") if json_out and str(json_out) != "-"
+             else (Path(plot).with_name(Path(plot).stem + "_strip.png") if plot else None))
+    if strip is not None:
+        t, p = wtrials[wi]
+        R.strip_plot(strip, t, p, names_of[head_key], f"{wtrial} (fold {wuser}, the worst fold's worst trial): "
+                     f"accuracy {accs[wi]:.3f}", rate_hz=rate)
+        result["worst_trial"]["strip_png"] = str(strip)
     png = Path(plot) if plot else (Path(json_out).with_name(Path(json_out).stem + "_confusion.png")
                                    if json_out and str(json_out) != "-" else None)
     if png is not None:
