@@ -34,14 +34,15 @@ def bootstrap(trials: Sequence[tuple[np.ndarray, np.ndarray]], seed: int = 0, n_
     if len(trials) < 2:
         return {**out, **{k: None for k in BOOT_KEYS}}
     idx = np.arange(len(trials))
-    boots = {}
-    for k in BOOT_KEYS:
-        def stat(i, k=k):
-            return _scores([trials[j] for j in np.asarray(i, dtype=int)])[k]
 
-        r = stats.bootstrap((idx,), stat, vectorized=False, n_resamples=n_resamples, confidence_level=level,
-                            method="percentile", random_state=np.random.default_rng([seed, BOOT_KEYS.index(k)]))
-        boots[k] = [float(r.confidence_interval.low), float(r.confidence_interval.high)]
+    def stat(i):  # every score of one resample at once (a vector-valued statistic)
+        sc = _scores([trials[j] for j in np.asarray(i, dtype=int)])
+        return np.array([sc[k] for k in BOOT_KEYS])
+
+    r = stats.bootstrap((idx,), stat, vectorized=False, n_resamples=n_resamples, confidence_level=level,
+                        method="percentile", random_state=np.random.default_rng(seed))
+    lo, hi = np.atleast_1d(r.confidence_interval.low), np.atleast_1d(r.confidence_interval.high)
+    boots = {k: [float(lo[i]), float(hi[i])] for i, k in enumerate(BOOT_KEYS)}
     return {**out, **boots}
 
 
