@@ -99,6 +99,7 @@ class LoadedModel:
     causal: bool = True
     downsample: int = 1
     tip_origin: str = "none"
+    trial_norm: bool = False
 
 
 def load_model(path: str | Path, key: str | None = None, device: str = "cpu") -> LoadedModel:
@@ -124,7 +125,8 @@ def load_model(path: str | Path, key: str | None = None, device: str = "cpu") ->
                        label=extra.get("label", ""), path=p["path"], sequence=seq,
                        causal=bool(getattr(module.cfg, "causal", True)),
                        downsample=int(extra.get("downsample", 1)) if seq else 1,
-                       tip_origin=str(extra.get("tip_origin", "none")) if seq else "none")
+                       tip_origin=str(extra.get("tip_origin", "none")) if seq else "none",
+                       trial_norm=bool(extra.get("trial_norm", False)))
 
 
 def find_model_sets(path: str | Path) -> dict[str, dict[str, Any]]:

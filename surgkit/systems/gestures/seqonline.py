@@ -21,7 +21,7 @@ from surgkit.systems.gestures import seqtrain as Q
 
 def trial_input(m: Any, f, eid: str) -> np.ndarray:
     """Normalised (N, D) features of one trial for the loaded sequence model ``m``."""
-    return Q.normalised(Q.trial_features(f, eid, m.spec, m.tip_origin), m.spec)
+    return Q.normalised(Q.trial_features(f, eid, m.spec, m.tip_origin, m.trial_norm), m.spec)
 
 
 def run_trial(m: Any, f, eid: str) -> np.ndarray:

@@ -45,6 +45,8 @@ class SeqTrainConfig:
     :param smooth_weight: lambda of the smoothing loss (MS-TCN: 0.15).
     :param smooth_clip: tau, where the smoothing loss is truncated (MS-TCN: 4).
     :param downsample: the network's step in frames (6: 5 Hz from 30 Hz).
+    :param time_warp: each trial and epoch is resampled at a speed drawn from [1 - w, 1 + w]
+        (0: off), so surgeons who work faster or slower than the training ones look familiar.
     :param batch: trials per optimiser step.
     :param threads: torch CPU threads.
     :param device: ``cpu`` or ``cuda``.
@@ -56,6 +58,7 @@ class SeqTrainConfig:
     smooth_weight: float = 0.15
     smooth_clip: float = 4.0
     downsample: int = 6
+    time_warp: float = 0.0
     batch: int = 1
     threads: int = 1
     device: str = "cpu"
@@ -68,6 +71,9 @@ class SeqModelRecipe:
     :param arm: ``both`` (one model per GRACE arm) or ``joint`` (one over both arms; JIGSAWS).
     :param offline: see the whole trial (acausal); otherwise causal, look-ahead zero.
     :param tip_origin: ``mean`` (offline only), ``first`` or ``none``; see the module docstring.
+    :param trial_norm: z-score every column over its own trial before the training statistics
+        (offline only: it reads the whole trial), so one surgeon's speed and workspace scale
+        matter less.
     :param channels: feature maps per layer.
     :param layers: dilated layers per stage.
     :param stages: refinement stages.
@@ -79,6 +85,7 @@ class SeqModelRecipe:
     arm: Literal["left", "right", "both", "joint"] = "both"
     offline: bool = False
     tip_origin: str = "first"
+    trial_norm: bool = False
     channels: int = 32
     layers: int = 10
     stages: int = 4
@@ -93,16 +100,21 @@ class SeqModelRecipe:
         if self.tip_origin == "mean" and not self.offline:
             raise SurgkitError("tip_origin 'mean' reads the whole trial: use it with --offline, or 'first'",
                                field="model.tip_origin")
+        if self.trial_norm and not self.offline:
+            raise SurgkitError("trial_norm reads the whole trial: use it with --offline", field="model.trial_norm")
 
 
-def trial_features(f, eid: str, spec: G.FeatureSpec, tip_origin: str) -> np.ndarray:
-    """(N, D) feature rows of one trial with tip positions relative to ``tip_origin`` (unnormalised)."""
+def trial_features(f, eid: str, spec: G.FeatureSpec, tip_origin: str, trial_norm: bool = False) -> np.ndarray:
+    """(N, D) feature rows of one trial with tip positions relative to ``tip_origin``, z-scored over
+    the trial itself when ``trial_norm`` (before the training statistics)."""
     x = G.raw_features(G.episode_streams(f, eid, spec), spec, where=f"{f.path}:{eid}").astype(np.float64)
     tips = spec.tip_columns
     if tip_origin == "mean":
         x[:, tips] -= x[:, tips].mean(0)
     elif tip_origin == "first":
         x[:, tips] -= x[:1, tips]
+    if trial_norm:
+        x = (x - x.mean(0)) / (x.std(0) + 1e-6)
     return x
 
 
@@ -177,7 +189,7 @@ def train_seq_model(data: Path, eids: Sequence[str], out_dir: Path, *, model: st
                          relative=False, standardise=True, rate_hz=rate)
     xs, ys = [], []
     for eid in eids:
-        x = trial_features(f, eid, spec, recipe.tip_origin)
+        x = trial_features(f, eid, spec, recipe.tip_origin, recipe.trial_norm)
         y = f.labels(eid, label).astype(np.int64)
         if len(y) != len(x):
             raise SurgkitError(f"label has {len(y)} frames, streams {len(x)}", path=f"{data}:{eid}", field=label)
@@ -211,7 +223,7 @@ def train_seq_model(data: Path, eids: Sequence[str], out_dir: Path, *, model: st
         if epoch >= tc.epochs and done.exists():
             return ckpt.load(done, expect_model=name)["extra"]["summary"]
     D.broadcast_weights(net)
-    extra = {"label": label, "label_names": names, "feature_spec": spec.to_dict(), "tip_origin": recipe.tip_origin,
+    extra = {"label": label, "label_names": names, "feature_spec": spec.to_dict(), "tip_origin": recipe.tip_origin, "trial_norm": recipe.trial_norm,
              "downsample": tc.downsample, "train_episodes": list(eids), "train_config": asdict(tc),
              "settings": settings, "n_train_frames": int(len(allx))}
     common = dict(model_name=name, config=cfg, data_file=data, split=split, seed=seed,
@@ -225,6 +237,7 @@ def train_seq_model(data: Path, eids: Sequence[str], out_dir: Path, *, model: st
             torch.manual_seed(seed * 100_003 + epoch)  # dropout: the same masks after --resume
             order = rng.permutation(len(xs))
             phases = rng.integers(ds, size=len(xs))
+            speeds = 1.0 + tc.time_warp * rng.uniform(-1.0, 1.0, size=len(xs)) if tc.time_warp > 0 else None
             tot, frames = 0.0, 0
             for i in range(0, len(order), tc.batch):
                 rows = order[i:i + tc.batch][D.shard(len(order[i:i + tc.batch]))]
@@ -234,8 +247,11 @@ def train_seq_model(data: Path, eids: Sequence[str], out_dir: Path, *, model: st
                 opt.zero_grad()
                 loss_sum = 0.0
                 for r in rows:  # trials differ in length: one forward each, gradients summed
-                    x = torch.from_numpy(np.ascontiguousarray(xs[r][phases[r]::ds].T[None])).to(device)
-                    y = torch.from_numpy(ys[r][phases[r]::ds][None]).to(device)
+                    n = len(xs[r])
+                    step = ds if speeds is None else ds * speeds[r]
+                    idx = np.round(np.arange(phases[r], n - 0.5, step)).astype(int)
+                    x = torch.from_numpy(np.ascontiguousarray(xs[r][idx].T[None])).to(device)
+                    y = torch.from_numpy(ys[r][idx][None]).to(device)
                     loss = _loss(net(x), y, tc)
                     (loss / len(rows)).backward()
                     loss_sum += float(loss.detach())
