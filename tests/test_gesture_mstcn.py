@@ -177,3 +177,16 @@ def test_bootstrap_over_trials():
     lo, hi = b1["accuracy"]
     assert 0.0 <= lo < 0.5 < hi <= 1.0
     assert R.bootstrap(same[:1])["accuracy"] is None
+
+
+def test_mstcn_recipes_parse_and_the_online_one_is_the_default():
+    from dataclasses import asdict
+
+    from surgkit.core.config import recipe_path, resolve
+
+    tables = {"train": Q.SeqTrainConfig, "model": Q.SeqModelRecipe}
+    on = resolve(tables, config=recipe_path("gestures/mstcn_online.toml"))
+    assert asdict(Q.SeqTrainConfig(**on["train"])) == asdict(Q.SeqTrainConfig())
+    assert asdict(Q.SeqModelRecipe(**on["model"])) == asdict(Q.SeqModelRecipe())
+    off = Q.SeqModelRecipe(**resolve(tables, config=recipe_path("gestures/mstcn_offline.toml"))["model"])
+    assert off.offline and off.tip_origin == "mean"

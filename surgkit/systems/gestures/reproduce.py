@@ -251,6 +251,18 @@ def main(argv: list[str] | None = None) -> int:
         res["steps_s"][name] = round(time.time() - t0, 1)
         save()
 
+    jroot = a.realdata / "jigsaws" / "Suturing"
+    tcn = None
+    if jroot.is_dir() and not a.quick:
+        # the JIGSAWS MS-TCN rows (the longest step) train in a process of their own beside the rest
+        import multiprocessing as mp
+        from concurrent.futures import ProcessPoolExecutor
+
+        from surgkit.systems.gestures.benchmark import jigsaws_rows
+
+        pool = ProcessPoolExecutor(1, mp_context=mp.get_context("spawn"))
+        tcn = pool.submit(jigsaws_rows, jroot, a.work / "tcn", a.seed, a.epochs)
+        _log("jigsaws MS-TCN rows started in a second process")
     grace_dir = a.realdata / "grace"
     gfile = a.work / "grace.h5"
     have_grace = grace_dir.is_dir() and any(grace_dir.glob("user*_*.csv"))
@@ -307,7 +319,14 @@ def main(argv: list[str] | None = None) -> int:
                                                      fusion=fusion, smooth_s=float(sm.rstrip("s"))))
     else:
         res["grace_recipe_w5"] = {"skipped": f"no GRACE CSVs under {grace_dir}"}
-    jroot = a.realdata / "jigsaws" / "Suturing"
+    if tcn is not None:
+        try:
+            res["jigsaws_benchmark"] = tcn.result()
+        except Exception as e:  # keep going: one failing step must not hide the others
+            res["jigsaws_benchmark"] = {"error": f"{e.__class__.__name__}: {e}"}
+            _log(f"jigsaws benchmark FAILED: {e}")
+        pool.shutdown()
+        save()
     if jroot.is_dir() and not a.quick:
         def jig() -> dict:
             from surgkit.data.readers.jigsaws import ingest_jigsaws
@@ -335,6 +354,19 @@ def main(argv: list[str] | None = None) -> int:
                            json_out=a.work / "synth_eval.json")
 
     timed("synthetic", synth)
+    from surgkit.systems.gestures import benchmark as B
+
+    jb = res.get("jigsaws_benchmark", {}).get("rows")
+    lstm = res.get("jigsaws_suturing", {}).get("gesture")
+    if jb is not None:
+        rows = {k: jb[k] for k in ("majority", "logreg")}
+        if lstm is not None:
+            rows["lstm"] = {"online": True, "mean_std": lstm["mean_std"],
+                            "worst_fold": {"fold": lstm["worst_fold"]["fold"], "accuracy": lstm["worst_fold"]["accuracy"]},
+                            "tick_ms": res["jigsaws_suturing"]["timing"]["step_ms_mean"]}
+        rows.update({k: jb[k] for k in ("mstcn", "mstcn_offline") if k in jb})
+        res["jigsaws_table"] = B.table("JIGSAWS Suturing, LOUO over surgeons B-F (mean ± std over 5 folds)", rows)
+        print(res["jigsaws_table"], flush=True)
     save()
     _log(f"done in {res['total_s']} s -> {a.out}")
     return 0
