@@ -96,37 +96,42 @@ class Streamer:
     """One step at a time through a causal :class:`Model` (eval mode, no grad).
 
     Each dilated layer keeps its last 2d+1 inputs in a ring, so a step costs the same at
-    any point of a trial, however long.
+    any point of a trial, however long. A slot not yet written holds zeros, which is the
+    causal zero padding of :meth:`Model.forward`.
     """
 
     def __init__(self, model: Model):
         if not model.cfg.causal:
             raise ValueError("only a causal MS-TCN can run step by step")
         self.model = model
+        with torch.no_grad():
+            # per stage: input 1x1, then per layer (the three taps side by side, bias, 1x1, bias, d)
+            self.plan = []
+            for st in model.stages:
+                layers = [(torch.cat([L.conv.weight[:, :, j] for j in range(3)], dim=1).contiguous(),
+                           L.conv.bias.clone(), L.out.weight[:, :, 0].contiguous(), L.out.bias.clone(), L.dilation)
+                          for L in st.layers]
+                self.plan.append((st.inp.weight[:, :, 0].contiguous(), st.inp.bias.clone(), layers,
+                                  st.cls.weight[:, :, 0].contiguous(), st.cls.bias.clone()))
         self.reset()
 
     def reset(self) -> None:
         c = self.model.cfg
         self.t = 0
-        self.rings = [[torch.zeros(c.channels, 2 * layer.dilation + 1) for layer in st.layers]
-                      for st in self.model.stages]
+        self.rings = [[torch.zeros(c.channels, 2 * d + 1) for *_, d in layers] for _, _, layers, _, _ in self.plan]
 
     @torch.no_grad()
     def step(self, x: torch.Tensor) -> torch.Tensor:
         """(D,) features of the next step -> (n_classes,) logits of the last stage."""
-        h_in = x
-        for st, rings in zip(self.model.stages, self.rings):
-            h = st.inp.weight[:, :, 0] @ h_in + st.inp.bias
-            for layer, ring in zip(st.layers, rings):
-                d, size = layer.dilation, ring.shape[1]
-                ring[:, self.t % size] = h
-                w = layer.conv.weight
-                y = layer.conv.bias.clone()
-                for j, lag in enumerate((2 * d, d, 0)):  # kernel taps read t-2d, t-d, t
-                    if self.t - lag >= 0:
-                        y += w[:, :, j] @ ring[:, (self.t - lag) % size]
-                h = h + layer.out.weight[:, :, 0] @ F.relu(y) + layer.out.bias
-            logits = st.cls.weight[:, :, 0] @ h + st.cls.bias
-            h_in = F.softmax(logits, dim=0)
+        h_in, t = x, self.t
+        for (w_in, b_in, layers, w_cls, b_cls), rings in zip(self.plan, self.rings):
+            h = torch.addmv(b_in, w_in, h_in)
+            for (w3, b3, w_out, b_out, d), ring in zip(layers, rings):
+                size = ring.shape[1]
+                ring[:, t % size] = h
+                taps = ring[:, [(t - 2 * d) % size, (t - d) % size, t % size]].T.reshape(-1)
+                h = h + torch.addmv(b_out, w_out, torch.relu(torch.addmv(b3, w3, taps)))
+            logits = torch.addmv(b_cls, w_cls, h)
+            h_in = torch.softmax(logits, dim=0)
         self.t += 1
         return logits
