@@ -97,3 +97,25 @@ def test_a_bad_rank_is_refused(monkeypatch):
     monkeypatch.setenv("RANK", "five")
     with pytest.raises(SurgkitError, match="RANK"):
         distributed.init("cpu")
+
+
+def test_mstcn_two_processes_match_one(tmp_path):
+    """Whole-trial MS-TCN: each rank fits its trials of the global batch; dropout is seeded per trial."""
+    from surgkit.systems.gestures.synth import write
+
+    data = tmp_path / "s.h5"
+    write(data, users=3, trials=1, seed=1, stitches=3)
+    env = {k: v for k, v in os.environ.items() if k not in ("RANK", "WORLD_SIZE", "LOCAL_RANK", "MASTER_ADDR",
+                                                            "MASTER_PORT")}
+    args = ["train", "gesture", "--model", "mstcn", "--set", "model.channels=8", "--set", "model.layers=4",
+            "--set", "model.stages=2", "--set", "train.downsample=3", "--set", "train.batch=2", "--epochs", "2",
+            "--fold", "louo:1", "--data", str(data), "--seed", "0"]
+    for nproc, out in ((1, tmp_path / "one"), (2, tmp_path / "two")):
+        pre = [sys.executable, "-m", "surgkit"] if nproc == 1 else [TORCHRUN, "--nproc-per-node", "2", "--standalone",
+                                                                    "-m", "surgkit"]
+        r = subprocess.run([*pre, *args, "--out", str(out)], capture_output=True, text=True, env=env, timeout=600)
+        assert r.returncode == 0, r.stderr[-2000:]
+    for key in ("right", "left"):
+        a = torch.load(tmp_path / "one" / "louo_1" / key / "model.pt", weights_only=True)["state_dict"]
+        b = torch.load(tmp_path / "two" / "louo_1" / key / "model.pt", weights_only=True)["state_dict"]
+        assert _close(a, b) < 1e-5

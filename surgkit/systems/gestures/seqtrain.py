@@ -234,7 +234,6 @@ def train_seq_model(data: Path, eids: Sequence[str], out_dir: Path, *, model: st
             t0 = time.perf_counter()
             net.train()
             rng = np.random.default_rng([seed, epoch])
-            torch.manual_seed(seed * 100_003 + epoch)  # dropout: the same masks after --resume
             order = rng.permutation(len(xs))
             phases = rng.integers(ds, size=len(xs))
             speeds = 1.0 + tc.time_warp * rng.uniform(-1.0, 1.0, size=len(xs)) if tc.time_warp > 0 else None
@@ -247,6 +246,8 @@ def train_seq_model(data: Path, eids: Sequence[str], out_dir: Path, *, model: st
                 opt.zero_grad()
                 loss_sum = 0.0
                 for r in rows:  # trials differ in length: one forward each, gradients summed
+                    # dropout masks seeded per trial and epoch: the same after --resume and on any rank
+                    torch.manual_seed(int(np.random.SeedSequence([seed, epoch, int(r)]).generate_state(1)[0]))
                     n = len(xs[r])
                     step = ds if speeds is None else ds * speeds[r]
                     idx = np.round(np.arange(phases[r], n - 0.5, step)).astype(int)
