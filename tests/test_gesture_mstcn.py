@@ -95,7 +95,7 @@ def synth(tmp_path_factory):
 def test_train_eval_and_ticks_equal_the_whole_trial(synth, tmp_path):
     out = tmp_path / "r"
     code, o, err = run_cli("train", "gesture", "--data", synth, "--fold", "louo:1", "--out", out, "--epochs", "3",
-                           *TINY)
+                           "--set", "model.exclude=quat_xyzw", *TINY)
     assert code == 0, err
     man = json.loads((out / "gesture_run.json").read_text())
     assert man["model"] == "mstcn" and set(man["folds"]["louo_1"]["models"]) == {"right", "left"}
@@ -113,6 +113,7 @@ def test_train_eval_and_ticks_equal_the_whole_trial(synth, tmp_path):
 
     m = load_model(out / "louo_1" / "right" / "model.pt")
     assert m.sequence and m.causal and m.downsample == 3
+    assert len(m.columns) == m.spec.n_features - 4 and m.module.cfg.n_features == len(m.columns)  # one arm's quaternion
     f = open_file(synth)
     eid = f.split("louo:1/test")[0]
     whole = SO.run_trial(m, f, eid)

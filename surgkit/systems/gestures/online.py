@@ -100,6 +100,7 @@ class LoadedModel:
     downsample: int = 1
     tip_origin: str = "none"
     trial_norm: bool = False
+    columns: list[int] | None = None  # the feature columns a sequence model reads (None: all)
 
 
 def load_model(path: str | Path, key: str | None = None, device: str = "cpu") -> LoadedModel:
@@ -126,7 +127,8 @@ def load_model(path: str | Path, key: str | None = None, device: str = "cpu") ->
                        causal=bool(getattr(module.cfg, "causal", True)),
                        downsample=int(extra.get("downsample", 1)) if seq else 1,
                        tip_origin=str(extra.get("tip_origin", "none")) if seq else "none",
-                       trial_norm=bool(extra.get("trial_norm", False)))
+                       trial_norm=bool(extra.get("trial_norm", False)),
+                       columns=[int(i) for i in extra.get("columns", range(spec.n_features))] if seq else None)
 
 
 def find_model_sets(path: str | Path) -> dict[str, dict[str, Any]]:

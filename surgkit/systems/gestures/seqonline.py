@@ -21,7 +21,7 @@ from surgkit.systems.gestures import seqtrain as Q
 
 def trial_input(m: Any, f, eid: str) -> np.ndarray:
     """Normalised (N, D) features of one trial for the loaded sequence model ``m``."""
-    return Q.normalised(Q.trial_features(f, eid, m.spec, m.tip_origin, m.trial_norm), m.spec)
+    return Q.normalised(Q.trial_features(f, eid, m.spec, m.tip_origin, m.trial_norm)[:, m.columns], m.spec)
 
 
 def run_trial(m: Any, f, eid: str) -> np.ndarray:
@@ -58,7 +58,7 @@ class TickRunner:
             if self.origin is None:
                 self.origin = x[tips].copy()
             x[tips] -= self.origin
-        xn = Q.normalised(x[None], self.m.spec)[0]
+        xn = Q.normalised(x[None, self.m.columns], self.m.spec)[0]
         o = self.t % len(self.streamers)
         logits = self.streamers[o].step(self.torch.from_numpy(xn))
         self.latest[o] = self.torch.softmax(logits, dim=0).numpy().astype(np.float64)

@@ -74,6 +74,8 @@ class SeqModelRecipe:
     :param trial_norm: z-score every column over its own trial before the training statistics
         (offline only: it reads the whole trial), so one surgeon's speed and workspace scale
         matter less.
+    :param exclude: comma-separated feature groups left out, by stream suffix (e.g.
+        ``quat_xyzw``: no absolute orientation; ``tool_distance_m``), for every arm.
     :param channels: feature maps per layer.
     :param layers: dilated layers per stage.
     :param stages: refinement stages.
@@ -86,6 +88,7 @@ class SeqModelRecipe:
     offline: bool = False
     tip_origin: str = "first"
     trial_norm: bool = False
+    exclude: str = ""
     channels: int = 32
     layers: int = 10
     stages: int = 4
@@ -102,6 +105,20 @@ class SeqModelRecipe:
                                field="model.tip_origin")
         if self.trial_norm and not self.offline:
             raise SurgkitError("trial_norm reads the whole trial: use it with --offline", field="model.trial_norm")
+
+
+def kept_columns(spec: G.FeatureSpec, exclude: str) -> list[int]:
+    """Indices of the feature columns outside the ``exclude`` groups (see :class:`SeqModelRecipe`)."""
+    groups = [g.strip() for g in exclude.split(",") if g.strip()]
+    stems = [c.split(".")[0] for c in spec.columns]
+    known = {st.split("_", 1)[1] if st.startswith(("psm", "mtm")) else st for st in stems}
+    bad = [g for g in groups if g not in known]
+    if bad:
+        raise SurgkitError(f"unknown feature group {bad[0]!r}; the groups are {sorted(known)}", field="model.exclude")
+    keep = [i for i, st in enumerate(stems) if not any(st == g or st.endswith("_" + g) for g in groups)]
+    if not keep:
+        raise SurgkitError("model.exclude leaves no feature column", field="model.exclude")
+    return keep
 
 
 def trial_features(f, eid: str, spec: G.FeatureSpec, tip_origin: str, trial_norm: bool = False) -> np.ndarray:
@@ -187,9 +204,10 @@ def train_seq_model(data: Path, eids: Sequence[str], out_dir: Path, *, model: st
     rate = float(f.episode_attrs(eids[0]).get("rate_hz", 30.0) or 30.0)
     spec = G.FeatureSpec(arms=arms, groups=G.detect_groups(f.stream_names(eids[0]), arms), window=1,
                          relative=False, standardise=True, rate_hz=rate)
+    keep = kept_columns(spec, recipe.exclude)
     xs, ys = [], []
     for eid in eids:
-        x = trial_features(f, eid, spec, recipe.tip_origin, recipe.trial_norm)
+        x = trial_features(f, eid, spec, recipe.tip_origin, recipe.trial_norm)[:, keep]
         y = f.labels(eid, label).astype(np.int64)
         if len(y) != len(x):
             raise SurgkitError(f"label has {len(y)} frames, streams {len(x)}", path=f"{data}:{eid}", field=label)
@@ -198,7 +216,7 @@ def train_seq_model(data: Path, eids: Sequence[str], out_dir: Path, *, model: st
     spec.mean, spec.std = allx.mean(0).tolist(), (allx.std(0) + 1e-6).tolist()
     xs = [normalised(x, spec) for x in xs]
     mod = registry.get(name)
-    cfg = mod.Config(n_features=spec.n_features, n_classes=len(names), channels=recipe.channels,
+    cfg = mod.Config(n_features=len(keep), n_classes=len(names), channels=recipe.channels,
                      layers=recipe.layers, stages=recipe.stages, dropout=recipe.dropout, causal=not recipe.offline)
     torch.manual_seed(seed)
     net = mod.Model(cfg).to(device)
@@ -223,11 +241,11 @@ def train_seq_model(data: Path, eids: Sequence[str], out_dir: Path, *, model: st
         if epoch >= tc.epochs and done.exists():
             return ckpt.load(done, expect_model=name)["extra"]["summary"]
     D.broadcast_weights(net)
-    extra = {"label": label, "label_names": names, "feature_spec": spec.to_dict(), "tip_origin": recipe.tip_origin, "trial_norm": recipe.trial_norm,
+    extra = {"label": label, "label_names": names, "feature_spec": spec.to_dict(), "tip_origin": recipe.tip_origin, "trial_norm": recipe.trial_norm, "columns": keep,
              "downsample": tc.downsample, "train_episodes": list(eids), "train_config": asdict(tc),
              "settings": settings, "n_train_frames": int(len(allx))}
     common = dict(model_name=name, config=cfg, data_file=data, split=split, seed=seed,
-                  norm={"mean": spec.mean, "std": spec.std}, features=spec.columns)
+                  norm={"mean": spec.mean, "std": spec.std}, features=[spec.columns[i] for i in keep])
     ds = tc.downsample
     with E.EpochProgress(tc.epochs, f"{out_dir.parent.name}/{out_dir.name}", done=epoch, log=log) as progress:
         while epoch < tc.epochs:
