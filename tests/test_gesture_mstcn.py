@@ -95,7 +95,7 @@ def synth(tmp_path_factory):
 def test_train_eval_and_ticks_equal_the_whole_trial(synth, tmp_path):
     out = tmp_path / "r"
     code, o, err = run_cli("train", "gesture", "--data", synth, "--fold", "louo:1", "--out", out, "--epochs", "3",
-                           "--set", "model.exclude=quat_xyzw", *TINY)
+                           "--set", "model.exclude=quat_xyzw", "--set", "model.trial_norm=running", *TINY)
     assert code == 0, err
     man = json.loads((out / "gesture_run.json").read_text())
     assert man["model"] == "mstcn" and set(man["folds"]["louo_1"]["models"]) == {"right", "left"}
@@ -191,3 +191,20 @@ def test_mstcn_recipes_parse_and_the_online_one_is_the_default():
     assert asdict(Q.SeqModelRecipe(**on["model"])) == asdict(Q.SeqModelRecipe())
     off = Q.SeqModelRecipe(**resolve(tables, config=recipe_path("gestures/mstcn_offline.toml"))["model"])
     assert off.offline and off.tip_origin == "mean"
+
+
+def test_running_normalisation_is_causal_and_ends_at_the_trial_statistics():
+    x = np.random.default_rng(1).normal(3.0, 2.0, size=(50, 2))
+    r = Q.trial_normalise(x, "running", (np.zeros(2), np.ones(2)), prior_frames=0.0)
+    t = Q.trial_normalise(x, "trial")
+    np.testing.assert_allclose(r[-1], t[-1], atol=1e-5)  # the last frame has seen the whole trial
+    x2 = x.copy()
+    x2[30:] += 10.0
+    np.testing.assert_allclose(Q.trial_normalise(x2, "running", (np.zeros(2), np.ones(2)), 0.0)[:30], r[:30])
+    # a prior of k frames: frame 0 is scored against the prior blended with itself
+    mu, sd = np.array([1.0, -1.0]), np.array([2.0, 0.5])
+    k = 4.0
+    r0 = Q.trial_normalise(x[:1], "running", (mu, sd), k)[0]
+    m = (k * mu + x[0]) / (k + 1)
+    v = (k * (sd ** 2 + mu ** 2) + x[0] ** 2) / (k + 1) - m ** 2
+    np.testing.assert_allclose(r0, (x[0] - m) / np.sqrt(v))

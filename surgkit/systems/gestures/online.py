@@ -99,7 +99,9 @@ class LoadedModel:
     causal: bool = True
     downsample: int = 1
     tip_origin: str = "none"
-    trial_norm: bool = False
+    trial_norm: str = "none"
+    norm_prior: tuple | None = None  # (mean, std) arrays of the running normaliser's prior
+    norm_prior_frames: float = 0.0
     columns: list[int] | None = None  # the feature columns a sequence model reads (None: all)
 
 
@@ -127,7 +129,12 @@ def load_model(path: str | Path, key: str | None = None, device: str = "cpu") ->
                        causal=bool(getattr(module.cfg, "causal", True)),
                        downsample=int(extra.get("downsample", 1)) if seq else 1,
                        tip_origin=str(extra.get("tip_origin", "none")) if seq else "none",
-                       trial_norm=bool(extra.get("trial_norm", False)),
+                       trial_norm=str(extra.get("trial_norm", "none")) if seq else "none",
+                       norm_prior=((np.asarray(extra["norm_prior"]["mean"], float),
+                                    np.asarray(extra["norm_prior"]["std"], float)) if seq and "norm_prior" in extra
+                                   else None),
+                       norm_prior_frames=float(extra["norm_prior"]["frames"]) if seq and "norm_prior" in extra
+                       else 0.0,
                        columns=[int(i) for i in extra.get("columns", range(spec.n_features))] if seq else None)
 
 

@@ -21,7 +21,8 @@ from surgkit.systems.gestures import seqtrain as Q
 
 def trial_input(m: Any, f, eid: str) -> np.ndarray:
     """Normalised (N, D) features of one trial for the loaded sequence model ``m``."""
-    return Q.normalised(Q.trial_features(f, eid, m.spec, m.tip_origin, m.trial_norm)[:, m.columns], m.spec)
+    x = Q.trial_features(f, eid, m.spec, m.tip_origin)[:, m.columns]
+    return Q.normalised(Q.trial_normalise(x, m.trial_norm, m.norm_prior, m.norm_prior_frames), m.spec)
 
 
 def run_trial(m: Any, f, eid: str) -> np.ndarray:
@@ -49,6 +50,7 @@ class TickRunner:
         self.latest: list[np.ndarray | None] = [None] * len(self.streamers)
         self.t = 0
         self.origin: np.ndarray | None = None
+        self.sums: list | None = None
 
     def step(self, row: np.ndarray) -> np.ndarray:
         """One raw feature row (D,) of :func:`features.raw_features` -> probabilities (n_classes,)."""
@@ -58,7 +60,18 @@ class TickRunner:
             if self.origin is None:
                 self.origin = x[tips].copy()
             x[tips] -= self.origin
-        xn = Q.normalised(x[None, self.m.columns], self.m.spec)[0]
+        x = x[self.m.columns]
+        if self.m.trial_norm == "running":  # the running mean and std of Q.trial_normalise, one frame on
+            mu, sd = self.m.norm_prior
+            k = self.m.norm_prior_frames
+            if self.sums is None:
+                self.sums = [k * mu, k * (sd * sd + mu * mu), k]
+            self.sums[0] = self.sums[0] + x
+            self.sums[1] = self.sums[1] + x * x
+            self.sums[2] += 1
+            mean = self.sums[0] / self.sums[2]
+            x = (x - mean) / np.sqrt(np.maximum(self.sums[1] / self.sums[2] - mean * mean, 0.0) + 1e-12)
+        xn = Q.normalised(x[None], self.m.spec)[0]
         o = self.t % len(self.streamers)
         logits = self.streamers[o].step(self.torch.from_numpy(xn))
         self.latest[o] = self.torch.softmax(logits, dim=0).numpy().astype(np.float64)

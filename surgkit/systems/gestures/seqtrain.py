@@ -33,6 +33,7 @@ from surgkit.systems.gestures import features as G
 
 MODELS = {"mstcn": "gesture_mstcn"}  # --model name -> registered model name
 TIP_ORIGINS = ("mean", "first", "none")
+TRIAL_NORMS = ("none", "trial", "running")
 
 
 @dataclass
@@ -71,9 +72,11 @@ class SeqModelRecipe:
     :param arm: ``both`` (one model per GRACE arm) or ``joint`` (one over both arms; JIGSAWS).
     :param offline: see the whole trial (acausal); otherwise causal, look-ahead zero.
     :param tip_origin: ``mean`` (offline only), ``first`` or ``none``; see the module docstring.
-    :param trial_norm: z-score every column over its own trial before the training statistics
-        (offline only: it reads the whole trial), so one surgeon's speed and workspace scale
-        matter less.
+    :param trial_norm: z-score every column over the trial itself before the training statistics,
+        so one surgeon's speed and workspace scale matter less: ``trial`` (the whole trial's mean
+        and std; offline only), ``running`` (causal: the mean and std of the frames so far, with
+        ``norm_prior_s`` seconds of the training statistics as a prior), or ``none``.
+    :param norm_prior_s: weight of the prior of ``running``, in seconds of frames.
     :param exclude: comma-separated feature groups left out, by stream suffix (e.g.
         ``quat_xyzw``: no absolute orientation; ``tool_distance_m``), for every arm.
     :param channels: feature maps per layer.
@@ -87,7 +90,8 @@ class SeqModelRecipe:
     arm: Literal["left", "right", "both", "joint"] = "both"
     offline: bool = False
     tip_origin: str = "first"
-    trial_norm: bool = False
+    trial_norm: str = "none"
+    norm_prior_s: float = 10.0
     exclude: str = ""
     channels: int = 32
     layers: int = 10
@@ -103,8 +107,12 @@ class SeqModelRecipe:
         if self.tip_origin == "mean" and not self.offline:
             raise SurgkitError("tip_origin 'mean' reads the whole trial: use it with --offline, or 'first'",
                                field="model.tip_origin")
-        if self.trial_norm and not self.offline:
-            raise SurgkitError("trial_norm reads the whole trial: use it with --offline", field="model.trial_norm")
+        if self.trial_norm not in TRIAL_NORMS:
+            raise SurgkitError(f"trial_norm must be one of {', '.join(TRIAL_NORMS)}, got {self.trial_norm!r}",
+                               field="model.trial_norm")
+        if self.trial_norm == "trial" and not self.offline:
+            raise SurgkitError("trial_norm 'trial' reads the whole trial: use it with --offline, or 'running'",
+                               field="model.trial_norm")
 
 
 def kept_columns(spec: G.FeatureSpec, exclude: str) -> list[int]:
@@ -121,18 +129,30 @@ def kept_columns(spec: G.FeatureSpec, exclude: str) -> list[int]:
     return keep
 
 
-def trial_features(f, eid: str, spec: G.FeatureSpec, tip_origin: str, trial_norm: bool = False) -> np.ndarray:
-    """(N, D) feature rows of one trial with tip positions relative to ``tip_origin``, z-scored over
-    the trial itself when ``trial_norm`` (before the training statistics)."""
+def trial_features(f, eid: str, spec: G.FeatureSpec, tip_origin: str) -> np.ndarray:
+    """(N, D) feature rows of one trial with tip positions relative to ``tip_origin`` (unnormalised)."""
     x = G.raw_features(G.episode_streams(f, eid, spec), spec, where=f"{f.path}:{eid}").astype(np.float64)
     tips = spec.tip_columns
     if tip_origin == "mean":
         x[:, tips] -= x[:, tips].mean(0)
     elif tip_origin == "first":
         x[:, tips] -= x[:1, tips]
-    if trial_norm:
-        x = (x - x.mean(0)) / (x.std(0) + 1e-6)
     return x
+
+
+def trial_normalise(x: np.ndarray, mode: str, prior: tuple[np.ndarray, np.ndarray] | None = None,
+                    prior_frames: float = 0.0) -> np.ndarray:
+    """Per-trial z-scores of ``x`` (N, D): ``trial`` over all of it, ``running`` over the frames up
+    to each one (the prior's mean and std count as ``prior_frames`` frames), ``none``: ``x``."""
+    if mode == "none":
+        return x
+    if mode == "trial":
+        return (x - x.mean(0)) / (x.std(0) + 1e-6)
+    mu, sd = prior
+    n = np.arange(1, len(x) + 1)[:, None] + prior_frames
+    m = (np.cumsum(x, axis=0) + prior_frames * mu) / n
+    v = (np.cumsum(x * x, axis=0) + prior_frames * (sd * sd + mu * mu)) / n - m * m
+    return (x - m) / np.sqrt(np.maximum(v, 0.0) + 1e-12)
 
 
 def normalised(x: np.ndarray, spec: G.FeatureSpec) -> np.ndarray:
@@ -207,11 +227,15 @@ def train_seq_model(data: Path, eids: Sequence[str], out_dir: Path, *, model: st
     keep = kept_columns(spec, recipe.exclude)
     xs, ys = [], []
     for eid in eids:
-        x = trial_features(f, eid, spec, recipe.tip_origin, recipe.trial_norm)[:, keep]
+        x = trial_features(f, eid, spec, recipe.tip_origin)[:, keep]
         y = f.labels(eid, label).astype(np.int64)
         if len(y) != len(x):
             raise SurgkitError(f"label has {len(y)} frames, streams {len(x)}", path=f"{data}:{eid}", field=label)
         xs.append(x), ys.append(y)
+    allx = np.concatenate(xs)
+    prior = (allx.mean(0), allx.std(0) + 1e-6)
+    prior_frames = recipe.norm_prior_s * rate
+    xs = [trial_normalise(x, recipe.trial_norm, prior, prior_frames) for x in xs]
     allx = np.concatenate(xs)
     spec.mean, spec.std = allx.mean(0).tolist(), (allx.std(0) + 1e-6).tolist()
     xs = [normalised(x, spec) for x in xs]
@@ -241,7 +265,9 @@ def train_seq_model(data: Path, eids: Sequence[str], out_dir: Path, *, model: st
         if epoch >= tc.epochs and done.exists():
             return ckpt.load(done, expect_model=name)["extra"]["summary"]
     D.broadcast_weights(net)
-    extra = {"label": label, "label_names": names, "feature_spec": spec.to_dict(), "tip_origin": recipe.tip_origin, "trial_norm": recipe.trial_norm, "columns": keep,
+    extra = {"label": label, "label_names": names, "feature_spec": spec.to_dict(), "tip_origin": recipe.tip_origin, "trial_norm": recipe.trial_norm,
+             "norm_prior": {"mean": prior[0].tolist(), "std": prior[1].tolist(), "frames": prior_frames},
+             "columns": keep,
              "downsample": tc.downsample, "train_episodes": list(eids), "train_config": asdict(tc),
              "settings": settings, "n_train_frames": int(len(allx))}
     common = dict(model_name=name, config=cfg, data_file=data, split=split, seed=seed,
