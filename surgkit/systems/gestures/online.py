@@ -129,13 +129,23 @@ def load_model(path: str | Path, key: str | None = None, device: str = "cpu") ->
                        causal=bool(getattr(module.cfg, "causal", True)),
                        downsample=int(extra.get("downsample", 1)) if seq else 1,
                        tip_origin=str(extra.get("tip_origin", "none")) if seq else "none",
-                       trial_norm=str(extra.get("trial_norm", "none")) if seq else "none",
+                       trial_norm=_trial_norm(extra.get("trial_norm", "none"), p["path"]) if seq else "none",
                        norm_prior=((np.asarray(extra["norm_prior"]["mean"], float),
                                     np.asarray(extra["norm_prior"]["std"], float)) if seq and "norm_prior" in extra
                                    else None),
                        norm_prior_frames=float(extra["norm_prior"]["frames"]) if seq and "norm_prior" in extra
                        else 0.0,
                        columns=[int(i) for i in extra.get("columns", range(spec.n_features))] if seq else None)
+
+
+def _trial_norm(value: Any, path: str) -> str:
+    """A checkpoint's per-trial normalisation (a true/false flag meant ``trial``/``none``)."""
+    from surgkit.systems.gestures.seqtrain import TRIAL_NORMS
+
+    v = {True: "trial", False: "none"}.get(value, value) if isinstance(value, bool) else value
+    if v not in TRIAL_NORMS:
+        raise SurgkitError(f"unknown trial_norm {value!r}", path=path, field="extra.trial_norm")
+    return v
 
 
 def find_model_sets(path: str | Path) -> dict[str, dict[str, Any]]:
