@@ -33,3 +33,13 @@ def run_cli(*args: str):
         except SystemExit as e:
             code = int(e.code or 0)
     return code, out.getvalue(), err.getvalue()
+
+
+@pytest.fixture(scope="session")
+def suturing_h5(tmp_path_factory) -> Path:
+    """A tiny synthetic GRACE-style suturing file (3 users, 1 trial each, seed 1), made by the CLI."""
+    p = tmp_path_factory.mktemp("syn") / "syn.h5"
+    code, out, err = run_cli("synth", "suturing", "-o", p, "--users", "3", "--trials", "1", "--stitches", "3",
+                             "--seed", "1")
+    assert code == 0, err
+    return p

@@ -84,12 +84,8 @@ def test_recipe_rejects_a_mean_origin_online():
 
 
 @pytest.fixture(scope="module")
-def synth(tmp_path_factory):
-    p = tmp_path_factory.mktemp("syn") / "syn.h5"
-    code, out, err = run_cli("synth", "suturing", "-o", p, "--users", "3", "--trials", "1", "--stitches", "3",
-                             "--seed", "1")
-    assert code == 0, err
-    return p
+def synth(suturing_h5):
+    return suturing_h5
 
 
 def test_train_eval_and_ticks_equal_the_whole_trial(synth, tmp_path):

@@ -12,12 +12,8 @@ FAST = ["--epochs", "4", "--batch-size", "64", "--stride", "2", "--es-patience",
 
 
 @pytest.fixture(scope="module")
-def synth(tmp_path_factory):
-    p = tmp_path_factory.mktemp("syn") / "syn.h5"
-    code, out, err = run_cli("synth", "suturing", "-o", p, "--users", "3", "--trials", "1", "--stitches", "3",
-                             "--seed", "1")
-    assert code == 0, err
-    return p
+def synth(suturing_h5):
+    return suturing_h5
 
 
 @pytest.fixture(scope="module")

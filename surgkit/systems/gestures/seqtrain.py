@@ -27,7 +27,6 @@ from typing import Callable, Literal, Sequence
 import numpy as np
 
 from surgkit.core.errors import SurgkitError
-from surgkit.data.format import open_file
 from surgkit.models import checkpoint as ckpt
 from surgkit.systems.gestures import features as G
 
@@ -205,23 +204,16 @@ def train_seq_model(data: Path, eids: Sequence[str], out_dir: Path, *, model: st
     """Train one sequence model on the trials ``eids``; write ``out_dir/model.pt``; return a summary."""
     import torch
 
-    from surgkit.core.device import resolve_device
     from surgkit.models import registry
     from surgkit.train import distributed as D
     from surgkit.train import engine as E
     from surgkit.train.resume import check_data, check_settings
 
+    from surgkit.systems.gestures.train import start_model
+
     name = MODELS[model]
-    device = resolve_device(tc.device)
-    world = D.init(device)
-    device = D.rank_device(device)
-    torch.set_num_threads(max(1, tc.threads))
+    device, world, f, names, rate = start_model(data, eids, label, tc.device, tc.threads)
     log = log if world.main else None
-    f = open_file(data)
-    names = f.label_names(eids[0], label)
-    if not names:
-        raise SurgkitError("label stream carries no class names", path=data, field=label)
-    rate = float(f.episode_attrs(eids[0]).get("rate_hz", 30.0) or 30.0)
     spec = G.FeatureSpec(arms=arms, groups=G.detect_groups(f.stream_names(eids[0]), arms), window=1,
                          relative=False, standardise=True, rate_hz=rate)
     keep = kept_columns(spec, recipe.exclude)

@@ -201,6 +201,25 @@ def recalibrate_bn(model, x, batch_size: int) -> None:
     model.eval()
 
 
+def start_model(data: Path, eids: Sequence[str], label: str, device: str, threads: int):
+    """What every gesture trainer does first: the device and torchrun world, the open file, the
+    label names and the rate. Returns ``(device, world, file, names, rate_hz)``."""
+    import torch
+
+    from surgkit.train import distributed as D
+
+    dev = resolve_device(device)
+    w = D.init(dev)  # one process unless started by torchrun
+    dev = D.rank_device(dev)
+    torch.set_num_threads(max(1, threads))
+    f = open_file(data)
+    names = f.label_names(eids[0], label)
+    if not names:
+        raise SurgkitError("label stream carries no class names", path=data, field=label)
+    rate = float(f.episode_attrs(eids[0]).get("rate_hz", 30.0) or 30.0)
+    return dev, w, f, names, rate
+
+
 def _finished_summary(model_path: Path, epoch: int) -> dict | None:
     """The summary stored in a run's final ``model.pt`` when it was written after ``epoch`` epochs."""
     if not model_path.exists():
@@ -222,16 +241,8 @@ def train_model(data: Path, eids: Sequence[str], out_dir: Path, *, arms: tuple[s
     from surgkit.train import distributed as D
     from surgkit.train import engine as E
 
-    device = resolve_device(tc.device)
-    world = D.init(device)  # one process unless started by torchrun
-    device = D.rank_device(device)
-    torch.set_num_threads(max(1, tc.threads))
+    device, world, f, names, rate = start_model(data, eids, label, tc.device, tc.threads)
     log = log if world.main else None
-    f = open_file(data)
-    names = f.label_names(eids[0], label)
-    if not names:
-        raise SurgkitError("label stream carries no class names", path=data, field=label)
-    rate = float(f.episode_attrs(eids[0]).get("rate_hz", 30.0) or 30.0)
     spec = G.FeatureSpec(arms=arms, groups=G.detect_groups(f.stream_names(eids[0]), arms), window=window,
                          relative=relative, standardise=standardise, rate_hz=rate)
     arrays = load_arrays(f, eids, spec, label)
