@@ -104,7 +104,10 @@ def mstcn_rows(data: Path, work: Path, *, seed: int, key: str, sets: Sequence[st
         jpath = work / f"{name}_eval.json"
         ev = evaluate(run, data, json_out=jpath, seed=seed)
         write_json(ev, jpath, force=True)
+        others = {k: {m: ev["mean_std"][k][m]["mean"] for m in ("accuracy", "macro_f1", "edit")}
+                  for k in ev["mean_std"] if k != key}
         out[name] = eval_row(ev, key, {"recipe": f"configs/gestures/{cfg}.toml", "overrides": list(more),
+                                       "other_blocks_mean": others,
                                        "train_wall_s": round(t1 - t0, 1), "eval_wall_s": round(time.time() - t1, 1),
                                        "strip_png": ev.get("worst_trial", {}).get("strip_png")})
     return out
@@ -133,20 +136,30 @@ def summary_any(rows: dict[str, Any]) -> dict[str, float]:
     return {n: r["mean_std"]["accuracy"]["mean"] for n, r in rows.items() if r and "mean_std" in r}
 
 
-def jigsaws_rows(jroot: Path, work: Path, seed: int, epochs: int | None = None) -> dict:
-    """The JIGSAWS Suturing rows that need no LSTM: baselines and the MS-TCN, online and offline.
+def sequence_rows(jroot: Path | None, grace_csvs: Sequence[Path], work: Path, seed: int,
+                  epochs: int | None = None) -> dict:
+    """The rows that need no LSTM, on JIGSAWS Suturing (block ``gesture``) and on GRACE (block
+    ``right``, the hard arm; ``left`` and ``fused`` are kept beside it): baselines and the
+    MS-TCN, online and offline.
 
-    Runs in a process of its own beside the rest of the reproduction (its own copy of the file)."""
+    Runs in a process of its own beside the rest of the reproduction, on its own copies of the files."""
     import torch
 
+    from surgkit.data.readers.grace import ingest_grace
     from surgkit.data.readers.jigsaws import ingest_jigsaws
 
     torch.set_num_threads(1)
     work.mkdir(parents=True, exist_ok=True)
-    jfile = work / "jigsaws_tcn.h5"
-    ingest_jigsaws(jroot, jfile, force=True, labelled_only=True)
     sets = [f"train.epochs={epochs}"] if epochs is not None else []
-    t0 = time.time()
-    rows = frame_baselines(jfile)
-    rows.update(mstcn_rows(jfile, work, seed=seed, key="gesture", sets=sets, offline_sets=sets))
-    return {"rows": rows, "wall_s": round(time.time() - t0, 1)}
+    out: dict[str, Any] = {}
+    for name, key, make in (("jigsaws", "gesture", lambda p: ingest_jigsaws(jroot, p, force=True, labelled_only=True)),
+                            ("grace", "right", lambda p: ingest_grace(list(grace_csvs), p, force=True))):
+        if (name == "jigsaws" and jroot is None) or (name == "grace" and not grace_csvs):
+            continue
+        t0 = time.time()
+        path = work / f"{name}.h5"
+        make(path)
+        rows = frame_baselines(path, key)
+        rows.update(mstcn_rows(path, work / name, seed=seed, key=key, sets=sets, offline_sets=sets))
+        out[name] = {"block": key, "rows": rows, "wall_s": round(time.time() - t0, 1)}
+    return out

@@ -214,6 +214,28 @@ def closed_loop(grace_data: Path, run: Path, trials: list[str], seconds: float, 
     return out
 
 
+def _tables(res: dict) -> None:
+    """The benchmark tables (one row per model) into ``res`` and onto stdout."""
+    from surgkit.systems.gestures import benchmark as B
+
+    for name, step, title in (
+            ("jigsaws", "jigsaws_suturing", "JIGSAWS Suturing, LOUO over surgeons B-F (mean ± std over 5 folds)"),
+            ("grace", "grace_recipe_w5", "GRACE right arm (NH/NP/TB), LOUO over users 1, 3, 6 (3 folds)")):
+        got = res.get("benchmark", {}).get(name)
+        if not got:
+            continue
+        rows = {k: got["rows"][k] for k in ("majority", "logreg")}
+        lstm = res.get(step, {}).get(got["block"])
+        if lstm is not None:
+            rows["lstm (paper recipe)"] = {"online": True, "mean_std": lstm["mean_std"], "tick_ms":
+                                           res[step]["timing"]["step_ms_mean"],
+                                           "worst_fold": {"fold": lstm["worst_fold"]["fold"],
+                                                          "accuracy": lstm["worst_fold"]["accuracy"]}}
+        rows.update({k: got["rows"][k] for k in ("mstcn", "mstcn_offline") if k in got["rows"]})
+        res[f"{name}_table"] = B.table(title, rows)
+        print(res[f"{name}_table"] + "\n", flush=True)
+
+
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--out", type=Path, default=Path("data/reproduce_gestures.json"))
@@ -258,11 +280,12 @@ def main(argv: list[str] | None = None) -> int:
         import multiprocessing as mp
         from concurrent.futures import ProcessPoolExecutor
 
-        from surgkit.systems.gestures.benchmark import jigsaws_rows
+        from surgkit.systems.gestures.benchmark import sequence_rows
 
         pool = ProcessPoolExecutor(1, mp_context=mp.get_context("spawn"))
-        tcn = pool.submit(jigsaws_rows, jroot, a.work / "tcn", a.seed, a.epochs)
-        _log("jigsaws MS-TCN rows started in a second process")
+        tcn = pool.submit(sequence_rows, jroot, sorted((a.realdata / "grace").glob("user*_*.csv")), a.work / "tcn",
+                          a.seed, a.epochs)
+        _log("MS-TCN and baseline rows (JIGSAWS, GRACE) started in a second process")
     grace_dir = a.realdata / "grace"
     gfile = a.work / "grace.h5"
     have_grace = grace_dir.is_dir() and any(grace_dir.glob("user*_*.csv"))
@@ -319,14 +342,6 @@ def main(argv: list[str] | None = None) -> int:
                                                      fusion=fusion, smooth_s=float(sm.rstrip("s"))))
     else:
         res["grace_recipe_w5"] = {"skipped": f"no GRACE CSVs under {grace_dir}"}
-    if tcn is not None:
-        try:
-            res["jigsaws_benchmark"] = tcn.result()
-        except Exception as e:  # keep going: one failing step must not hide the others
-            res["jigsaws_benchmark"] = {"error": f"{e.__class__.__name__}: {e}"}
-            _log(f"jigsaws benchmark FAILED: {e}")
-        pool.shutdown()
-        save()
     if jroot.is_dir() and not a.quick:
         def jig() -> dict:
             from surgkit.data.readers.jigsaws import ingest_jigsaws
@@ -354,19 +369,14 @@ def main(argv: list[str] | None = None) -> int:
                            json_out=a.work / "synth_eval.json")
 
     timed("synthetic", synth)
-    from surgkit.systems.gestures import benchmark as B
-
-    jb = res.get("jigsaws_benchmark", {}).get("rows")
-    lstm = res.get("jigsaws_suturing", {}).get("gesture")
-    if jb is not None:
-        rows = {k: jb[k] for k in ("majority", "logreg")}
-        if lstm is not None:
-            rows["lstm"] = {"online": True, "mean_std": lstm["mean_std"],
-                            "worst_fold": {"fold": lstm["worst_fold"]["fold"], "accuracy": lstm["worst_fold"]["accuracy"]},
-                            "tick_ms": res["jigsaws_suturing"]["timing"]["step_ms_mean"]}
-        rows.update({k: jb[k] for k in ("mstcn", "mstcn_offline") if k in jb})
-        res["jigsaws_table"] = B.table("JIGSAWS Suturing, LOUO over surgeons B-F (mean ± std over 5 folds)", rows)
-        print(res["jigsaws_table"], flush=True)
+    if tcn is not None:
+        try:
+            res["benchmark"] = tcn.result()
+        except Exception as e:  # keep going: one failing step must not hide the others
+            res["benchmark"] = {"error": f"{e.__class__.__name__}: {e}"}
+            _log(f"benchmark rows FAILED: {e}")
+        pool.shutdown()
+        _tables(res)
     save()
     _log(f"done in {res['total_s']} s -> {a.out}")
     return 0

@@ -89,7 +89,7 @@ class SeqModelRecipe:
     arm: Literal["left", "right", "both", "joint"] = "both"
     offline: bool = False
     tip_origin: str = "first"
-    trial_norm: str = "none"
+    trial_norm: str = "running"
     norm_prior_s: float = 10.0
     exclude: str = ""
     channels: int = 32
