@@ -48,6 +48,11 @@ FUZZ_JOBS ?= 1
 fuzz: venv
 	PYTHONPATH=tests nice -n 10 $(PY) -m fuzzing.fuzz --examples $(FUZZ_EXAMPLES) --jobs $(FUZZ_JOBS) --json-out data/fuzz.json --keep data/fuzz_failures
 
+## bench-gesture-ticks (docs/GESTURES.md): online ms per 30 Hz tick, MS-TCN vs the GRACE LSTM, same process
+.PHONY: bench-gesture-ticks
+bench-gesture-ticks: venv
+	$(PY) -m surgkit.bench.gesture_ticks --jigsaws $(REALDATA)/jigsaws/Suturing --out data/bench_gesture_ticks.json
+
 ## bench-ddp (docs/SCALE.md): every torch trainer on 1 process and under `torchrun --nproc-per-node 2` (same global
 ## batch): throughput ratio, final scores, weight difference; `sim camera --workers 2` JSON vs --workers 1
 .PHONY: bench-ddp
