@@ -202,3 +202,32 @@ def test_bag_gaps_are_recorded_and_max_gap_refuses_them(tmp_path):
     _one_line_refusal(["ingest", "dvrk-bag", bag, "-o", tmp_path / "p.h5", "--max-gap", "0.2"], "gap", "--max-gap")
     code, out, err = run_cli("ingest", "dvrk-bag", bag, "-o", tmp_path / "q.h5", "--max-gap", "0.6")
     assert code == 0, err
+
+
+def test_global_heap_that_hdf5_would_walk_forever_is_refused(good, tmp_path):
+    """A free-space object of size 0 in a global heap collection makes HDF5 loop forever reading any
+    variable-length string of the file (found by the fuzzer: ``data frames`` hung at 100 % CPU)."""
+    import struct
+    import subprocess
+    import sys
+
+    raw = bytearray(good.read_bytes())
+    at = raw.find(b"GCOL")
+    assert at >= 0 and raw[at + 4] == 1
+    end = at + struct.unpack("<Q", raw[at + 8:at + 16])[0]
+    p = at + 16
+    while struct.unpack("<H", raw[p:p + 2])[0] != 0:  # walk to the free-space object
+        p += 16 + ((struct.unpack("<Q", raw[p + 8:p + 16])[0] + 7) & ~7)
+        assert p < end
+    raw[p + 8:p + 16] = (0).to_bytes(8, "little")
+    bad = tmp_path / "heap.h5"
+    bad.write_bytes(bytes(raw))
+    # in a child process with a timeout: should the check regress, the test fails instead of hanging
+    for cmd in (["data", "info", str(bad)], ["data", "validate", str(bad)]):
+        r = subprocess.run([sys.executable, "-m", "surgkit", *cmd], capture_output=True, text=True, timeout=120)
+        assert r.returncode == 2, r.stderr
+        assert len(r.stderr.strip().splitlines()) == 1 and "global heap" in r.stderr, r.stderr
+    # the untouched file passes the same check
+    from surgkit.data.h5safety import check_global_heaps
+
+    check_global_heaps(good)

@@ -13,6 +13,11 @@ that dangles or runs through one of the above is refused too.
 A dataset that declares far more bytes than the file holds (:data:`MAX_EXPANSION`) is refused
 as well: it is unwritten space, and reading it would fill gigabytes of memory.
 
+A global heap collection (where HDF5 keeps variable-length strings, such as surgkit's
+attributes) whose walk cannot advance is refused too (:func:`check_global_heaps`): HDF5 loops
+forever at 100 % CPU reading such a file (HDFGroup/hdf5 issue 1707), inside C code that no
+signal can interrupt. A collection is found by its ``GCOL`` signature.
+
 The check visits every link and every dataset's creation properties (no data is read); its
 result is remembered per (file, inode, size, mtime) within a process, so a reader that
 reopens a file in every DataLoader worker pays for it once per process.
@@ -83,10 +88,58 @@ def check_contained(h5: h5py.File, path: str | Path) -> None:
         raise SurgkitError(f"not a readable HDF5 file (damaged structure: {msg})", path=path) from None
 
 
+GCOL_HEADER = 16  # "GCOL", version, 3 reserved bytes, collection size (8)
+GCOL_MIN_SIZE = 4096  # HDF5 never writes a smaller collection (H5HG_MINSIZE)
+OBJ_HEADER = 16  # object index (2), reference count (2), reserved (4), object size (8)
+
+
+def check_global_heaps(path: str | Path) -> None:
+    """Refuse a file holding a global heap collection that HDF5 would walk forever.
+
+    HDF5 reads a collection's objects one after the other: an object of index k > 0 takes its
+    16-byte header plus its size rounded up to 8 bytes, the free-space object (index 0) takes
+    its size as is. When that step is 0 (a free-space object of size 0, or a size that wraps
+    the 64-bit sum) the reader never reaches the end of the collection. Only what looks like a
+    collection is walked: the signature, version 1 and a size of at least 4096 bytes that fits
+    in the file.
+    """
+    import mmap
+
+    path = Path(path)
+    with open(path, "rb") as fh:
+        size = os.fstat(fh.fileno()).st_size
+        if size < GCOL_HEADER:
+            return
+        with mmap.mmap(fh.fileno(), 0, access=mmap.ACCESS_READ) as m:
+            at = m.find(b"GCOL")
+            while at >= 0:
+                _walk_collection(m, at, size, path)
+                at = m.find(b"GCOL", at + 4)
+
+
+def _walk_collection(m, at: int, size: int, path: Path) -> None:
+    if at + GCOL_HEADER > size or m[at + 4] != 1:
+        return
+    csize = int.from_bytes(m[at + 8:at + 16], "little")
+    if csize < GCOL_MIN_SIZE or at + csize > size:
+        return
+    p, end = at + GCOL_HEADER, at + csize
+    while p + OBJ_HEADER <= end:
+        idx = int.from_bytes(m[p:p + 2], "little")
+        osize = int.from_bytes(m[p + 8:p + 16], "little")
+        step = osize if idx == 0 else OBJ_HEADER + ((osize + 7) & ~7)
+        step &= (1 << 64) - 1
+        if step == 0:
+            raise SurgkitError(f"refused: damaged global heap at byte {at} (object {idx} at byte {p} has "
+                               "size 0; HDF5 would read it forever)", path=path, field="global heap")
+        p += step
+
+
 def _check_contained(h5: h5py.File, path: Path) -> None:
     key = _key(path)
     if key is not None and key in _CHECKED:
         return
+    check_global_heaps(path)
     links: list[tuple[str, int]] = []
 
     def link(name: bytes, info) -> None:  # collect only: an exception raised in here breaks h5py's lock
