@@ -143,8 +143,9 @@ def run_case(case: FI.Case, d: Path, tmp: Path, timeout_s: float = TIMEOUT_S) ->
     old_tmp, tempfile.tempdir = tempfile.tempdir, str(tmp)
     old = signal.signal(signal.SIGALRM, _alarm)
     t0 = time.monotonic()
-    # the alarm needs Python code to run; a hang inside C code ends the whole run instead, loudly
-    faulthandler.dump_traceback_later(3 * timeout_s + 10, exit=True, file=sys.__stderr__)
+    # the alarm needs Python code to run; a hang inside C code ends the process instead, loudly (with
+    # --jobs, the reader's child: its row then reports "died" with this traceback and the input)
+    faulthandler.dump_traceback_later(3 * timeout_s + 10, exit=True, file=_FATAL or sys.__stderr__)
     with _captured() as cap:
         try:
             signal.setitimer(signal.ITIMER_REAL, timeout_s)
@@ -354,7 +355,8 @@ def _children(names: list[str], a: argparse.Namespace, argv: list[str]) -> list[
                 continue
             lastf = part / f"{n}.d" / f"{n}.last"
             text = (part / f"{n}.log").read_text(errors="replace")
-            at = text.find("Fatal Python error")
+            # a signal ("Fatal Python error") or a hang in C code (faulthandler's "Timeout (...)!")
+            at = max(text.find("Fatal Python error"), text.find("Timeout ("))
             tail = text[at:at + 3000] if at >= 0 else text[-3000:]
             done[n] = {"inputs": 0, "outcomes": {"died": 1}, "failures": 1, "errors_from_layout_net": 0,
                        "inputs_not_built": 0, "first_build_errors": [], "hypothesis_runs": 0,
