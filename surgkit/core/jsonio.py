@@ -29,4 +29,6 @@ def _json_default(o: Any) -> Any:
         return str(o)
     if isinstance(o, bytes):  # an HDF5 string attribute stored as bytes (data info of any file)
         return o.decode(errors="replace")
+    if isinstance(o, complex):  # a complex attribute of a foreign or damaged file (data info)
+        return str(o)
     raise TypeError(f"not JSON serialisable: {type(o)}")

@@ -6,6 +6,8 @@ stream values and per-image tables (sizes, encodings) are read; no image is deco
 """
 from __future__ import annotations
 
+import json
+
 from pathlib import Path
 from typing import Any
 
@@ -168,8 +170,17 @@ def episode_info(f: SurgFile, eid: str) -> dict[str, Any]:
     if "labels" in g:
         for name, d in g["labels"].items():
             names = json_attr(d.attrs, "names", [])
-            names = names if isinstance(names, list) else []
-            codes = _read(d, path, f"{base}/labels/{name}").astype(np.int64).reshape(-1)
+            # names are shown as text whatever a damaged file holds (a dict is not a label name)
+            names = [n if isinstance(n, str) else json.dumps(n, default=str) for n in names] \
+                if isinstance(names, list) else []
+            raw = np.asarray(_read(d, path, f"{base}/labels/{name}"))
+            if raw.dtype.kind not in "iub":
+                if raw.dtype.kind != "f" or not np.all(np.isfinite(raw)):
+                    raise SurgkitError(f"label codes must be finite integers, got {raw.dtype}", path=path,
+                                       field=f"{base}/labels/{name}")
+                with np.errstate(invalid="ignore", over="ignore"):  # out-of-range codes count as "other"
+                    raw = raw.astype(np.int64)
+            codes = raw.astype(np.int64).reshape(-1)
             vals, cnt = np.unique(codes, return_counts=True)
             counts: dict[str, int] = {}
             other = 0
