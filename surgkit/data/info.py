@@ -32,6 +32,18 @@ def _read(ds: h5py.Dataset, path: Path, fld: str) -> np.ndarray:
         raise SurgkitError(f"cannot read dataset ({' '.join(str(e).split())[:120]})", path=path, field=fld) from None
 
 
+def _int_codes(ds: Any, path: Path, fld: str) -> np.ndarray:
+    """Integer codes (labels, box classes) of ``ds``; codes that are not finite integers are the
+    one-line error, and values out of int64's range count as unknown codes, without a warning."""
+    raw = np.asarray(_read(ds, path, fld))
+    if raw.dtype.kind in "iub":
+        return raw.astype(np.int64)
+    if raw.dtype.kind != "f" or not np.all(np.isfinite(raw)):
+        raise SurgkitError(f"codes must be finite integers, got {raw.dtype}", path=path, field=fld)
+    with np.errstate(invalid="ignore", over="ignore"):
+        return raw.astype(np.int64)
+
+
 def _num(v: Any) -> Any:
     """Plain python number for JSON (NaN becomes None)."""
     v = v.item() if isinstance(v, np.generic) else v
@@ -173,14 +185,7 @@ def episode_info(f: SurgFile, eid: str) -> dict[str, Any]:
             # names are shown as text whatever a damaged file holds (a dict is not a label name)
             names = [n if isinstance(n, str) else json.dumps(n, default=str) for n in names] \
                 if isinstance(names, list) else []
-            raw = np.asarray(_read(d, path, f"{base}/labels/{name}"))
-            if raw.dtype.kind not in "iub":
-                if raw.dtype.kind != "f" or not np.all(np.isfinite(raw)):
-                    raise SurgkitError(f"label codes must be finite integers, got {raw.dtype}", path=path,
-                                       field=f"{base}/labels/{name}")
-                with np.errstate(invalid="ignore", over="ignore"):  # out-of-range codes count as "other"
-                    raw = raw.astype(np.int64)
-            codes = raw.astype(np.int64).reshape(-1)
+            codes = _int_codes(d, path, f"{base}/labels/{name}").reshape(-1)
             vals, cnt = np.unique(codes, return_counts=True)
             counts: dict[str, int] = {}
             other = 0
@@ -207,7 +212,7 @@ def episode_info(f: SurgFile, eid: str) -> dict[str, Any]:
             ep["boxes"] = int(ag["boxes_xyxy_px"].shape[0])
             names = json_attr(ag.attrs, "class_names", [])
             if "boxes_class" in ag and isinstance(names, list):
-                cls = _read(ag["boxes_class"], path, f"{base}/annotations/boxes_class").astype(np.int64)
+                cls = _int_codes(ag["boxes_class"], path, f"{base}/annotations/boxes_class")
                 vals, cnt = np.unique(cls, return_counts=True)
                 ep["box_classes"] = {(str(names[v]) if 0 <= v < len(names) else str(v)): int(c)
                                      for v, c in zip(vals.tolist(), cnt.tolist())}
