@@ -51,7 +51,7 @@ fuzz: venv
 ## bench-gesture-ticks (docs/GESTURES.md): online ms per 30 Hz tick, MS-TCN vs the GRACE LSTM, same process
 .PHONY: bench-gesture-ticks
 bench-gesture-ticks: venv
-	$(PY) -m surgkit.bench.gesture_ticks --jigsaws $(REALDATA)/jigsaws/Suturing --out data/bench_gesture_ticks.json
+	$(PY) -m surgkit.systems.gestures.bench_ticks --jigsaws $(REALDATA)/jigsaws/Suturing --out data/bench_gesture_ticks.json
 
 ## bench-ddp (docs/SCALE.md): every torch trainer on 1 process and under `torchrun --nproc-per-node 2` (same global
 ## batch): throughput ratio, final scores, weight difference; `sim camera --workers 2` JSON vs --workers 1
