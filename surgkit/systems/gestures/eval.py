@@ -117,13 +117,18 @@ def run_online(rec: GestureRecognizer, f, eid: str) -> dict[str, Any]:
     return {"raw": raw, "fused": fused, "step_s": step_s}
 
 
-def run_sequence(models: dict, f, eid: str, fusion: str, smooth_s: float, rate: float) -> dict[str, Any]:
-    """One trial through whole-trial sequence models: the same outputs as :func:`run_online`."""
+def run_sequence(models: dict, f, eid: str, fusion: str, smooth_s: float, rate: float,
+                 time_ticks: bool = True) -> dict[str, Any]:
+    """One trial through whole-trial sequence models: the same outputs as :func:`run_online`.
+
+    :param time_ticks: also time the causal models tick by tick (evaluate does so on one trial
+        per fold: the timing is of the model, not of the trial, and stepping costs ms per tick).
+    """
     from surgkit.systems.gestures import seqonline as SO
 
     raw = {k: SO.run_trial(m, f, eid) for k, m in models.items()}
     _, fused = post_process(raw, fusion, smooth_s, rate)
-    ticks = [SO.tick_times(m, f, eid) for m in models.values()]
+    ticks = [SO.tick_times(m, f, eid) if time_ticks else np.zeros(0) for m in models.values()]
     step_s = np.sum(ticks, axis=0) if all(len(t) for t in ticks) else np.zeros(0)
     return {"raw": raw, "fused": fused if fused is not None else np.full(f.n_frames(eid), -1), "step_s": step_s}
 
@@ -204,7 +209,7 @@ def evaluate(checkpoint: str | Path, data: str | Path, split: str | None = None,
                 tr["fused"] = fused_truth(tr["left"], tr["right"])
             truths.append(tr)
             outs.append(run_online(rec, f, eid) if rec is not None else
-                        run_sequence(models, f, eid, fusion, smooth_s, rate))
+                        run_sequence(models, f, eid, fusion, smooth_s, rate, time_ticks=eid == eids[0]))
             steps.append(outs[-1]["step_s"])
         for fu, sm in variants:
             vname = f"{fu}+ema{sm:g}s"
