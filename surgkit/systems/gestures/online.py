@@ -114,7 +114,7 @@ def load_model(path: str | Path, key: str | None = None, device: str = "cpu") ->
     from surgkit.core.device import resolve_device
     from surgkit.models import checkpoint as ckpt
 
-    p = ckpt.load(path, expect_model=("gesture_lstm", "gesture_mstcn"))
+    p = ckpt.load(path, expect_model=("gesture_lstm", "gesture_mstcn", "gesture_gru"))
     extra = p.get("extra") or {}
     if "feature_spec" not in extra or "label_names" not in extra:
         raise SurgkitError("gesture checkpoint lacks its feature spec or label names", path=p["path"], field="extra")

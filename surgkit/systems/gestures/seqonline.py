@@ -1,8 +1,8 @@
-"""Running a trained sequence model (``--model mstcn``) over a trial, and one tick at a time.
+"""Running a trained sequence model (``--model mstcn|gru``) over a trial, and one tick at a time.
 
 :func:`run_trial` labels a whole trial at once (:func:`seqtrain.predict`). For a causal model
 that is the same computation as stepping it frame by frame, which :class:`TickRunner` does:
-each 30 Hz tick feeds the frame to the :class:`~surgkit.systems.gestures.models.mstcn.Streamer`
+each 30 Hz tick feeds the frame to the model's ``Streamer``
 of its phase (tick t belongs to phase t mod ``downsample``) and averages the latest
 probabilities of the phases that have started. Evaluation uses :func:`run_trial` for the
 scores and :class:`TickRunner` for the time per tick; a test holds the two equal.
@@ -36,12 +36,13 @@ class TickRunner:
     def __init__(self, m: Any):
         import torch
 
-        from surgkit.systems.gestures.models.mstcn import Streamer
+        from surgkit.systems.gestures.models import gru, mstcn
 
         if not m.causal:
             raise SurgkitError("an offline (acausal) model cannot run tick by tick", path=m.path, field="causal")
         self.m, self.torch = m, torch
-        self.streamers = [Streamer(m.module) for _ in range(m.downsample)]
+        streamer = gru.Streamer if isinstance(m.module, gru.Model) else mstcn.Streamer
+        self.streamers = [streamer(m.module) for _ in range(m.downsample)]
         self.reset()
 
     def reset(self) -> None:

@@ -1,4 +1,4 @@
-"""Training and running whole-trial gesture segmentation models (``train gesture --model mstcn``).
+"""Training whole-trial gesture segmentation models (``train gesture --model mstcn|gru``).
 
 A sequence model reads a trial's kinematics at once and labels every step, where GRACE's
 LSTMs label one 5-frame window at a time. The recipe (:class:`SeqTrainConfig`,
@@ -20,7 +20,7 @@ LSTMs label one 5-frame window at a time. The recipe (:class:`SeqTrainConfig`,
 from __future__ import annotations
 
 import time
-from dataclasses import asdict, dataclass
+from dataclasses import asdict, dataclass, fields
 from pathlib import Path
 from typing import Callable, Literal, Sequence
 
@@ -30,7 +30,7 @@ from surgkit.core.errors import SurgkitError
 from surgkit.models import checkpoint as ckpt
 from surgkit.systems.gestures import features as G
 
-MODELS = {"mstcn": "gesture_mstcn"}  # --model name -> registered model name
+MODELS = {"mstcn": "gesture_mstcn", "gru": "gesture_gru"}  # --model name -> registered model name
 TIP_ORIGINS = ("mean", "first", "none")
 TRIAL_NORMS = ("none", "trial", "running")
 
@@ -48,6 +48,10 @@ class SeqTrainConfig:
     :param time_warp: each trial and epoch is resampled at a speed drawn from [1 - w, 1 + w]
         (0: off), so surgeons who work faster or slower than the training ones look familiar.
     :param batch: trials per optimiser step.
+    :param padded: run a batch as one forward, its trials zero-padded to the longest and masked
+        (each trial's outputs are what it gets alone); the loss is then the mean over the batch's
+        frames. Otherwise one forward per trial, the per-trial losses averaged. A GRU is
+        sequential in time, so one padded batch costs about as much as one trial.
     :param threads: torch CPU threads.
     :param device: ``cpu`` or ``cuda``.
     """
@@ -60,6 +64,7 @@ class SeqTrainConfig:
     downsample: int = 6
     time_warp: float = 0.0
     batch: int = 1
+    padded: bool = False
     threads: int = 1
     device: str = "cpu"
 
@@ -81,7 +86,9 @@ class SeqModelRecipe:
     :param channels: feature maps per layer.
     :param layers: dilated layers per stage.
     :param stages: refinement stages.
-    :param dropout: dropout in each residual layer.
+    :param dropout: dropout in each residual layer (and, ``gru``, between and after its layers).
+    :param rnn_hidden: ``--model gru``: GRU units per direction.
+    :param rnn_layers: ``--model gru``: stacked GRU layers.
     :param fusion: fusion rule eval reports for per-arm models (``joint`` or ``max_conf``).
     :param smooth_s: causal EMA on the probabilities at eval, s (0: none).
     """
@@ -96,6 +103,8 @@ class SeqModelRecipe:
     layers: int = 10
     stages: int = 4
     dropout: float = 0.5
+    rnn_hidden: int = 64
+    rnn_layers: int = 2
     fusion: str = "joint"
     smooth_s: float = 0.0
 
@@ -181,6 +190,18 @@ def predict(module, x: np.ndarray, downsample: int, causal: bool) -> np.ndarray:
     return total / count[:, None]
 
 
+def _pad(xs: list[np.ndarray], ys: list[np.ndarray]):
+    """Trials (T_i, D) and labels (T_i,) -> (B, D, T) features, (B, T) labels (-1 past each end), lengths."""
+    import torch
+
+    t = max(len(x) for x in xs)
+    x = np.zeros((len(xs), xs[0].shape[1], t), np.float32)
+    y = np.full((len(xs), t), -1, np.int64)
+    for i, (a, b) in enumerate(zip(xs, ys)):
+        x[i, :, :len(a)], y[i, :len(b)] = a.T, b
+    return torch.from_numpy(x), torch.from_numpy(y), torch.tensor([len(a) for a in xs])
+
+
 def _loss(out, y, cfg: SeqTrainConfig):
     """MS-TCN's loss: cross-entropy on every stage + lambda * truncated smoothing (eq. 4)."""
     import torch
@@ -232,8 +253,9 @@ def train_seq_model(data: Path, eids: Sequence[str], out_dir: Path, *, model: st
     spec.mean, spec.std = allx.mean(0).tolist(), (allx.std(0) + 1e-6).tolist()
     xs = [normalised(x, spec) for x in xs]
     mod = registry.get(name)
-    cfg = mod.Config(n_features=len(keep), n_classes=len(names), channels=recipe.channels,
-                     layers=recipe.layers, stages=recipe.stages, dropout=recipe.dropout, causal=not recipe.offline)
+    arch = {k: getattr(recipe, k) for k in ("channels", "layers", "stages", "dropout", "rnn_hidden", "rnn_layers")
+            if k in {fl.name for fl in fields(mod.Config)}}
+    cfg = mod.Config(n_features=len(keep), n_classes=len(names), causal=not recipe.offline, **arch)
     torch.manual_seed(seed)
     net = mod.Model(cfg).to(device)
     opt = torch.optim.Adam(net.parameters(), lr=tc.lr, weight_decay=tc.weight_decay)
@@ -281,12 +303,21 @@ def train_seq_model(data: Path, eids: Sequence[str], out_dir: Path, *, model: st
                     continue
                 opt.zero_grad()
                 loss_sum = 0.0
-                for r in rows:  # trials differ in length: one forward each, gradients summed
+                picks = []
+                for r in rows:
+                    step = ds if speeds is None else ds * speeds[r]
+                    picks.append(np.round(np.arange(phases[r], len(xs[r]) - 0.5, step)).astype(int))
+                if tc.padded:  # one padded forward for the whole batch (see SeqTrainConfig.padded)
+                    torch.manual_seed(int(np.random.SeedSequence([seed, epoch, *map(int, rows)]).generate_state(1)[0]))
+                    x, y, lengths = _pad([xs[r][idx] for r, idx in zip(rows, picks)],
+                                         [ys[r][idx] for r, idx in zip(rows, picks)])
+                    loss = _loss(net(x.to(device), lengths.to(device)), y.to(device), tc)
+                    loss.backward()
+                    loss_sum += float(loss.detach()) * len(rows)
+                    frames += int(lengths.sum())
+                for r, idx in ([] if tc.padded else zip(rows, picks)):  # one forward per trial, gradients summed
                     # dropout masks seeded per trial and epoch: the same after --resume and on any rank
                     torch.manual_seed(int(np.random.SeedSequence([seed, epoch, int(r)]).generate_state(1)[0]))
-                    n = len(xs[r])
-                    step = ds if speeds is None else ds * speeds[r]
-                    idx = np.round(np.arange(phases[r], n - 0.5, step)).astype(int)
                     x = torch.from_numpy(np.ascontiguousarray(xs[r][idx].T[None])).to(device)
                     y = torch.from_numpy(ys[r][idx][None]).to(device)
                     loss = _loss(net(x), y, tc)

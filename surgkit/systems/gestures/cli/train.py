@@ -30,8 +30,8 @@ def train_gesture(
     threads: int = typer.Option(1, "--threads", min=1, help="torch CPU threads."),
     monitor: str = typer.Option("loss", "--monitor", help="Early stopping follows validation 'loss' (paper) or macro 'f1'."),
     device: str = typer.Option("cpu", "--device", help="Train on cpu or cuda."),
-    model: str = typer.Option("lstm", "--model", help="lstm (GRACE's windowed per-arm LSTMs, the paper) or mstcn (a multi-stage temporal convolutional network over whole trials; recipe in [train]/[model] of configs/gestures/*_mstcn.toml, defaults the measured best)."),
-    offline: bool = typer.Option(False, "--offline", help="--model mstcn only: see the whole trial (acausal). Default: causal, look-ahead zero (online)."),
+    model: str = typer.Option("lstm", "--model", help="lstm (GRACE's windowed per-arm LSTMs, the paper), mstcn (a multi-stage temporal convolutional network over whole trials) or gru (a GRU with MS-TCN refinement stages, MS-TCRNet style). Sequence-model recipes: [train]/[model] of configs/gestures/{mstcn,gru}_{online,offline}.toml; their defaults are the measured best."),
+    offline: bool = typer.Option(False, "--offline", help="Sequence models (mstcn, gru) only: see the whole trial (acausal). Default: causal, look-ahead zero (online)."),
     seed: int = typer.Option(0, "--seed", help="Random seed (weights, shuffling, dropout)."),
     resume: bool = typer.Option(False, "--resume", help="Continue an interrupted run in --out from its last finished epoch."),
     force: bool = typer.Option(False, "--force", help="Overwrite an existing run in --out."),
@@ -50,7 +50,7 @@ def train_gesture(
     given = explicit_options(ctx)
     if model == "lstm":
         if "offline" in given:
-            raise SurgkitError("--offline applies to sequence models (--model mstcn)", field="--offline")
+            raise SurgkitError("--offline applies to sequence models (--model mstcn or gru)", field="--offline")
         rec = from_cli(ctx, {"train": TrainConfig, "model": ModelRecipe}, config, sets)
         man = train(data, out, fold=fold, all_folds=all_folds, tc=TrainConfig(**rec["train"]), seed=seed,
                     resume=resume, force=force, **asdict(ModelRecipe(**rec["model"])))

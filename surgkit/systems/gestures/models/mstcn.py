@@ -54,10 +54,11 @@ class DilatedResidual(nn.Module):
         self.out = nn.Conv1d(channels, channels, 1)
         self.drop = nn.Dropout(dropout)
 
-    def forward(self, x: torch.Tensor) -> torch.Tensor:
+    def forward(self, x: torch.Tensor, mask: torch.Tensor | None = None) -> torch.Tensor:
         d = self.dilation
         h = F.relu(self.conv(F.pad(x, (2 * d, 0) if self.causal else (d, d))))
-        return x + self.drop(self.out(h))
+        y = x + self.drop(self.out(h))
+        return y if mask is None else y * mask
 
 
 class Stage(nn.Module):
@@ -68,10 +69,12 @@ class Stage(nn.Module):
                                      for i in range(cfg.layers)])
         self.cls = nn.Conv1d(cfg.channels, cfg.n_classes, 1)
 
-    def forward(self, x: torch.Tensor) -> torch.Tensor:
-        h = self.inp(x)
+    def forward(self, x: torch.Tensor, mask: torch.Tensor | None = None) -> torch.Tensor:
+        """``mask`` (B, 1, T), 1 on real steps, zeroes every layer's output past a trial's end, so
+        a padded batch gives each trial what it gets alone (the zero padding of the convolutions)."""
+        h = self.inp(x) if mask is None else self.inp(x) * mask
         for layer in self.layers:
-            h = layer(h)
+            h = layer(h, mask)
         return self.cls(h)
 
 
@@ -84,54 +87,83 @@ class Model(nn.Module):
         self.stages = nn.ModuleList([Stage(cfg.n_features, cfg)]
                                     + [Stage(cfg.n_classes, cfg) for _ in range(cfg.stages - 1)])
 
-    def forward(self, x: torch.Tensor) -> torch.Tensor:
-        """(B, D, T) features -> (stages, B, n_classes, T) logits; the last stage is the prediction."""
-        outs = [self.stages[0](x)]
+    def forward(self, x: torch.Tensor, lengths: torch.Tensor | None = None) -> torch.Tensor:
+        """(B, D, T) features -> (stages, B, n_classes, T) logits; the last stage is the prediction.
+        ``lengths`` (B,): real steps of each padded trial (default: all T)."""
+        mask = step_mask(lengths, x.shape[-1])
+        outs = [self.stages[0](x, mask)]
         for st in self.stages[1:]:
-            outs.append(st(F.softmax(outs[-1], dim=1)))
+            outs.append(st(F.softmax(outs[-1], dim=1), mask))
         return torch.stack(outs)
 
 
-class Streamer:
-    """One step at a time through a causal :class:`Model` (eval mode, no grad).
+def step_mask(lengths: torch.Tensor | None, t: int) -> torch.Tensor | None:
+    """(B, 1, T) float mask of the steps before each trial's length (None: no padding)."""
+    if lengths is None:
+        return None
+    return (torch.arange(t, device=lengths.device)[None] < lengths[:, None]).unsqueeze(1).float()
+
+
+class StageStreamer:
+    """One causal :class:`Stage` one step at a time (eval mode, no grad).
 
     Each dilated layer keeps its last 2d+1 inputs in a ring, so a step costs the same at
     any point of a trial, however long. A slot not yet written holds zeros, which is the
-    causal zero padding of :meth:`Model.forward`.
+    causal zero padding of :meth:`Stage.forward`.
     """
+
+    def __init__(self, stage: Stage):
+        with torch.no_grad():
+            # input 1x1, then per layer (the three taps side by side, bias, 1x1, bias, d), classifier
+            self.w_in, self.b_in = stage.inp.weight[:, :, 0].contiguous(), stage.inp.bias.clone()
+            self.layers = [(torch.cat([L.conv.weight[:, :, j] for j in range(3)], dim=1).contiguous(),
+                            L.conv.bias.clone(), L.out.weight[:, :, 0].contiguous(), L.out.bias.clone(), L.dilation)
+                           for L in stage.layers]
+            self.w_cls, self.b_cls = stage.cls.weight[:, :, 0].contiguous(), stage.cls.bias.clone()
+        self.channels = self.w_in.shape[0]
+        self.reset()
+
+    def reset(self) -> None:
+        self.rings = [torch.zeros(self.channels, 2 * d + 1) for *_, d in self.layers]
+
+    @torch.no_grad()
+    def step(self, x: torch.Tensor, t: int) -> torch.Tensor:
+        """The stage's (n_classes,) logits at step ``t`` from its input ``x`` at that step."""
+        h = torch.addmv(self.b_in, self.w_in, x)
+        for (w3, b3, w_out, b_out, d), ring in zip(self.layers, self.rings):
+            size = ring.shape[1]
+            ring[:, t % size] = h
+            taps = ring[:, [(t - 2 * d) % size, (t - d) % size, t % size]].T.reshape(-1)
+            h = h + torch.addmv(b_out, w_out, torch.relu(torch.addmv(b3, w3, taps)))
+        return torch.addmv(self.b_cls, self.w_cls, h)
+
+
+class Streamer:
+    """One step at a time through a causal :class:`Model`: its stages' :class:`StageStreamer`
+    in a chain, each reading the softmax of the one before, as :meth:`Model.forward` does."""
 
     def __init__(self, model: Model):
         if not model.cfg.causal:
             raise ValueError("only a causal MS-TCN can run step by step")
         self.model = model
-        with torch.no_grad():
-            # per stage: input 1x1, then per layer (the three taps side by side, bias, 1x1, bias, d)
-            self.plan = []
-            for st in model.stages:
-                layers = [(torch.cat([L.conv.weight[:, :, j] for j in range(3)], dim=1).contiguous(),
-                           L.conv.bias.clone(), L.out.weight[:, :, 0].contiguous(), L.out.bias.clone(), L.dilation)
-                          for L in st.layers]
-                self.plan.append((st.inp.weight[:, :, 0].contiguous(), st.inp.bias.clone(), layers,
-                                  st.cls.weight[:, :, 0].contiguous(), st.cls.bias.clone()))
+        self.stages = [StageStreamer(st) for st in model.stages]
         self.reset()
 
     def reset(self) -> None:
-        c = self.model.cfg
         self.t = 0
-        self.rings = [[torch.zeros(c.channels, 2 * d + 1) for *_, d in layers] for _, _, layers, _, _ in self.plan]
+        for s in self.stages:
+            s.reset()
 
     @torch.no_grad()
     def step(self, x: torch.Tensor) -> torch.Tensor:
         """(D,) features of the next step -> (n_classes,) logits of the last stage."""
-        h_in, t = x, self.t
-        for (w_in, b_in, layers, w_cls, b_cls), rings in zip(self.plan, self.rings):
-            h = torch.addmv(b_in, w_in, h_in)
-            for (w3, b3, w_out, b_out, d), ring in zip(layers, rings):
-                size = ring.shape[1]
-                ring[:, t % size] = h
-                taps = ring[:, [(t - 2 * d) % size, (t - d) % size, t % size]].T.reshape(-1)
-                h = h + torch.addmv(b_out, w_out, torch.relu(torch.addmv(b3, w3, taps)))
-            logits = torch.addmv(b_cls, w_cls, h)
-            h_in = torch.softmax(logits, dim=0)
+        logits = refine_step(self.stages, self.stages[0].step(x, self.t), self.t)
         self.t += 1
         return logits
+
+
+def refine_step(stages: list[StageStreamer], logits: torch.Tensor, t: int) -> torch.Tensor:
+    """Logits of the first stage at step ``t`` through the refinement stages ``stages[1:]``."""
+    for st in stages[1:]:
+        logits = st.step(torch.softmax(logits, dim=0), t)
+    return logits
