@@ -26,7 +26,17 @@ models were trained on them; the camera laws use the scene-frame tips.
 
 The commanded tip follows the law's goal through a critically damped second-order
 filter (``follow_hz``, 1 Hz) with a speed limit (``max_speed_mps``, 5 cm/s), so a
-gesture switch becomes a smooth glide (continuous velocity) rather than a jump.
+gesture switch becomes a smooth glide (continuous velocity) rather than a jump
+(:class:`Follower`; the paper's dVRK ``move_cp`` smooths every command in the same spirit).
+
+**Hold.** The paper's text holds the camera in NH and freezes a zoomed view in TB
+(``hold="pose"``, the default). The authors' released user-study script instead keeps the
+last SC in NH and TB but re-applies eq. 1 on every update, so the camera still zooms with
+the tool distance along a fixed ray (``hold="centre"``).
+
+:class:`ScanEq1` is the paper's SCAN modality (§II-B.2, "continuous tools' tips midpoint
+tracking" after its ref. [7]): SC is the tools' midpoint on every tick and the tip is
+placed by eq. 1, as the authors' released SCAN script does (with a 6.5 cm base there).
 """
 from __future__ import annotations
 
@@ -57,6 +67,84 @@ def project_on_line(m: np.ndarray, line: np.ndarray | None) -> np.ndarray:
     a, b = np.asarray(line[0], float), np.asarray(line[1], float)
     u = unit(b - a)
     return a + float(np.dot(np.asarray(m, float) - a, u)) * u
+
+
+class Follower:
+    """Critically damped second-order follower of a goal point, with a speed limit.
+
+    ``a = omega^2 (goal - x) - 2 omega v`` (``omega = 2 pi follow_hz``), integrated with the
+    tick's ``dt``; ``follow_hz = 0`` jumps to the goal each tick (``v = (goal - x)/dt``), and
+    ``max_speed_mps = 0`` switches the speed limit off (both 0: the output is the goal).
+    """
+
+    def __init__(self, follow_hz: float = 1.0, max_speed_mps: float = 0.05):
+        self.omega = 2.0 * np.pi * float(follow_hz)
+        self.max_speed = float(max_speed_mps)
+        self.reset()
+
+    def reset(self, x: np.ndarray | None = None) -> None:
+        self.x = None if x is None else np.asarray(x, float).copy()
+        self.v = np.zeros(3)
+
+    def step(self, goal: np.ndarray, dt: float) -> np.ndarray:
+        goal = np.asarray(goal, float)
+        if self.x is None:
+            self.x = goal.copy()
+        if self.omega > 0:
+            # the commanded velocity stays continuous across goal switches
+            acc = self.omega ** 2 * (goal - self.x) - 2.0 * self.omega * self.v
+            self.v = self.v + acc * dt
+        else:
+            self.v = (goal - self.x) / dt if dt > 0 else np.zeros(3)
+        sp = float(np.linalg.norm(self.v))
+        if self.max_speed > 0 and sp > self.max_speed:
+            self.v *= self.max_speed / sp
+        self.x = self.x + self.v * dt
+        return self.x.copy()
+
+
+def clamp_insertion(goal: np.ndarray, keyhole: np.ndarray) -> np.ndarray:
+    """``goal`` moved along its keyhole ray into the ECM's insertion range."""
+    r = np.asarray(goal, float) - keyhole
+    L = float(np.linalg.norm(r))
+    if L <= 1e-9:
+        return np.asarray(goal, float)
+    return keyhole + unit(r) * float(np.clip(L, *ECM_INSERTION_RANGE_M))
+
+
+class ScanEq1:
+    """The paper's SCAN: SC = the tools' midpoint on every tick, the tip placed by eq. 1.
+
+    No gestures and no hold. ``follow_hz``/``max_speed_mps`` (default off: the raw law each
+    tick, like surgkit's fixed-distance ``scan``) put the same :class:`Follower` as GRACE's
+    between the law and the ECM, so the two can be compared with equal smoothing.
+    """
+
+    name = "scan_eq1"
+
+    def __init__(self, keyhole_m: Sequence[float] = KEYHOLE_M, *, zoom_base_m: float = ZOOM_BASE_M,
+                 zoom_gain: float = ZOOM_GAIN, follow_hz: float = 0.0, max_speed_mps: float = 0.0, **_: Any):
+        self.k = np.asarray(keyhole_m, float)
+        self.zoom_base_m, self.zoom_gain = float(zoom_base_m), float(zoom_gain)
+        self.follower = Follower(follow_hz, max_speed_mps)
+        self.reset()
+
+    def reset(self) -> None:
+        self.follower.reset()
+        self._last_t: float | None = None
+        self._started = False
+
+    def step(self, obs: dict[str, Any]) -> np.ndarray:
+        t = float(obs.get("t_s", obs.get("time_s", 0.0)))
+        p1, p2 = np.asarray(obs["psm1_tip_m"], float), np.asarray(obs["psm2_tip_m"], float)
+        if not self._started:
+            ecm = obs.get("ecm_tip_m")
+            self.follower.reset(None if ecm is None else np.asarray(ecm, float))
+            self._started = True
+        dt = float(obs.get("dt_s", 0.01)) if self._last_t is None else max(t - self._last_t, 0.0)
+        self._last_t = t
+        goal = zoom_tip(0.5 * (p1 + p2), float(np.linalg.norm(p1 - p2)), self.k, self.zoom_base_m, self.zoom_gain)
+        return self.follower.step(clamp_insertion(goal, self.k), dt)
 
 
 def _resolve_models(checkpoint: str | Path, fold: str | None) -> dict[str, str]:
@@ -99,6 +187,10 @@ class GraceCamera:
     :param weight: w in ``SC = w P + (1 - w) tip``.
     :param fusion: ``joint`` (default) or the paper's ``max_conf``, which measurably fails on the
         4-class fused gesture (docs/GESTURES.md); None takes the rule stored in the gesture run.
+    :param hold: ``"pose"`` (the paper's text: NH holds the tip, TB freezes SC and zoom on entry) or
+        ``"centre"`` (the authors' released script: NH and TB keep the last NP/ST scene centre and
+        re-zoom it by eq. 1 every tick).
+    :param follow_hz, max_speed_mps: the :class:`Follower` between the law and the ECM (0, 0: none).
     """
 
     name = "grace"
@@ -107,17 +199,18 @@ class GraceCamera:
                  keyhole_m: Sequence[float] = KEYHOLE_M, line: Sequence[Sequence[float]] | None = None,
                  weight: float = 0.5, zoom_base_m: float = ZOOM_BASE_M, zoom_gain: float = ZOOM_GAIN,
                  max_speed_mps: float = 0.05, follow_hz: float = 1.0, fusion: str | None = "joint",
-                 smooth_s: float | None = None,
+                 smooth_s: float | None = None, hold: str = "pose",
                  gesture_rate_hz: float = GESTURE_RATE_HZ, **_: Any):
         if gestures not in ("model", "labels"):
             raise SurgkitError(f"gestures must be 'model' or 'labels', got {gestures!r}", field="gestures")
-        self.gestures = gestures
+        if hold not in ("pose", "centre"):
+            raise SurgkitError(f"hold must be 'pose' or 'centre', got {hold!r}", field="hold")
+        self.gestures, self.hold = gestures, hold
         self.k = np.asarray(keyhole_m, float)
         self.line = None if line is None else np.asarray(line, float).reshape(2, 3)
         self.w = float(weight)
         self.zoom_base_m, self.zoom_gain = float(zoom_base_m), float(zoom_gain)
-        self.max_speed = float(max_speed_mps)
-        self.omega = 2.0 * np.pi * float(follow_hz)  # 0 = jump to the goal each tick (speed limit only)
+        self.follower = Follower(follow_hz, max_speed_mps)
         self.period = 1.0 / float(gesture_rate_hz)
         self.recognizer = None
         if gestures == "model":
@@ -144,7 +237,8 @@ class GraceCamera:
         self.gesture = "NH"
         self._next_t: float | None = None
         self._cmd: np.ndarray | None = None
-        self._vel = np.zeros(3)
+        self.follower.reset()
+        self._sc: np.ndarray | None = None  # last NP/ST scene centre (hold="centre")
         self._frozen: np.ndarray | None = None
         self._last_t: float | None = None
         self.log: list[tuple[float, str]] = []  # (t_s, gesture) at each 30 Hz update
@@ -182,6 +276,9 @@ class GraceCamera:
         d = float(np.linalg.norm(p1 - p2))
         if g != "TB":
             self._frozen = None
+        if g in ("NH", "TB") and self.hold == "centre":
+            # the released script: SC stays, eq. 1 still follows the tool distance
+            return current if self._sc is None else zoom_tip(self._sc, d, self.k, self.zoom_base_m, self.zoom_gain)
         if g == "NH":
             return current
         m = 0.5 * (p1 + p2)
@@ -192,8 +289,8 @@ class GraceCamera:
                 self._frozen = zoom_tip(sc, d, self.k, self.zoom_base_m, self.zoom_gain)
             return self._frozen
         tip = p1 if g == "NP" else p2  # ST follows PSM2
-        sc = self.w * p + (1 - self.w) * tip
-        return zoom_tip(sc, d, self.k, self.zoom_base_m, self.zoom_gain)
+        self._sc = self.w * p + (1 - self.w) * tip
+        return zoom_tip(self._sc, d, self.k, self.zoom_base_m, self.zoom_gain)
 
     def step(self, obs: dict[str, Any]) -> np.ndarray:
         t = float(obs.get("t_s", obs.get("time_s", 0.0)))
@@ -210,22 +307,10 @@ class GraceCamera:
             self._next_t += self.period * max(1, int(np.floor((t - self._next_t) / self.period)) + 1)
         dt = float(obs.get("dt_s", 0.01)) if self._last_t is None else max(t - self._last_t, 0.0)
         self._last_t = t
-        goal = self._target(p1, p2, self._cmd)
-        # keep the tip within the ECM's insertion range along the keyhole ray
-        r = goal - self.k
-        L = float(np.linalg.norm(r))
-        if L > 1e-9:
-            goal = self.k + unit(r) * float(np.clip(L, *ECM_INSERTION_RANGE_M))
-        if self.omega > 0:
-            # critically damped follower: the commanded velocity stays continuous across gesture switches
-            acc = self.omega ** 2 * (goal - self._cmd) - 2.0 * self.omega * self._vel
-            self._vel = self._vel + acc * dt
-        else:
-            self._vel = (goal - self._cmd) / dt if dt > 0 else np.zeros(3)
-        sp = float(np.linalg.norm(self._vel))
-        if self.max_speed > 0 and sp > self.max_speed:
-            self._vel *= self.max_speed / sp
-        self._cmd = self._cmd + self._vel * dt
+        goal = clamp_insertion(self._target(p1, p2, self._cmd), self.k)
+        if self.follower.x is None:
+            self.follower.reset(self._cmd)
+        self._cmd = self.follower.step(goal, dt)
         return self._cmd.copy()
 
 
