@@ -53,6 +53,18 @@ fuzz: venv
 bench-gesture-ticks: venv
 	$(PY) -m surgkit.systems.gestures.bench_ticks --jigsaws $(REALDATA)/jigsaws/Suturing --out data/bench_gesture_ticks.json
 
+## bench-grace-scan (docs/GESTURES.md, GRACE against SCAN): ECM path, tools in view and jerk of GRACE (recorded and
+## recognised gestures, LOUO fold models) against SCAN on the five GRACE trials; ~12 min, +4 min to train the folds once
+.PHONY: bench-grace-scan
+GRACE_SCAN := data/grace_scan_study
+bench-grace-scan: venv
+	mkdir -p $(GRACE_SCAN)
+	test -f $(GRACE_SCAN)/grace.h5 || $(SURGKIT) ingest grace $(REALDATA)/grace/user*_*.csv -o $(GRACE_SCAN)/grace.h5
+	test -f $(GRACE_SCAN)/run/gesture_run.json || nice -n 10 $(SURGKIT) train gesture --config configs/gestures/grace.toml \
+	    --data $(GRACE_SCAN)/grace.h5 --out $(GRACE_SCAN)/run --all-folds --threads 1 --seed 0
+	nice -n 10 $(PY) -m surgkit.systems.gestures.scan_study --grace-data $(GRACE_SCAN)/grace.h5 --run $(GRACE_SCAN)/run \
+	    --out data/grace_scan_study.json --force
+
 ## bench-ddp (docs/SCALE.md): every torch trainer on 1 process and under `torchrun --nproc-per-node 2` (same global
 ## batch): throughput ratio, final scores, weight difference; `sim camera --workers 2` JSON vs --workers 1
 .PHONY: bench-ddp
