@@ -113,20 +113,28 @@ def test_path_measure_on_a_hand_worked_trajectory():
     from surgkit.sim.config import SceneConfig
     from surgkit.sim.loop import EpisodeRecord
 
-    tip = np.array([[0, 0, 0.1], [0.03, 0, 0.1], [0.03, 0.04, 0.1], [0.03, 0.04, 0.22]])
+    cfg = SceneConfig()
+    k = cfg.keyhole()
+    th = 0.3
+    # 5 cm in along the keyhole ray, then a 0.3 rad swing at 15 cm (no insertion change), then 3 cm sideways
+    tip = k + np.array([[0, 0, -0.10], [0, 0, -0.15], [0.15 * np.sin(th), 0, -0.15 * np.cos(th)],
+                        [0.15 * np.sin(th) + 0.03, 0, -0.15 * np.cos(th)]])
+    chord = 2 * 0.15 * np.sin(th / 2)
     desired = tip.copy()
     desired[1] = np.nan  # a blind tick: the commanded path joins the commands on either side
     n = len(tip)
     rec = EpisodeRecord(t_s=np.arange(n) * 0.01, psm1=np.zeros((n, 3)), psm2=np.zeros((n, 3)), ecm_tip=tip,
                         cam_pos=tip, cam_R=np.tile(np.eye(3), (n, 1, 1)), desired=desired, q=np.zeros((n, 4)),
                         blind=np.isnan(desired[:, 0]), ik_clamped=np.zeros(n, bool), wall_s=1.0)
-    cfg = SceneConfig()
     full = S.trial_figures(rec, cfg)
-    assert full["ecm_path_m"] == pytest.approx(0.03 + 0.04 + 0.12)
-    assert full["cmd_path_m"] == pytest.approx(0.05 + 0.12)
+    assert full["ecm_path_m"] == pytest.approx(0.05 + chord + 0.03)
+    assert full["cmd_path_m"] == pytest.approx(np.linalg.norm(tip[2] - tip[0]) + 0.03)
+    last_r = np.linalg.norm(tip[3] - k)
+    assert full["insertion_path_m"] == pytest.approx(0.05 + (last_r - 0.15))
     assert full["frames"] == 4
     pre = S.trial_figures(rec, cfg, 3)
-    assert pre["ecm_path_m"] == pytest.approx(0.07) and pre["frames"] == 3
+    assert pre["ecm_path_m"] == pytest.approx(0.05 + chord) and pre["frames"] == 3
+    assert pre["insertion_path_m"] == pytest.approx(0.05)
 
 
 def _signed_rank_brute(d):

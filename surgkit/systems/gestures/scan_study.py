@@ -40,6 +40,7 @@ from surgkit.systems.gestures.policies import Follower, GraceCamera, ScanEq1
 
 FOLLOW = {"follow_hz": 1.0, "max_speed_mps": 0.05}  # GraceCamera's defaults
 NO_FOLLOW = {"follow_hz": 0.0, "max_speed_mps": 0.0}
+FIXED_DISTANCE_M = 0.10  # SceneConfig.init_distance_m: the distance surgkit's scan measures and keeps
 
 
 @dataclass(frozen=True)
@@ -51,6 +52,8 @@ class Condition:
     line: bool = False
     follow: bool = True
     hold: str = "pose"
+    zoom: bool = True  # False: GRACE at SCAN's fixed distance (eq. 1 with z = 0 and a 10 cm base)
+    base_m: float | None = None  # scan_eq1: eq. 1's base (None: the paper's 9 cm)
 
 
 CONDITIONS: tuple[Condition, ...] = (
@@ -58,18 +61,19 @@ CONDITIONS: tuple[Condition, ...] = (
     Condition("scan+f", "scan", follow=True),
     Condition("scan_eq1", "scan_eq1", follow=False),
     Condition("scan_eq1+f", "scan_eq1", follow=True),
+    Condition("scan_eq1 b6.5 f", "scan_eq1", follow=True, base_m=0.065),  # the authors' released SCAN script
     Condition("grace_lab w.5 f", "grace", "labels", 0.5),
     Condition("grace_lab w.5", "grace", "labels", 0.5, follow=False),
-    Condition("grace_lab w.8 f", "grace", "labels", 0.8),
     Condition("grace_lab w1 f", "grace", "labels", 1.0),
     Condition("grace_lab w.5 line f", "grace", "labels", 0.5, line=True),
     Condition("grace_lab w1 line f", "grace", "labels", 1.0, line=True),
-    Condition("grace_lab w1 line", "grace", "labels", 1.0, line=True, follow=False),
     Condition("grace_lab w1 line f centre", "grace", "labels", 1.0, line=True, hold="centre"),
+    Condition("grace_lab w.5 f fixed", "grace", "labels", 0.5, zoom=False),
+    Condition("grace_lab w1 line f fixed", "grace", "labels", 1.0, line=True, zoom=False),
     Condition("grace_rec w.5 f", "grace", "model", 0.5),
     Condition("grace_rec w1 line f", "grace", "model", 1.0, line=True),
 )
-REFERENCES = ("scan", "scan+f", "scan_eq1", "scan_eq1+f")
+REFERENCES = ("scan", "scan+f", "scan_eq1", "scan_eq1+f", "scan_eq1 b6.5 f")
 
 
 def preferential_line(mid: np.ndarray, mask: np.ndarray) -> dict[str, Any] | None:
@@ -122,12 +126,13 @@ def build(c: Condition, *, run: str | Path | None, user: str, line: Sequence | N
     if c.controller == "scan":
         return Smoothed(Scan(), **fk) if c.follow else Scan()
     if c.controller == "scan_eq1":
-        return ScanEq1(**fk)
+        return ScanEq1(**fk, **({} if c.base_m is None else {"zoom_base_m": c.base_m}))
     if c.gestures == "model" and run is None:
         raise SurgkitError("recognised-gesture conditions need --run (a LOUO gesture run)", field="--run")
+    zk = {} if c.zoom else {"zoom_base_m": FIXED_DISTANCE_M, "zoom_gain": 0.0}
     return GraceCamera(run if c.gestures == "model" else None, gestures=c.gestures or "labels",
                        fold=user if c.gestures == "model" else None, weight=c.weight,
-                       line=line if c.line else None, hold=c.hold, fusion="joint", smooth_s=0.0, **fk)
+                       line=line if c.line else None, hold=c.hold, fusion="joint", smooth_s=0.0, **fk, **zk)
 
 
 def trial_figures(rec: Any, cfg: Any, n: int | None = None) -> dict[str, Any]:
@@ -139,10 +144,14 @@ def trial_figures(rec: Any, cfg: Any, n: int | None = None) -> dict[str, Any]:
         rec = dataclasses.replace(rec, **{k: getattr(rec, k)[:n] for k in (
             "t_s", "psm1", "psm2", "ecm_tip", "cam_pos", "cam_R", "desired", "q", "blind", "ik_clamped")})
     f = figures(rec, cfg)
+    ins = np.linalg.norm(rec.ecm_tip - cfg.keyhole(), axis=1)
     return {"frames": f["frames"], "ecm_path_m": f["ecm_path_m"],
             "cmd_path_m": path_length(rec.desired[np.all(np.isfinite(rec.desired), axis=1)]),
+            # the part of the path along the keyhole ray (insertion, i.e. zoom)
+            "insertion_path_m": float(np.abs(np.diff(ins)).sum()) if len(ins) > 1 else 0.0,
             "frames_both_tools_in_view": f["frames_both_tools_in_view"],
-            "ecm_jerk": f["ecm_jerk"], "zoom_m_mean": f["zoom_m"]["mean"]}
+            "ecm_jerk": f["ecm_jerk"], "zoom_m_mean": f["zoom_m"]["mean"], "blind_frames": f["blind_frames"],
+            "ik_clamped_frames": f["ik_clamped_frames"]}
 
 
 def signed_rank_p(diff: Sequence[float]) -> float:
@@ -237,7 +246,8 @@ def run_study(grace_data: str | Path, *, run: str | Path | None, conditions: Seq
         row["wall_s"] = round(time.perf_counter() - t0, 1)
         for part in ("full", "prefix"):
             row[part] = {k: float(sum(row["trials"][e][part][k] for e in ids))
-                         for k in ("ecm_path_m", "cmd_path_m", "frames_both_tools_in_view", "frames")}
+                         for k in ("ecm_path_m", "cmd_path_m", "insertion_path_m", "frames_both_tools_in_view",
+                                   "frames")}
             jn = [(row["trials"][e][part]["ecm_jerk"], row["trials"][e][part]["frames"]) for e in ids]
             row[part]["ecm_jerk"] = float(sum(j * n for j, n in jn) / sum(n for _, n in jn))
         out["conditions"][c.name] = row
@@ -256,10 +266,11 @@ def table(res: dict[str, Any]) -> str:
     rows = res["conditions"]
     n_tr = len(res["trials"])
     pre = f"{res['prefix_s']:g}s /eq1+f"
-    head = (f"{'condition':28s} {'path m':>7s} {'cmd m':>7s} {'/scan':>6s} {'/eq1':>6s} {'/eq1+f':>6s} "
+    head = (f"{'condition':28s} {'path m':>7s} {'ins m':>6s} {'/scan':>6s} {'/eq1':>6s} {'/eq1+f':>6s} "
             f"{'<eq1+f':>6s} {'p':>6s} {pre:>10s} {'both in view':>13s} {'jerk':>7s}")
     lines = [f"GRACE against SCAN: {n_tr} trials, {sum(t['frames'] for t in res['trials'].values())} frames at "
-             f"{res['rate_hz']:g} Hz; path = measured ECM tip", head, "-" * len(head)]
+             f"{res['rate_hz']:g} Hz; path = measured ECM tip, ins = its part along the keyhole ray (zoom); "
+             f"<eq1+f, p: trials where the row is shorter than scan_eq1+f, signed-rank p", head, "-" * len(head)]
     for name, r in rows.items():
         f = r["full"]
 
@@ -269,11 +280,33 @@ def table(res: dict[str, Any]) -> str:
         cmp_ = res["comparisons"].get(name, {}).get("scan_eq1+f", {}).get("full")
         wins = f"{cmp_['a_shorter']}/{cmp_['n']}" if cmp_ else "-"
         p = f"{cmp_['p_signed_rank']:.3f}" if cmp_ else "-"
-        lines.append(f"{name:28s} {f['ecm_path_m']:7.3f} {f['cmd_path_m']:7.3f} {ratio('scan'):>6s} "
+        lines.append(f"{name:28s} {f['ecm_path_m']:7.3f} {f['insertion_path_m']:6.3f} {ratio('scan'):>6s} "
                      f"{ratio('scan_eq1'):>6s} {ratio('scan_eq1+f'):>6s} {wins:>6s} {p:>6s} "
                      f"{ratio('scan_eq1+f', 'prefix'):>10s} "
                      f"{int(f['frames_both_tools_in_view']):>6d}/{int(f['frames']):<6d} {f['ecm_jerk']:7.2f}")
     return "\n".join(lines)
+
+
+PER_TRIAL_ROWS = ("scan", "scan_eq1+f", "grace_lab w.5 f", "grace_rec w.5 f", "grace_lab w1 line f",
+                  "grace_rec w1 line f")
+
+
+def per_trial_table(res: dict[str, Any], names: Sequence[str] = PER_TRIAL_ROWS) -> str:
+    """ECM path (m) per trial for the main rows, and the recogniser's agreement with the labels."""
+    rows = res["conditions"]
+    names = [n for n in names if n in rows]
+    trials = list(res["trials"])
+    head = f"{'ECM path (m)':28s} " + " ".join(f"{t:>8s}" for t in trials) + f" {'total':>8s}"
+    out = [head, "-" * len(head)]
+    for n in names:
+        out.append(f"{n:28s} " + " ".join(f"{rows[n]['trials'][t]['full']['ecm_path_m']:8.3f}" for t in trials)
+                   + f" {rows[n]['full']['ecm_path_m']:8.3f}")
+    for n in names:
+        ag = [rows[n]["trials"][t].get("gesture_agreement") for t in trials]
+        if all(a is not None for a in ag):
+            out.append(f"{'agreement ' + n.split()[0]:28s} " + " ".join(f"{a:8.3f}" for a in ag))
+            break
+    return "\n".join(out)
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -310,7 +343,7 @@ def main(argv: list[str] | None = None) -> int:
         res = run_study(a.grace_data, run=a.run, conditions=conds, trials=a.trials, seconds=a.seconds,
                         prefix_s=a.prefix_s, seed=a.seed, log=lambda m: print(m, file=sys.stderr, flush=True))
         res["total_s"] = round(time.time() - t0, 1)
-        res["table"] = table(res)
+        res["table"] = table(res) + "\n\n" + per_trial_table(res)
         write_json(res, a.out, force=a.force)
     except SurgkitError as e:
         print(f"error: {e}", file=sys.stderr)
