@@ -94,8 +94,31 @@ def test_offline_gru_trains_and_reports_offline(suturing_h5, tmp_path):
                            "--epochs", "1", "--offline", *TINY)
     assert code == 0, err
     m = load_model(out / "louo_1" / "left" / "model.pt")
-    assert not m.causal and m.module.gru.bidirectional
+    assert not m.causal and len(m.module.bwd) == len(m.module.fwd) > 0
     j = tmp_path / "e.json"
     code, o, err = run_cli("eval", "--metric", "f1", "--checkpoint", out, "--data", suturing_h5, "--json-out", j)
     assert code == 0, err
     assert json.loads(j.read_text())["online"] is False
+
+
+def test_without_a_config_each_model_trains_with_its_recipe_file():
+    from dataclasses import asdict
+
+    from surgkit.core.config import recipe_path, resolve
+
+    tables = {"train": Q.SeqTrainConfig, "model": Q.SeqModelRecipe}
+    for mode in ("online", "offline"):
+        r = resolve(tables, config=recipe_path(f"gestures/gru_{mode}.toml"))
+        tc, rec = Q.SeqTrainConfig(**r["train"]), Q.SeqModelRecipe(**r["model"])
+        assert rec.offline is (mode == "offline") and tc.padded and tc.batch > 1
+        # the file's normalisation is what "auto" picks for its mode
+        auto = Q.SeqModelRecipe(offline=rec.offline)
+        assert (rec.tip_origin, rec.trial_norm) == (auto.tip_origin, auto.trial_norm)
+        # and the MS-TCN files equal the dataclass defaults of their mode
+        m = Q.SeqModelRecipe(**resolve(tables, config=recipe_path(f"gestures/mstcn_{mode}.toml"))["model"])
+        assert asdict(m) == asdict(auto)
+
+
+def test_an_unknown_model_is_one_line_exit_2(suturing_h5, tmp_path):
+    code, o, err = run_cli("train", "gesture", "--data", suturing_h5, "--out", tmp_path / "x", "--model", "tcnn")
+    assert code == 2 and "unknown gesture model 'tcnn'" in err and "gru" in err

@@ -76,10 +76,12 @@ class SeqModelRecipe:
     :param arm: ``both`` (one model per GRACE arm) or ``joint`` (one over both arms; JIGSAWS).
     :param offline: see the whole trial (acausal); otherwise causal, look-ahead zero.
     :param tip_origin: ``mean`` (offline only), ``first`` or ``none``; see the module docstring.
+        ``auto`` (default): the measured best, ``mean`` offline and ``first`` online.
     :param trial_norm: z-score every column over the trial itself before the training statistics,
         so one surgeon's speed and workspace scale matter less: ``trial`` (the whole trial's mean
         and std; offline only), ``running`` (causal: the mean and std of the frames so far, with
-        ``norm_prior_s`` seconds of the training statistics as a prior), or ``none``.
+        ``norm_prior_s`` seconds of the training statistics as a prior), or ``none``. ``auto``
+        (default): the measured best, ``trial`` offline and ``running`` online.
     :param norm_prior_s: weight of the prior of ``running``, in seconds of frames.
     :param exclude: comma-separated feature groups left out, by stream suffix (e.g.
         ``quat_xyzw``: no absolute orientation; ``tool_distance_m``), for every arm.
@@ -95,8 +97,8 @@ class SeqModelRecipe:
 
     arm: Literal["left", "right", "both", "joint"] = "both"
     offline: bool = False
-    tip_origin: str = "first"
-    trial_norm: str = "running"
+    tip_origin: str = "auto"
+    trial_norm: str = "auto"
     norm_prior_s: float = 10.0
     exclude: str = ""
     channels: int = 32
@@ -109,6 +111,10 @@ class SeqModelRecipe:
     smooth_s: float = 0.0
 
     def __post_init__(self) -> None:
+        if self.tip_origin == "auto":
+            self.tip_origin = "mean" if self.offline else "first"
+        if self.trial_norm == "auto":
+            self.trial_norm = "trial" if self.offline else "running"
         if self.tip_origin not in TIP_ORIGINS:
             raise SurgkitError(f"tip_origin must be one of {', '.join(TIP_ORIGINS)}, got {self.tip_origin!r}",
                                field="model.tip_origin")

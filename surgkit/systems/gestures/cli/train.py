@@ -30,7 +30,7 @@ def train_gesture(
     threads: int = typer.Option(1, "--threads", min=1, help="torch CPU threads."),
     monitor: str = typer.Option("loss", "--monitor", help="Early stopping follows validation 'loss' (paper) or macro 'f1'."),
     device: str = typer.Option("cpu", "--device", help="Train on cpu or cuda."),
-    model: str = typer.Option("lstm", "--model", help="lstm (GRACE's windowed per-arm LSTMs, the paper), mstcn (a multi-stage temporal convolutional network over whole trials) or gru (a GRU with MS-TCN refinement stages, MS-TCRNet style). Sequence-model recipes: [train]/[model] of configs/gestures/{mstcn,gru}_{online,offline}.toml; their defaults are the measured best."),
+    model: str = typer.Option("lstm", "--model", help="lstm (GRACE's windowed per-arm LSTMs, the paper), mstcn (a multi-stage temporal convolutional network over whole trials) or gru (a GRU with MS-TCN refinement stages, MS-TCRNet style). Without --config a sequence model trains with its measured recipe, configs/gestures/<model>_online.toml (or _offline.toml with --offline)."),
     offline: bool = typer.Option(False, "--offline", help="Sequence models (mstcn, gru) only: see the whole trial (acausal). Default: causal, look-ahead zero (online)."),
     seed: int = typer.Option(0, "--seed", help="Random seed (weights, shuffling, dropout)."),
     resume: bool = typer.Option(False, "--resume", help="Continue an interrupted run in --out from its last finished epoch."),
@@ -60,6 +60,13 @@ def train_gesture(
         if lstm_only:
             raise SurgkitError(f"--{lstm_only[0].replace('_', '-')} applies to --model lstm only",
                                field=f"--{lstm_only[0].replace('_', '-')}")
+        if model not in Q.MODELS:
+            raise SurgkitError(f"unknown gesture model {model!r}; choose lstm or {', '.join(Q.MODELS)}",
+                               field="--model")
+        if config is None:  # the model's measured recipe (for mstcn these are also the dataclass defaults)
+            from surgkit.core.config import recipe_path
+
+            config = recipe_path(f"gestures/{model}_{'offline' if offline else 'online'}.toml")
         rec = from_cli(ctx, {"train": Q.SeqTrainConfig, "model": Q.SeqModelRecipe}, config, sets)
         man = train(data, out, fold=fold, all_folds=all_folds, seed=seed, resume=resume, force=force, model=model,
                     seq_recipe=Q.SeqModelRecipe(**rec["model"]), seq_tc=Q.SeqTrainConfig(**rec["train"]))

@@ -54,29 +54,50 @@ class Model(nn.Module):
     def __init__(self, cfg: Config):
         super().__init__()
         self.cfg = cfg
-        self.gru = nn.GRU(cfg.n_features, cfg.rnn_hidden, num_layers=cfg.rnn_layers, batch_first=True,
-                          dropout=cfg.dropout if cfg.rnn_layers > 1 else 0.0, bidirectional=not cfg.causal)
+        # one single-layer GRU per layer and direction (not nn.GRU's packed bidirectional path, whose
+        # backward pass is several times slower on CPU): a padded batch reverses each trial within its
+        # own length, so the backward direction starts at the trial's end
+        dirs = 1 if cfg.causal else 2
+        sizes = [cfg.n_features] + [cfg.rnn_hidden * dirs] * (cfg.rnn_layers - 1)
+        self.fwd = nn.ModuleList([nn.GRU(n, cfg.rnn_hidden, batch_first=True) for n in sizes])
+        self.bwd = nn.ModuleList([] if cfg.causal else [nn.GRU(n, cfg.rnn_hidden, batch_first=True) for n in sizes])
         self.drop = nn.Dropout(cfg.dropout)
-        self.head = nn.Linear(cfg.rnn_hidden * (1 if cfg.causal else 2), cfg.n_classes)
+        self.head = nn.Linear(cfg.rnn_hidden * dirs, cfg.n_classes)
         rcfg = mstcn.Config(n_features=cfg.n_classes, n_classes=cfg.n_classes, channels=cfg.channels,
                             layers=cfg.layers, dropout=cfg.dropout, causal=cfg.causal)
         self.refine = nn.ModuleList([mstcn.Stage(cfg.n_classes, rcfg) for _ in range(cfg.stages - 1)])
 
     def forward(self, x: torch.Tensor, lengths: torch.Tensor | None = None) -> torch.Tensor:
         """(B, D, T) features -> (stages, B, n_classes, T) logits; the last stage is the prediction.
-        ``lengths`` (B,): real steps of each padded trial; the GRU then runs packed, so the
-        backward direction of a short trial starts at its own end."""
-        seq = x.transpose(1, 2)
-        if lengths is None:
-            h, _ = self.gru(seq)
-        else:
-            packed = nn.utils.rnn.pack_padded_sequence(seq, lengths.cpu(), batch_first=True, enforce_sorted=False)
-            h, _ = nn.utils.rnn.pad_packed_sequence(self.gru(packed)[0], batch_first=True, total_length=x.shape[-1])
+        ``lengths`` (B,): real steps of each padded trial (default: all T)."""
+        h = x.transpose(1, 2)
+        rev = None if self.cfg.causal else _reverse_index(lengths, h.shape[0], h.shape[1], h.device)
+        for i, f in enumerate(self.fwd):
+            if i:
+                h = self.drop(h)
+            out = f(h)[0]
+            if rev is not None:
+                back = self.bwd[i](_take(h, rev))[0]
+                out = torch.cat([out, _take(back, rev)], dim=2)
+            h = out
         mask = mstcn.step_mask(lengths, x.shape[-1])
         outs = [self.head(self.drop(h)).transpose(1, 2)]
         for st in self.refine:
             outs.append(st(torch.softmax(outs[-1], dim=1), mask))
         return torch.stack(outs)
+
+
+def _reverse_index(lengths: torch.Tensor | None, b: int, t: int, device) -> torch.Tensor:
+    """(B, T) step order that reverses each trial within its length and leaves its padding in place."""
+    steps = torch.arange(t, device=device).expand(b, t)
+    if lengths is None:
+        return steps.flip(1)
+    n = lengths.to(device)[:, None]
+    return torch.where(steps < n, n - 1 - steps, steps)
+
+
+def _take(h: torch.Tensor, index: torch.Tensor) -> torch.Tensor:
+    return torch.gather(h, 1, index[:, :, None].expand(-1, -1, h.shape[2]))
 
 
 class Streamer:
@@ -91,7 +112,7 @@ class Streamer:
 
     def reset(self) -> None:
         self.t = 0
-        self.h: torch.Tensor | None = None
+        self.h: list[torch.Tensor | None] = [None] * len(self.model.fwd)
         for s in self.stages[1:]:
             s.reset()
 
@@ -99,7 +120,9 @@ class Streamer:
     def step(self, x: torch.Tensor) -> torch.Tensor:
         """(D,) features of the next step -> (n_classes,) logits of the last stage."""
         m = self.model
-        out, self.h = m.gru(x.reshape(1, 1, -1), self.h)
-        logits = mstcn.refine_step(self.stages, m.head(out[0, 0]), self.t)
+        h = x.reshape(1, 1, -1)
+        for i, f in enumerate(m.fwd):
+            h, self.h[i] = f(h, self.h[i])
+        logits = mstcn.refine_step(self.stages, m.head(h[0, 0]), self.t)
         self.t += 1
         return logits
