@@ -48,7 +48,7 @@ FUZZ_JOBS ?= 1
 fuzz: venv
 	PYTHONPATH=tests nice -n 10 $(PY) -m fuzzing.fuzz --examples $(FUZZ_EXAMPLES) --jobs $(FUZZ_JOBS) --json-out data/fuzz.json --keep data/fuzz_failures
 
-## bench-gesture-ticks (docs/GESTURES.md): online ms per 30 Hz tick, MS-TCN vs the GRACE LSTM, same process
+## bench-gesture-ticks (docs/GESTURES.md): online ms per 30 Hz tick, MS-TCN and GRU vs the GRACE LSTM, same process
 .PHONY: bench-gesture-ticks
 bench-gesture-ticks: venv
 	$(PY) -m surgkit.systems.gestures.bench_ticks --jigsaws $(REALDATA)/jigsaws/Suturing --out data/bench_gesture_ticks.json

@@ -1,6 +1,6 @@
-"""``make bench-gesture-ticks``: online time per 30 Hz tick, the MS-TCN against GRACE's LSTM.
+"""``make bench-gesture-ticks``: online time per 30 Hz tick, the MS-TCN and the GRU against GRACE's LSTM.
 
-Both models are trained briefly on the same JIGSAWS file (one thread; their scores do not matter
+The models are trained briefly on the same JIGSAWS file (one thread; their scores do not matter
 here, only their sizes, which are the recipes'), then stepped over the same frames in this
 process, one after the other and then again, so that the ratio is measured under the same load.
 Each tick includes turning the frame's stream values into the feature row.
@@ -13,6 +13,8 @@ import time
 from pathlib import Path
 
 import numpy as np
+
+SEQ = ("mstcn", "gru")
 
 
 def _lstm_ticks(run: Path, f, eid: str, ticks: int) -> np.ndarray:
@@ -34,6 +36,7 @@ def _lstm_ticks(run: Path, f, eid: str, ticks: int) -> np.ndarray:
 def main(argv: list[str] | None = None) -> int:
     import torch
 
+    from surgkit.core.config import recipe_path, resolve
     from surgkit.core.jsonio import write_json
     from surgkit.data.format import open_file
     from surgkit.data.readers.jigsaws import ingest_jigsaws
@@ -53,26 +56,35 @@ def main(argv: list[str] | None = None) -> int:
     data = a.work / "jigsaws.h5"
     ingest_jigsaws(a.jigsaws, data, force=True, labelled_only=True)
     train(data, a.work / "lstm", fold="louo:B", tc=TrainConfig(epochs=1, stride=8), force=True)
-    train(data, a.work / "mstcn", fold="louo:B", force=True, model="mstcn",
-          seq_recipe=Q.SeqModelRecipe(), seq_tc=Q.SeqTrainConfig(epochs=1))
+    models = {}
+    for name in SEQ:  # the online recipe of each (configs/gestures/<name>_online.toml), one epoch
+        rec = resolve({"train": Q.SeqTrainConfig, "model": Q.SeqModelRecipe},
+                      config=recipe_path(f"gestures/{name}_online.toml"), sets=["train.epochs=1"])
+        train(data, a.work / name, fold="louo:B", force=True, model=name,
+              seq_recipe=Q.SeqModelRecipe(**rec["model"]), seq_tc=Q.SeqTrainConfig(**rec["train"]))
+        models[name] = load_model(a.work / name / "louo_B" / "gesture" / "model.pt")
     f = open_file(data)
-    eid = [e for e in f.episode_ids() if str(f.episode_attrs(e).get("user")) == "B"][0]  # held out by both
+    eid = [e for e in f.episode_ids() if str(f.episode_attrs(e).get("user")) == "B"][0]  # held out by all
     ticks = min(a.ticks, f.n_frames(eid))
-    m = load_model(a.work / "mstcn" / "louo_B" / "gesture" / "model.pt")
     rounds = []
-    for _ in range(2):  # interleaved, so both see the same load
+    for _ in range(2):  # interleaved, so all see the same load
         lstm = _lstm_ticks(a.work / "lstm", f, eid, ticks)
-        tcn = SO.tick_times(m, f, eid, ticks)
-        rounds.append({"lstm_ms_mean": float(lstm.mean() * 1e3), "lstm_ms_p95": float(np.percentile(lstm, 95) * 1e3),
-                       "mstcn_ms_mean": float(tcn.mean() * 1e3), "mstcn_ms_p95": float(np.percentile(tcn, 95) * 1e3),
-                       "ratio_mstcn_over_lstm": float(tcn.mean() / lstm.mean())})
+        r = {"lstm_ms_mean": float(lstm.mean() * 1e3), "lstm_ms_p95": float(np.percentile(lstm, 95) * 1e3)}
+        for name, m in models.items():
+            t = SO.tick_times(m, f, eid, ticks)
+            r.update({f"{name}_ms_mean": float(t.mean() * 1e3), f"{name}_ms_p95": float(np.percentile(t, 95) * 1e3),
+                      f"ratio_{name}_over_lstm": float(t.mean() / lstm.mean())})
+        rounds.append(r)
     res = {"episode": eid, "ticks": ticks, "threads": 1, "rounds": rounds,
-           "mstcn": {"channels": m.module.cfg.channels, "layers": m.module.cfg.layers, "stages": m.module.cfg.stages,
-                     "downsample": m.downsample}}
+           "models": {name: {**{k: v for k, v in vars(m.module.cfg).items() if k not in ("n_features", "n_classes")},
+                             "downsample": m.downsample,
+                             "parameters": int(sum(p.numel() for p in m.module.parameters()))}
+                      for name, m in models.items()}}
     write_json(res, a.out, force=True)
     for i, r in enumerate(rounds):
-        print(f"round {i + 1}: LSTM {r['lstm_ms_mean']:.2f} ms (p95 {r['lstm_ms_p95']:.2f}), MS-TCN "
-              f"{r['mstcn_ms_mean']:.2f} ms (p95 {r['mstcn_ms_p95']:.2f}) per tick: {r['ratio_mstcn_over_lstm']:.2f}x")
+        print(f"round {i + 1}: LSTM {r['lstm_ms_mean']:.2f} ms (p95 {r['lstm_ms_p95']:.2f})" + "".join(
+            f", {name} {r[f'{name}_ms_mean']:.2f} ms (p95 {r[f'{name}_ms_p95']:.2f}, {r[f'ratio_{name}_over_lstm']:.2f}x)"
+            for name in models) + " per tick")
     print(f"wrote {a.out}")
     return 0
 

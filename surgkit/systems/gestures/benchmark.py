@@ -7,7 +7,10 @@ worst fold:
 - ``majority``: the training folds' most frequent label on every frame (online);
 - ``logreg``: per-frame logistic regression (scikit-learn) on the gesture feature columns (online);
 - ``lstm``: GRACE's windowed LSTMs, the paper's recipe (online);
-- ``mstcn``: the multi-stage TCN, causal (online) and ``--offline``.
+- ``mstcn``: the multi-stage TCN, causal (online) and ``--offline``;
+- ``gru``: the GRU with MS-TCN refinement stages, causal (online) and ``--offline``.
+
+Each sequence model trains with its recipe files (configs/gestures/<model>_{online,offline}.toml).
 """
 from __future__ import annotations
 
@@ -83,9 +86,8 @@ def eval_row(ev: dict, key: str, extra: dict | None = None) -> dict:
     return row
 
 
-def mstcn_rows(data: Path, work: Path, *, seed: int, key: str, sets: Sequence[str] = (),
-               offline_sets: Sequence[str] = ()) -> dict[str, dict]:
-    """Train and score the MS-TCN LOUO, causal and offline (recipes: configs/gestures/*_mstcn*.toml)."""
+def seq_rows(data: Path, work: Path, model: str, *, seed: int, key: str, sets: Sequence[str] = ()) -> dict[str, dict]:
+    """Train and score one sequence model LOUO, causal (row ``model``) and offline (``model_offline``)."""
     from surgkit.core.config import recipe_path, resolve
     from surgkit.core.jsonio import write_json
     from surgkit.systems.gestures import seqtrain as Q
@@ -93,12 +95,12 @@ def mstcn_rows(data: Path, work: Path, *, seed: int, key: str, sets: Sequence[st
     from surgkit.systems.gestures.train import train
 
     out = {}
-    for name, cfg, more in (("mstcn", "mstcn_online", sets), ("mstcn_offline", "mstcn_offline", offline_sets)):
+    for name, cfg in ((model, f"{model}_online"), (f"{model}_offline", f"{model}_offline")):
         rec = resolve({"train": Q.SeqTrainConfig, "model": Q.SeqModelRecipe},
-                      config=recipe_path(f"gestures/{cfg}.toml"), sets=list(more))
+                      config=recipe_path(f"gestures/{cfg}.toml"), sets=list(sets))
         t0 = time.time()
         run = work / name
-        train(data, run, all_folds=True, seed=seed, force=True, model="mstcn",
+        train(data, run, all_folds=True, seed=seed, force=True, model=model,
               seq_recipe=Q.SeqModelRecipe(**rec["model"]), seq_tc=Q.SeqTrainConfig(**rec["train"]))
         t1 = time.time()
         jpath = work / f"{name}_eval.json"
@@ -106,7 +108,7 @@ def mstcn_rows(data: Path, work: Path, *, seed: int, key: str, sets: Sequence[st
         write_json(ev, jpath, force=True)
         others = {k: {m: ev["mean_std"][k][m]["mean"] for m in ("accuracy", "macro_f1", "edit")}
                   for k in ev["mean_std"] if k != key}
-        out[name] = eval_row(ev, key, {"recipe": f"configs/gestures/{cfg}.toml", "overrides": list(more),
+        out[name] = eval_row(ev, key, {"recipe": f"configs/gestures/{cfg}.toml", "overrides": list(sets),
                                        "other_blocks_mean": others,
                                        "train_wall_s": round(t1 - t0, 1), "eval_wall_s": round(time.time() - t1, 1),
                                        "strip_png": ev.get("worst_trial", {}).get("strip_png")})
@@ -136,30 +138,37 @@ def summary_any(rows: dict[str, Any]) -> dict[str, float]:
     return {n: r["mean_std"]["accuracy"]["mean"] for n, r in rows.items() if r and "mean_std" in r}
 
 
-def sequence_rows(jroot: Path | None, grace_csvs: Sequence[Path], work: Path, seed: int,
-                  epochs: int | None = None) -> dict:
-    """The rows that need no LSTM, on JIGSAWS Suturing (block ``gesture``) and on GRACE (block
-    ``right``, the hard arm; ``left`` and ``fused`` are kept beside it): baselines and the
-    MS-TCN, online and offline.
+SEQ_MODELS = ("mstcn", "gru")
+BLOCKS = {"jigsaws": "gesture", "grace": "right"}  # the block each table reports (GRACE: the hard arm)
 
-    Runs in a process of its own beside the rest of the reproduction, on its own copies of the files."""
-    import torch
 
+def ingest_sets(jroot: Path | None, grace_csvs: Sequence[Path], work: Path) -> dict[str, Path]:
+    """The JIGSAWS Suturing and GRACE files of the benchmark (those whose recordings exist)."""
     from surgkit.data.readers.grace import ingest_grace
     from surgkit.data.readers.jigsaws import ingest_jigsaws
 
-    torch.set_num_threads(1)
     work.mkdir(parents=True, exist_ok=True)
-    sets = [f"train.epochs={epochs}"] if epochs is not None else []
-    out: dict[str, Any] = {}
-    for name, key, make in (("jigsaws", "gesture", lambda p: ingest_jigsaws(jroot, p, force=True, labelled_only=True)),
-                            ("grace", "right", lambda p: ingest_grace(list(grace_csvs), p, force=True))):
-        if (name == "jigsaws" and jroot is None) or (name == "grace" and not grace_csvs):
-            continue
-        t0 = time.time()
-        path = work / f"{name}.h5"
-        make(path)
-        rows = frame_baselines(path, key)
-        rows.update(mstcn_rows(path, work / name, seed=seed, key=key, sets=sets, offline_sets=sets))
-        out[name] = {"block": key, "rows": rows, "wall_s": round(time.time() - t0, 1)}
+    out = {}
+    if jroot is not None:
+        out["jigsaws"] = work / "jigsaws.h5"
+        ingest_jigsaws(jroot, out["jigsaws"], force=True, labelled_only=True)
+    if grace_csvs:
+        out["grace"] = work / "grace.h5"
+        ingest_grace(list(grace_csvs), out["grace"], force=True)
     return out
+
+
+def sequence_job(name: str, data: Path, model: str, work: Path, seed: int, epochs: int | None = None) -> dict:
+    """One model's rows on one data set (``model`` ``baselines``: majority and logistic regression),
+    in a process of its own (one torch thread) beside the rest of the reproduction."""
+    import torch
+
+    torch.set_num_threads(1)
+    t0 = time.time()
+    key = BLOCKS[name]
+    if model == "baselines":
+        rows = frame_baselines(data, key)
+    else:
+        rows = seq_rows(data, work / name, model, seed=seed, key=key,
+                        sets=[f"train.epochs={epochs}"] if epochs is not None else [])
+    return {"rows": rows, "wall_s": round(time.time() - t0, 1)}

@@ -224,14 +224,14 @@ def _tables(res: dict) -> None:
         got = res.get("benchmark", {}).get(name)
         if not got:
             continue
-        rows = {k: got["rows"][k] for k in ("majority", "logreg")}
+        rows = {k: got["rows"][k] for k in ("majority", "logreg") if k in got["rows"]}
         lstm = res.get(step, {}).get(got["block"])
         if lstm is not None:
             rows["lstm (paper recipe)"] = {"online": True, "mean_std": lstm["mean_std"], "tick_ms":
                                            res[step]["timing"]["step_ms_mean"],
                                            "worst_fold": {"fold": lstm["worst_fold"]["fold"],
                                                           "accuracy": lstm["worst_fold"]["accuracy"]}}
-        rows.update({k: got["rows"][k] for k in ("mstcn", "mstcn_offline") if k in got["rows"]})
+        rows.update({k: got["rows"][k] for m in B.SEQ_MODELS for k in (m, f"{m}_offline") if k in got["rows"]})
         res[f"{name}_table"] = B.table(title, rows)
         print(res[f"{name}_table"] + "\n", flush=True)
 
@@ -274,18 +274,24 @@ def main(argv: list[str] | None = None) -> int:
         save()
 
     jroot = a.realdata / "jigsaws" / "Suturing"
-    tcn = None
-    if jroot.is_dir() and not a.quick:
-        # the JIGSAWS MS-TCN rows (the longest step) train in a process of their own beside the rest
+    jobs: dict = {}
+    if not a.quick:
+        # the sequence-model and baseline rows (the longest steps) train in two processes of their own
+        # beside the rest, longest first, so the three processes share the two cores to the end
         import multiprocessing as mp
         from concurrent.futures import ProcessPoolExecutor
 
-        from surgkit.systems.gestures.benchmark import sequence_rows
+        from surgkit.systems.gestures import benchmark as B
 
-        pool = ProcessPoolExecutor(1, mp_context=mp.get_context("spawn"))
-        tcn = pool.submit(sequence_rows, jroot, sorted((a.realdata / "grace").glob("user*_*.csv")), a.work / "tcn",
-                          a.seed, a.epochs)
-        _log("MS-TCN and baseline rows (JIGSAWS, GRACE) started in a second process")
+        files = B.ingest_sets(jroot if jroot.is_dir() else None, sorted((a.realdata / "grace").glob("user*_*.csv")),
+                              a.work / "tcn")
+        pool = ProcessPoolExecutor(2, mp_context=mp.get_context("spawn"))
+        for name in ("jigsaws", "grace"):
+            for model in (*reversed(B.SEQ_MODELS), "baselines"):
+                if name in files:
+                    jobs[(name, model)] = pool.submit(B.sequence_job, name, files[name], model, a.work / "tcn",
+                                                      a.seed, a.epochs)
+        _log(f"{len(jobs)} sequence-model and baseline jobs (JIGSAWS, GRACE) started in two more processes")
     grace_dir = a.realdata / "grace"
     gfile = a.work / "grace.h5"
     have_grace = grace_dir.is_dir() and any(grace_dir.glob("user*_*.csv"))
@@ -369,12 +375,18 @@ def main(argv: list[str] | None = None) -> int:
                            json_out=a.work / "synth_eval.json")
 
     timed("synthetic", synth)
-    if tcn is not None:
-        try:
-            res["benchmark"] = tcn.result()
-        except Exception as e:  # keep going: one failing step must not hide the others
-            res["benchmark"] = {"error": f"{e.__class__.__name__}: {e}"}
-            _log(f"benchmark rows FAILED: {e}")
+    if jobs:
+        bench: dict[str, Any] = {}
+        for (name, model), job in jobs.items():
+            entry = bench.setdefault(name, {"block": B.BLOCKS[name], "rows": {}, "wall_s": {}})
+            try:
+                got = job.result()
+                entry["rows"].update(got["rows"])
+                entry["wall_s"][model] = got["wall_s"]
+            except Exception as e:  # keep going: one failing step must not hide the others
+                entry["rows"][model] = {"error": f"{e.__class__.__name__}: {e}"}
+                _log(f"benchmark rows {name}/{model} FAILED: {e}")
+        res["benchmark"] = bench
         pool.shutdown()
         _tables(res)
     save()

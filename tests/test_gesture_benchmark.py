@@ -1,0 +1,42 @@
+"""The gesture benchmark rows: baselines and a sequence model per LOUO fold, and the printed table."""
+import numpy as np
+
+from surgkit.data.format import open_file
+from surgkit.metrics import classification as C
+from surgkit.systems.gestures import benchmark as B
+
+TINY = ["model.rnn_hidden=8", "model.channels=8", "model.layers=3", "model.stages=2", "train.downsample=3",
+        "train.epochs=1"]
+
+
+def test_baseline_rows_score_every_fold_and_the_majority_row_is_the_majority(suturing_h5):
+    got = B.sequence_job("grace", suturing_h5, "baselines", suturing_h5.parent, seed=0)
+    rows = got["rows"]
+    assert set(rows) == {"majority", "logreg"}
+    maj = rows["majority"]
+    assert maj["online"] and set(maj["per_fold"]) == {"1", "2", "3"} and maj["mean_std"]["accuracy"]["n_folds"] == 3
+    # hand check of one fold: the majority row's accuracy is the share of the training majority label
+    f = open_file(suturing_h5)
+    from surgkit.systems.gestures.train import folds_of
+
+    sp = folds_of(f)["1"]
+    ytr = np.concatenate([f.labels(e, "gesture_right").astype(int) for e in sp["train"]])
+    yte = np.concatenate([f.labels(e, "gesture_right").astype(int) for e in sp["test"]])
+    want = float(np.mean(yte[yte >= 0] == np.bincount(ytr[ytr >= 0]).argmax()))
+    assert abs(maj["per_fold"]["1"]["accuracy"] - want) < 1e-9
+    assert maj["worst_fold"]["accuracy"] == min(b["accuracy"] for b in maj["per_fold"].values())
+
+
+def test_a_sequence_model_gives_an_online_and_an_offline_row_and_the_table_prints_them(suturing_h5, tmp_path):
+    rows = B.seq_rows(suturing_h5, tmp_path, "gru", seed=0, key="right", sets=TINY)
+    assert set(rows) == {"gru", "gru_offline"}
+    assert rows["gru"]["online"] is True and rows["gru_offline"]["online"] is False
+    assert rows["gru"]["tick_ms"] > 0 and rows["gru"]["recipe"] == "configs/gestures/gru_online.toml"
+    for r in rows.values():
+        ms = r["mean_std"]["accuracy"]
+        assert ms["n_folds"] == 3
+        assert abs(ms["mean"] - C.mean_std([b["accuracy"] for b in r["per_fold"].values()])["mean"]) < 1e-12
+    text = B.table("t", {"majority": {}, **rows})
+    lines = text.splitlines()
+    assert lines[0] == "### t" and sum(ln.startswith("| gru") for ln in lines) == 2
+    assert "| gru_offline | no |" in text
