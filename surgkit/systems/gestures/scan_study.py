@@ -8,6 +8,7 @@ simulation) under a grid of conditions and reports, per condition and trial:
 * ``ecm_path_m``: the measured ECM tip's path, sum of |x[k+1] - x[k]| over the 100 Hz frames
   (:func:`surgkit.sim.metrics.path_length`; the authors' metrics script sums the measured
   ECM position over its callbacks the same way); ``cmd_path_m``: the same over the commanded tip;
+* ``insertion_path_m``: the part of that path along the keyhole ray (insertion changes);
 * ``frames_both_tools_in_view`` and ``ecm_jerk`` (:mod:`surgkit.sim.metrics`);
 * the same figures over the first ``--prefix-s`` seconds of each trial (the controllers are
   causal and every episode starts from the same state, so the prefix of a full run is the
@@ -18,7 +19,11 @@ Conditions (:data:`CONDITIONS`): ``scan`` is surgkit's fixed-distance midpoint t
 recorded labels (an oracle) and on the gestures recognised online by the fold model that never
 saw the trial's user. ``line`` is a preferential line fitted to the trial's recorded
 tissue-bite midpoints (the stitches lie on it; the users drew theirs along the suture path),
-``f`` puts the same :class:`Follower` (1 Hz critically damped, 5 cm/s) between law and ECM.
+``f`` puts the same :class:`Follower` (1 Hz critically damped, 5 cm/s) between law and ECM,
+``centre`` is GRACE's ``hold="centre"`` (the authors' released script), ``fixed`` runs GRACE at
+SCAN's fixed 10 cm instead of eq. 1, and ``b6.5`` is eq. 1 with the 6.5 cm base of the authors'
+released SCAN script. The paired comparison is the paper's test, the exact two-sided Wilcoxon
+signed rank over trials (with 5 trials its smallest possible p is 2/32 = 0.0625).
 
 Run: ``python -m surgkit.systems.gestures.scan_study --grace-data G.h5 --run RUN --out J.json``.
 """
@@ -147,7 +152,9 @@ def trial_figures(rec: Any, cfg: Any, n: int | None = None) -> dict[str, Any]:
     ins = np.linalg.norm(rec.ecm_tip - cfg.keyhole(), axis=1)
     return {"frames": f["frames"], "ecm_path_m": f["ecm_path_m"],
             "cmd_path_m": path_length(rec.desired[np.all(np.isfinite(rec.desired), axis=1)]),
-            # the part of the path along the keyhole ray (insertion, i.e. zoom)
+            # the part along the keyhole ray: the insertion changes (eq. 1's zoom, and the tools'
+            # motion toward or away from the keyhole, which reaches the tip 1:1 where lateral
+            # motion is scaled down by the lever about the keyhole)
             "insertion_path_m": float(np.abs(np.diff(ins)).sum()) if len(ins) > 1 else 0.0,
             "frames_both_tools_in_view": f["frames_both_tools_in_view"],
             "ecm_jerk": f["ecm_jerk"], "zoom_m_mean": f["zoom_m"]["mean"], "blind_frames": f["blind_frames"],
@@ -269,7 +276,7 @@ def table(res: dict[str, Any]) -> str:
     head = (f"{'condition':28s} {'path m':>7s} {'ins m':>6s} {'/scan':>6s} {'/eq1':>6s} {'/eq1+f':>6s} "
             f"{'<eq1+f':>6s} {'p':>6s} {pre:>10s} {'both in view':>13s} {'jerk':>7s}")
     lines = [f"GRACE against SCAN: {n_tr} trials, {sum(t['frames'] for t in res['trials'].values())} frames at "
-             f"{res['rate_hz']:g} Hz; path = measured ECM tip, ins = its part along the keyhole ray (zoom); "
+             f"{res['rate_hz']:g} Hz; path = measured ECM tip, ins = its part along the keyhole ray (insertion); "
              f"<eq1+f, p: trials where the row is shorter than scan_eq1+f, signed-rank p", head, "-" * len(head)]
     for name, r in rows.items():
         f = r["full"]
