@@ -54,7 +54,7 @@ bench-gesture-ticks: venv
 	$(PY) -m surgkit.systems.gestures.bench_ticks --jigsaws $(REALDATA)/jigsaws/Suturing --out data/bench_gesture_ticks.json
 
 ## bench-grace-scan (docs/GESTURES.md, GRACE against SCAN): ECM path, tools in view and jerk of GRACE (recorded and
-## recognised gestures, LOUO fold models) against SCAN on the five GRACE trials; ~12 min, +4 min to train the folds once
+## recognised gestures, LOUO fold models) against SCAN on the five GRACE trials; ~14 min, +3.5 min to ingest and train the folds once
 .PHONY: bench-grace-scan
 GRACE_SCAN := data/grace_scan_study
 bench-grace-scan: venv
