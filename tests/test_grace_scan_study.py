@@ -53,7 +53,9 @@ def test_hold_pose_against_hold_centre():
             np.testing.assert_allclose(nh_out, np_out, atol=1e-12)  # the tip does not move
         else:
             np.testing.assert_allclose(nh_out, zoom_tip(0.5 * (p1 + p2), np.linalg.norm(q1 - q2), K), atol=1e-12)
-    with pytest.raises(Exception):
+    from surgkit.core.errors import SurgkitError
+
+    with pytest.raises(SurgkitError):
         GraceCamera(gestures="labels", hold="zoom")
 
 
@@ -174,5 +176,11 @@ def test_study_on_a_tiny_synthetic_file(suturing_h5, tmp_path):
     cmp_ = res["comparisons"]["grace_lab w1 line f"]["scan_eq1+f"]["full"]
     assert cmp_["n"] == 2 and 0 < cmp_["p_signed_rank"] <= 1
     assert res["trials"]["user1_1"]["line"]["n"] > 0
-    # no --force: the output is not overwritten
+    # no --force: the output is not overwritten; bad --conditions / --run are one-line errors
+    before = out.read_text()
     assert S.main(["--grace-data", str(suturing_h5), "--seconds", "1", "--conditions", "scan", "--out", str(out)]) == 2
+    assert out.read_text() == before
+    other = tmp_path / "other.json"
+    assert S.main(["--grace-data", str(suturing_h5), "--conditions", "nope", "--out", str(other)]) == 2
+    assert S.main(["--grace-data", str(suturing_h5), "--run", str(tmp_path), "--out", str(other)]) == 2
+    assert not other.exists()
