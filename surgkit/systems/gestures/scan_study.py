@@ -192,6 +192,16 @@ def compare(rows: dict[str, dict[str, Any]], a: str, b: str, key: str = "ecm_pat
             "p_signed_rank": signed_rank_p([x - y for x, y in zip(xa, xb)])}
 
 
+def _seed(seed: int) -> None:
+    """Every episode from the same seed, as ``surgkit sim camera`` runs them."""
+    import random
+
+    random.seed(seed)
+    np.random.seed(seed)
+    if "torch" in sys.modules:
+        sys.modules["torch"].manual_seed(seed)
+
+
 def run_study(grace_data: str | Path, *, run: str | Path | None, conditions: Sequence[Condition] = CONDITIONS,
               trials: Sequence[str] | None = None, seconds: float | None = None, prefix_s: float = 45.0,
               seed: int = 0, log: Any = None) -> dict[str, Any]:
@@ -200,7 +210,6 @@ def run_study(grace_data: str | Path, *, run: str | Path | None, conditions: Seq
     from surgkit.sim.config import SceneConfig
     from surgkit.sim.loop import CameraSim, run_episode
     from surgkit.sim.replay import load_motion
-    from surgkit.systems.camera.closed_loop import _seed_everything
 
     sim = CameraSim(SceneConfig())
     sf = open_file(grace_data)
@@ -238,7 +247,7 @@ def run_study(grace_data: str | Path, *, run: str | Path | None, conditions: Seq
             if c.line and line is None:
                 raise SurgkitError("no tissue-bite frames to fit a preferential line", path=grace_data, field=e)
             pol = build(c, run=run, user=users[e], line=line)
-            _seed_everything(seed)
+            _seed(seed)
             rec = run_episode(sim, pol, motions[e])
             r: dict[str, Any] = {"full": trial_figures(rec, sim.cfg), "prefix": trial_figures(rec, sim.cfg, n_prefix)}
             if isinstance(pol, GraceCamera):
