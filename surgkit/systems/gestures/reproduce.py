@@ -7,15 +7,18 @@ still reports what it measured):
    per-arm LSTMs leave-one-user-out with 5-step windows, score online; fusion variants
    (the paper's max-confidence, our joint rule) and causal smoothing are scored on the
    same pass.
-2. **GRACE, other configurations**: absolute tip positions (no window-relative subtraction) and
-   a 10-step window (``--full`` adds a 15-step window and no standardisation; each costs about
-   as much CPU as the recipe).
+2. **GRACE, other configurations**: absolute tip positions (no window-relative subtraction);
+   ``--full`` adds a 10- and a 15-step window and no standardisation (each costs about as much
+   CPU as the recipe).
 3. **Baselines**: majority class and a per-frame logistic regression, per fold.
-4. **JIGSAWS Suturing** (surgeons B-F): one G1-G15 model from both arms, LOUO, online.
-5. **Closed loop**: ``grace`` with the best configuration (each trial driven by the fold
-   model that never saw its user; SC weight w = 0.5 and 0.8) against ``scan`` on three
-   replayed GRACE trials in the MuJoCo sim.
-6. **Synthetic suturing**: LOUO on ``surgkit synth suturing`` data.
+4. **JIGSAWS Suturing** (surgeons B-F): one G1-G15 LSTM from both arms, LOUO, online.
+5. **Synthetic suturing**: LOUO on ``surgkit synth suturing`` data.
+6. **The benchmark tables** (:mod:`benchmark`), in two worker processes beside steps 1-5: the
+   baselines, the MS-TCN and the GRU, online and offline, LOUO on JIGSAWS and on GRACE, printed
+   with the LSTM rows.
+
+GRACE's camera laws against SCAN in the MuJoCo loop are ``make bench-grace-scan``
+(:mod:`scan_study`).
 
 The "best configuration" is the one with the highest mean fused macro F1 over the
 three GRACE folds (chosen on those three users only, as the issue asks).
@@ -171,49 +174,6 @@ def baselines(data: Path, seed: int = 0) -> dict:
     return out
 
 
-def closed_loop(grace_data: Path, run: Path, trials: list[str], seconds: float, fusion: str = "joint",
-                smooth_s: float = 0.0) -> dict:
-    """``grace`` (fold model of each trial's user) vs ``scan`` in the MuJoCo loop."""
-    from surgkit.systems.gestures.policies import GraceCamera
-    from surgkit.systems.camera.policies.scan import Scan
-    from surgkit.systems.camera.closed_loop import run_camera_check
-    from surgkit.sim.config import SceneConfig
-    from surgkit.sim.loop import CameraSim
-
-    f = open_file(grace_data)
-    sim = CameraSim(SceneConfig())
-    keep = ("ecm_path_m", "ecm_jerk", "frames_both_tools_in_view", "frac_both_tools_in_view", "mean_tool_offset_px",
-            "frac_any_tool_in_view", "blind_frames", "frames", "realtime_factor")
-    out: dict[str, Any] = {"seconds_per_trial": seconds, "run": str(run), "fusion": fusion, "smooth_s": smooth_s,
-                           "trials": {}}
-    tot: dict[str, dict[str, float]] = {"grace": {}, "grace_w0.8": {}, "scan": {}}
-    for eid in trials:
-        user = str(f.episode_attrs(eid)["user"])
-        row = {}
-        for name in ("grace", "grace_w0.8", "scan"):
-            if name.startswith("grace"):
-                w = 0.8 if name == "grace_w0.8" else 0.5
-                pol = GraceCamera(run, fold=user, fusion=fusion, smooth_s=smooth_s, weight=w)
-            else:
-                pol = Scan()
-            r = run_camera_check(name, grace_data, episodes=[eid], seconds=seconds, policy=pol, sim=sim)
-            row[name] = {k: r.get(k) for k in keep}
-            if name.startswith("grace"):
-                g = [x for _, x in pol.log]
-                row[name]["gesture_share"] = {n: g.count(n) / max(1, len(g)) for n in ("NH", "NP", "TB", "ST")}
-                row[name]["gesture_infer_ms_mean"] = float(np.mean(pol.infer_s) * 1e3) if pol.infer_s else None
-            for k in ("ecm_path_m", "frames_both_tools_in_view", "frames"):
-                if r.get(k) is not None:
-                    tot[name][k] = tot[name].get(k, 0.0) + float(r[k])
-        out["trials"][eid] = row
-        _log(f"closed loop {eid}: grace path {row['grace']['ecm_path_m']:.3f} m vs scan {row['scan']['ecm_path_m']:.3f} m")
-    out["totals"] = tot
-    if tot["scan"].get("ecm_path_m"):
-        out["path_ratio_grace_over_scan"] = tot["grace"]["ecm_path_m"] / tot["scan"]["ecm_path_m"]
-        out["path_ratio_grace_w0.8_over_scan"] = tot["grace_w0.8"]["ecm_path_m"] / tot["scan"]["ecm_path_m"]
-    return out
-
-
 def _tables(res: dict) -> None:
     """The benchmark tables (one row per model) into ``res`` and onto stdout."""
     from surgkit.systems.gestures import benchmark as B
@@ -243,9 +203,9 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--realdata", type=Path, default=Path("../shared/realdata"))
     ap.add_argument("--epochs", type=int, default=None, help="override every recipe's epochs (configs/gestures/*.toml)")
     ap.add_argument("--seed", type=int, default=0)
-    ap.add_argument("--loop-seconds", type=float, default=45.0)
     ap.add_argument("--quick", action="store_true", help="paper recipe, baselines and synthetic only")
-    ap.add_argument("--full", action="store_true", help="also no standardisation and a 15-step window (slow on CPU)")
+    ap.add_argument("--full", action="store_true", help="also a 10- and a 15-step window and no standardisation "
+                    "(each costs about as much CPU as the recipe)")
     a = ap.parse_args(argv)
     budget = [f"epochs={a.epochs}"] if a.epochs is not None else []
     import torch
@@ -306,9 +266,10 @@ def main(argv: list[str] | None = None) -> int:
         if not a.quick:
             # absolute tip positions (no window-relative subtraction): the per-frame logistic
             # regression baseline, which sees them, beats the recipe on the right arm
-            timed("grace_w5_abs", lambda: _train_eval(gfile, a.work / "grace_w5_abs", recipe_name="grace",
-                                                      sets=["relative=false", *budget], seed=a.seed,
+            timed("grace_w5_abs", lambda: _train_eval(gfile, a.work / "grace_w5_abs",
+                                                      recipe_name="grace_absolute", sets=budget, seed=a.seed,
                                                       variants=VARIANTS, json_out=a.work / "grace_w5_abs_eval.json"))
+        if a.full:
             # a longer window (1/3 s instead of 1/6 s), every 4th frame to keep the CPU cost near the recipe's
             timed("grace_w10", lambda: _train_eval(gfile, a.work / "grace_w10", recipe_name="grace",
                                                    sets=["window=10", "stride=4", *budget], seed=a.seed,
@@ -338,14 +299,6 @@ def main(argv: list[str] | None = None) -> int:
         res["grace_side_by_side"] = {"paper_recipe": {"config": "grace_recipe_w5", "variant": "max_conf+ema0s",
                                                       **(rec or {})}, "best": best}
         save()
-        if not a.quick and best is not None:
-            run_dir = {"grace_recipe_w5": "grace_w5", "grace_w5_abs": "grace_w5_abs", "grace_w10": "grace_w10",
-                       "grace_w15": "grace_w15",
-                       "grace_w5_nostd": "grace_w5_nostd"}[best["config"]]
-            fusion, sm = best["variant"].split("+ema")
-            trials = [e for e in ("user1_2", "user3_1", "user6_2") if e in open_file(gfile).episode_ids()]
-            timed("closed_loop", lambda: closed_loop(gfile, a.work / run_dir, trials, a.loop_seconds,
-                                                     fusion=fusion, smooth_s=float(sm.rstrip("s"))))
     else:
         res["grace_recipe_w5"] = {"skipped": f"no GRACE CSVs under {grace_dir}"}
     if jroot.is_dir() and not a.quick:
