@@ -40,3 +40,11 @@ def test_a_sequence_model_gives_an_online_and_an_offline_row_and_the_table_print
     lines = text.splitlines()
     assert lines[0] == "### t" and sum(ln.startswith("| gru") for ln in lines) == 2
     assert "| gru_offline | no |" in text
+
+
+def test_jobs_cover_every_model_mode_and_data_set_once_costliest_first():
+    got = B.jobs(["jigsaws", "grace"])
+    seq = [j for j in got if j[1] != "baselines"]
+    assert len(set(got)) == len(got) == 2 * 2 * len(B.SEQ_MODELS) + 2
+    assert {(n, m, mode) for n in ("jigsaws", "grace") for m in B.SEQ_MODELS for mode in ("online", "offline")} == set(seq)
+    assert got[0] == ("jigsaws", "gru", "offline") and got[-1][1] == "baselines"

@@ -54,10 +54,11 @@ def test_camera_recipes_hold_the_reproduction_flags(model, name, old, old_model,
 def test_gesture_recipes_hold_the_reproduction_settings():
     from surgkit.systems.gestures.reproduce import recipe
 
-    for name, stride, arm in (("grace", 2, "both"), ("jigsaws_suturing", 4, "joint"), ("synth_suturing", 3, "both")):
+    for name, stride, arm, rel in (("grace", 2, "both", True), ("grace_absolute", 2, "both", False),
+                                   ("jigsaws_suturing", 4, "joint", False), ("synth_suturing", 3, "both", True)):
         tc, m = recipe(name)
         assert (tc.epochs, tc.stride, tc.batch_size) == (20, stride, 512), name
-        assert (m.arm, m.window, m.standardise, m.relative, m.fusion, m.smooth_s) == (arm, 5, True, True, "joint", 0.0)
+        assert (m.arm, m.window, m.standardise, m.relative, m.fusion, m.smooth_s) == (arm, 5, True, rel, "joint", 0.0)
     tc, m = recipe("grace", ["window=10", "stride=4", "epochs=3"])
     assert (tc.epochs, tc.stride, m.window, m.relative) == (3, 4, 10, True)
 

@@ -86,7 +86,8 @@ def eval_row(ev: dict, key: str, extra: dict | None = None) -> dict:
     return row
 
 
-def seq_rows(data: Path, work: Path, model: str, *, seed: int, key: str, sets: Sequence[str] = ()) -> dict[str, dict]:
+def seq_rows(data: Path, work: Path, model: str, *, seed: int, key: str, sets: Sequence[str] = (),
+             modes: Sequence[str] = ("online", "offline")) -> dict[str, dict]:
     """Train and score one sequence model LOUO, causal (row ``model``) and offline (``model_offline``)."""
     from surgkit.core.config import recipe_path, resolve
     from surgkit.core.jsonio import write_json
@@ -95,7 +96,7 @@ def seq_rows(data: Path, work: Path, model: str, *, seed: int, key: str, sets: S
     from surgkit.systems.gestures.train import train
 
     out = {}
-    for name, cfg in ((model, f"{model}_online"), (f"{model}_offline", f"{model}_offline")):
+    for name, cfg in [(model if m == "online" else f"{model}_offline", f"{model}_{m}") for m in modes]:
         rec = resolve({"train": Q.SeqTrainConfig, "model": Q.SeqModelRecipe},
                       config=recipe_path(f"gestures/{cfg}.toml"), sets=list(sets))
         t0 = time.time()
@@ -158,9 +159,18 @@ def ingest_sets(jroot: Path | None, grace_csvs: Sequence[Path], work: Path) -> d
     return out
 
 
-def sequence_job(name: str, data: Path, model: str, work: Path, seed: int, epochs: int | None = None) -> dict:
-    """One model's rows on one data set (``model`` ``baselines``: majority and logistic regression),
-    in a process of its own (one torch thread) beside the rest of the reproduction."""
+def jobs(names: Sequence[str]) -> list[tuple[str, str, str]]:
+    """(data set, model, mode) of every benchmark job, the costliest first (GRU, then MS-TCN, offline
+    before online, JIGSAWS before GRACE), so that a pool of workers ends at about the same time."""
+    out = [(n, m, mode) for m in reversed(SEQ_MODELS) for mode in ("offline", "online") for n in names]
+    return out + [(n, "baselines", "online") for n in names]
+
+
+def sequence_job(name: str, data: Path, model: str, work: Path, seed: int, epochs: int | None = None,
+                 mode: str | None = None) -> dict:
+    """One model's rows on one data set (``model`` ``baselines``: majority and logistic regression;
+    ``mode`` ``online`` or ``offline``, default both), in a process of its own (one torch thread)
+    beside the rest of the reproduction."""
     import torch
 
     torch.set_num_threads(1)
@@ -170,5 +180,6 @@ def sequence_job(name: str, data: Path, model: str, work: Path, seed: int, epoch
         rows = frame_baselines(data, key)
     else:
         rows = seq_rows(data, work / name, model, seed=seed, key=key,
-                        sets=[f"train.epochs={epochs}"] if epochs is not None else [])
+                        sets=[f"train.epochs={epochs}"] if epochs is not None else [],
+                        modes=("online", "offline") if mode is None else (mode,))
     return {"rows": rows, "wall_s": round(time.time() - t0, 1)}

@@ -203,10 +203,16 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--realdata", type=Path, default=Path("../shared/realdata"))
     ap.add_argument("--epochs", type=int, default=None, help="override every recipe's epochs (configs/gestures/*.toml)")
     ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--sets", default="grace,jigsaws",
+                    help="comma-separated data sets: grace (the GRACE steps, synthetic suturing and the GRACE "
+                    "table) and/or jigsaws (the JIGSAWS LSTM and the JIGSAWS table)")
     ap.add_argument("--quick", action="store_true", help="paper recipe, baselines and synthetic only")
     ap.add_argument("--full", action="store_true", help="also a 10- and a 15-step window and no standardisation "
                     "(each costs about as much CPU as the recipe)")
     a = ap.parse_args(argv)
+    sets = {x.strip() for x in a.sets.split(",") if x.strip()}
+    if not sets or sets - {"grace", "jigsaws"}:
+        ap.error(f"--sets takes grace and/or jigsaws, got {a.sets!r}")
     budget = [f"epochs={a.epochs}"] if a.epochs is not None else []
     import torch
 
@@ -243,19 +249,20 @@ def main(argv: list[str] | None = None) -> int:
 
         from surgkit.systems.gestures import benchmark as B
 
-        files = B.ingest_sets(jroot if jroot.is_dir() else None, sorted((a.realdata / "grace").glob("user*_*.csv")),
+        files = B.ingest_sets(jroot if jroot.is_dir() and "jigsaws" in sets else None,
+                              sorted((a.realdata / "grace").glob("user*_*.csv")) if "grace" in sets else [],
                               a.work / "tcn")
         pool = ProcessPoolExecutor(2, mp_context=mp.get_context("spawn"))
-        for name in ("jigsaws", "grace"):
-            for model in (*reversed(B.SEQ_MODELS), "baselines"):
-                if name in files:
-                    jobs[(name, model)] = pool.submit(B.sequence_job, name, files[name], model, a.work / "tcn",
-                                                      a.seed, a.epochs)
+        for name, model, mode in B.jobs([n for n in ("jigsaws", "grace") if n in files]):
+            jobs[(name, model, mode)] = pool.submit(B.sequence_job, name, files[name], model, a.work / "tcn",
+                                                    a.seed, a.epochs, mode)
         _log(f"{len(jobs)} sequence-model and baseline jobs (JIGSAWS, GRACE) started in two more processes")
     grace_dir = a.realdata / "grace"
     gfile = a.work / "grace.h5"
     have_grace = grace_dir.is_dir() and any(grace_dir.glob("user*_*.csv"))
-    if have_grace:
+    if "grace" not in sets:
+        pass
+    elif have_grace:
         from surgkit.data.readers.grace import ingest_grace
 
         ingest_grace(sorted(grace_dir.glob("user*_*.csv")), gfile, force=True)
@@ -301,18 +308,15 @@ def main(argv: list[str] | None = None) -> int:
         save()
     else:
         res["grace_recipe_w5"] = {"skipped": f"no GRACE CSVs under {grace_dir}"}
-    if jroot.is_dir() and not a.quick:
+    if jroot.is_dir() and not a.quick and "jigsaws" in sets:
         def jig() -> dict:
             from surgkit.data.readers.jigsaws import ingest_jigsaws
 
             jfile = a.work / "jigsaws_suturing.h5"
             ingest_jigsaws(jroot, jfile, force=True, labelled_only=True)
-            best_rel = (res.get("grace_side_by_side", {}).get("best") or {}).get("config") != "grace_w5_abs"
-            out = {"features": "window 5, " + ("relative" if best_rel else "absolute") +
-                   " tip positions (the best GRACE configuration's)"}
-            out.update(_train_eval(jfile, a.work / "jigsaws_w5", recipe_name="jigsaws_suturing",
-                                   sets=[f"relative={str(best_rel).lower()}", *budget], seed=a.seed,
-                                   variants=[("max_conf", 0.0), ("max_conf", 0.33), ("max_conf", 1.0)],
+            out = {"recipe": "configs/gestures/jigsaws_suturing.toml"}
+            out.update(_train_eval(jfile, a.work / "jigsaws_w5", recipe_name="jigsaws_suturing", sets=budget,
+                                   seed=a.seed, variants=[("max_conf", 0.0), ("max_conf", 0.33), ("max_conf", 1.0)],
                                    json_out=a.work / "jigsaws_eval.json"))
             return out
 
@@ -327,18 +331,20 @@ def main(argv: list[str] | None = None) -> int:
                            variants=[("max_conf", 0.0), ("joint", 0.0), ("joint", 0.33)],
                            json_out=a.work / "synth_eval.json")
 
-    timed("synthetic", synth)
+    if "grace" in sets:
+        timed("synthetic", synth)
     if jobs:
         bench: dict[str, Any] = {}
-        for (name, model), job in jobs.items():
+        for (name, model, mode), job in jobs.items():
             entry = bench.setdefault(name, {"block": B.BLOCKS[name], "rows": {}, "wall_s": {}})
+            tag = model if model == "baselines" else f"{model}_{mode}"
             try:
                 got = job.result()
                 entry["rows"].update(got["rows"])
-                entry["wall_s"][model] = got["wall_s"]
+                entry["wall_s"][tag] = got["wall_s"]
             except Exception as e:  # keep going: one failing step must not hide the others
-                entry["rows"][model] = {"error": f"{e.__class__.__name__}: {e}"}
-                _log(f"benchmark rows {name}/{model} FAILED: {e}")
+                entry["rows"][tag] = {"error": f"{e.__class__.__name__}: {e}"}
+                _log(f"benchmark rows {name}/{tag} FAILED: {e}")
         res["benchmark"] = bench
         pool.shutdown()
         _tables(res)
