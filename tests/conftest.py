@@ -43,3 +43,18 @@ def suturing_h5(tmp_path_factory) -> Path:
                              "--seed", "1")
     assert code == 0, err
     return p
+
+
+def assert_ticks_equal_the_whole_trial(m, f, eid: str, n: int) -> None:
+    """A causal sequence model stepped tick by tick from raw stream values (as live) gives its
+    whole-trial probabilities on the first ``n`` frames of ``eid``."""
+    import numpy as np
+
+    from surgkit.systems.gestures import features as G
+    from surgkit.systems.gestures import seqonline as SO
+
+    whole = SO.run_trial(m, f, eid)
+    runner, window = SO.TickRunner(m), G.OnlineWindow(m.spec)
+    arrays = {k: f.stream(eid, k) for k in f.stream_names(eid)}
+    ticks = np.stack([runner.step(window._row({k: a[t] for k, a in arrays.items()})) for t in range(n)])
+    np.testing.assert_allclose(ticks, whole[:n], atol=1e-4)

@@ -4,7 +4,7 @@ import json
 import numpy as np
 import pytest
 import torch
-from conftest import run_cli
+from conftest import assert_ticks_equal_the_whole_trial, run_cli
 
 from surgkit.data.format import open_file
 from surgkit.systems.gestures import seqtrain as Q
@@ -76,16 +76,9 @@ def test_train_eval_and_ticks_equal_the_whole_trial(suturing_h5, tmp_path):
     assert code == 0, err
     res = json.loads(j.read_text())
     assert res["online"] is True and res["right"]["n"] > 0 and res["timing"]["step_ms_mean"] > 0
-    from surgkit.systems.gestures import features as G
-    from surgkit.systems.gestures import seqonline as SO
-
     f = open_file(suturing_h5)
     eid = f.split("louo:1/test")[0]
-    whole = SO.run_trial(m, f, eid)
-    runner, window = SO.TickRunner(m), G.OnlineWindow(m.spec)
-    arrays = {k: f.stream(eid, k) for k in f.stream_names(eid)}
-    ticks = np.stack([runner.step(window._row({k: a[t] for k, a in arrays.items()})) for t in range(90)])
-    np.testing.assert_allclose(ticks, whole[:90], atol=1e-4)
+    assert_ticks_equal_the_whole_trial(m, f, eid, 90)
 
 
 def test_offline_gru_trains_and_reports_offline(suturing_h5, tmp_path):

@@ -4,7 +4,7 @@ import json
 import numpy as np
 import pytest
 import torch
-from conftest import run_cli
+from conftest import assert_ticks_equal_the_whole_trial, run_cli
 
 from surgkit.data.format import open_file
 from surgkit.systems.gestures import seqtrain as Q
@@ -104,19 +104,13 @@ def test_train_eval_and_ticks_equal_the_whole_trial(synth, tmp_path):
     assert res["bootstrap"]["fused"]["n_trials"] == 1  # one held-out trial: no interval
     assert res["worst_trial"]["fold"] == "1" and (tmp_path / "e_strip.png").stat().st_size > 1000
     # the tick-by-tick runner gives the whole-trial probabilities
-    from surgkit.systems.gestures import features as G
-    from surgkit.systems.gestures import seqonline as SO
 
     m = load_model(out / "louo_1" / "right" / "model.pt")
     assert m.sequence and m.causal and m.downsample == 3
     assert len(m.columns) == m.spec.n_features - 4 and m.module.cfg.n_features == len(m.columns)  # one arm's quaternion
     f = open_file(synth)
     eid = f.split("louo:1/test")[0]
-    whole = SO.run_trial(m, f, eid)
-    runner, window = SO.TickRunner(m), G.OnlineWindow(m.spec)
-    arrays = {k: f.stream(eid, k) for k in f.stream_names(eid)}
-    ticks = np.stack([runner.step(window._row({k: a[t] for k, a in arrays.items()})) for t in range(120)])
-    np.testing.assert_allclose(ticks, whole[:120], atol=1e-4)
+    assert_ticks_equal_the_whole_trial(m, f, eid, 120)
 
 
 def test_offline_run_is_scored_as_offline_and_refuses_ticks(synth, tmp_path):
