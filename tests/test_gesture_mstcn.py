@@ -104,7 +104,6 @@ def test_train_eval_and_ticks_equal_the_whole_trial(synth, tmp_path):
     assert res["bootstrap"]["fused"]["n_trials"] == 1  # one held-out trial: no interval
     assert res["worst_trial"]["fold"] == "1" and (tmp_path / "e_strip.png").stat().st_size > 1000
     # the tick-by-tick runner gives the whole-trial probabilities
-
     m = load_model(out / "louo_1" / "right" / "model.pt")
     assert m.sequence and m.causal and m.downsample == 3
     assert len(m.columns) == m.spec.n_features - 4 and m.module.cfg.n_features == len(m.columns)  # one arm's quaternion
