@@ -178,19 +178,19 @@ def _tables(res: dict) -> None:
     """The benchmark tables (one row per model) into ``res`` and onto stdout."""
     from surgkit.systems.gestures import benchmark as B
 
-    for name, step, title in (
-            ("jigsaws", "jigsaws_suturing", "JIGSAWS Suturing, LOUO over surgeons B-F (mean ± std over 5 folds)"),
-            ("grace", "grace_recipe_w5", "GRACE right arm (NH/NP/TB), LOUO over users 1, 3, 6 (3 folds)")):
+    for name, step, lstm_name, title in (
+            ("jigsaws", "jigsaws_suturing", "lstm (window 5, absolute)",
+             "JIGSAWS Suturing, LOUO over surgeons B-F (mean ± std over 5 folds)"),
+            ("grace", "grace_recipe_w5", "lstm (paper recipe)",
+             "GRACE right arm (NH/NP/TB), LOUO over users 1, 3, 6 (3 folds)")):
         got = res.get("benchmark", {}).get(name)
         if not got:
             continue
         rows = {k: got["rows"][k] for k in ("majority", "logreg") if k in got["rows"]}
         lstm = res.get(step, {}).get(got["block"])
         if lstm is not None:
-            rows["lstm (paper recipe)"] = {"online": True, "mean_std": lstm["mean_std"], "tick_ms":
-                                           res[step]["timing"]["step_ms_mean"],
-                                           "worst_fold": {"fold": lstm["worst_fold"]["fold"],
-                                                          "accuracy": lstm["worst_fold"]["accuracy"]}}
+            rows[lstm_name] = {"online": True, "mean_std": lstm["mean_std"], "tick_ms": res[step]["timing"]["step_ms_mean"],
+                               "worst_fold": {"fold": lstm["worst_fold"]["fold"], "accuracy": lstm["worst_fold"]["accuracy"]}}
         rows.update({k: got["rows"][k] for m in B.SEQ_MODELS for k in (m, f"{m}_offline") if k in got["rows"]})
         res[f"{name}_table"] = B.table(title, rows)
         print(res[f"{name}_table"] + "\n", flush=True)
