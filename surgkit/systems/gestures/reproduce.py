@@ -256,7 +256,7 @@ def main(argv: list[str] | None = None) -> int:
         for name, model, mode in B.jobs([n for n in ("jigsaws", "grace") if n in files]):
             jobs[(name, model, mode)] = pool.submit(B.sequence_job, name, files[name], model, a.work / "tcn",
                                                     a.seed, a.epochs, mode)
-        _log(f"{len(jobs)} sequence-model and baseline jobs (JIGSAWS, GRACE) started in two more processes")
+        _log(f"{len(jobs)} sequence-model and baseline jobs ({', '.join(files)}) started in two more processes")
     grace_dir = a.realdata / "grace"
     gfile = a.work / "grace.h5"
     have_grace = grace_dir.is_dir() and any(grace_dir.glob("user*_*.csv"))
