@@ -197,3 +197,33 @@ def test_running_normalisation_is_causal_and_ends_at_the_trial_statistics():
     m = (k * mu + x[0]) / (k + 1)
     v = (k * (sd ** 2 + mu ** 2) + x[0] ** 2) / (k + 1) - m ** 2
     np.testing.assert_allclose(r0, (x[0] - m) / np.sqrt(v))
+
+
+def test_bootstrap_resamples_score_as_the_pooled_trials_do():
+    """The per-trial sums that make the bootstrap cheap give what re-scoring each resample gives,
+    and the intervals equal scipy's over the full re-scoring."""
+    from scipy import stats
+
+    from surgkit.systems.gestures import report as R
+
+    rng = np.random.default_rng(5)
+    trials = []
+    for _ in range(7):
+        n = int(rng.integers(20, 60))
+        t = np.repeat(rng.integers(-1, 4, size=n // 5 + 1), 5)[:n]
+        p = np.where(rng.random(n) < 0.7, t, rng.integers(0, 6, size=n))
+        trials.append((t, p))
+    trials.append((np.full(10, -1), np.zeros(10, dtype=int)))  # unlabelled throughout
+    counts, edits = R.trial_counts(trials)
+    for _ in range(40):
+        i = rng.integers(len(trials), size=len(trials))
+        ref = R.pooled_scores([trials[j] for j in i])
+        np.testing.assert_allclose(R.scores_from_counts(counts[i], edits[i]), [ref[k] for k in R.BOOT_KEYS],
+                                   rtol=1e-12, equal_nan=True)
+    ref = stats.bootstrap((np.arange(len(trials)),), lambda i: np.array(
+        [R.pooled_scores([trials[j] for j in np.asarray(i, dtype=int)])[k] for k in R.BOOT_KEYS]),
+        vectorized=False, n_resamples=150, method="percentile", random_state=np.random.default_rng(2))
+    got = R.bootstrap(trials, seed=2, n_resamples=150)
+    for n, k in enumerate(R.BOOT_KEYS):
+        np.testing.assert_allclose(got[k], [ref.confidence_interval.low[n], ref.confidence_interval.high[n]],
+                                   rtol=1e-12)
