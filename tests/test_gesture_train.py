@@ -131,3 +131,25 @@ def test_joint_arm_on_per_arm_labels_is_a_one_line_error(tmp_path):
                              "--epochs", "1")
     assert code == 2 and out == "" and len(err.strip().splitlines()) == 1 and "'gesture'" in err, err
     assert not (tmp_path / "run" / "gesture_run.json").exists()
+
+
+def test_batched_windows_equal_the_live_recognizer_over_a_whole_trial(run, synth, monkeypatch):
+    """eval scores windowed LSTMs from batched windows; those are the recognizer's tick outputs."""
+    from surgkit.systems.gestures import eval as EV
+    from surgkit.systems.gestures.online import GestureRecognizer, load_model
+
+    f = open_file(synth)
+    models = {k: load_model(run / "louo_1" / k / "model.pt", k) for k in ("right", "left")}
+    rec = GestureRecognizer(models, fusion="joint", smooth_s=0.2)
+    rate = models["right"].spec.rate_hz
+    live = EV.run_online(rec, f, "user1_1")
+    batch = EV.run_windows(rec, f, "user1_1", "joint", 0.2, rate, ticks=50)
+    assert len(batch["step_s"]) == 50 and np.all(batch["step_s"] > 0)
+    for k in models:
+        np.testing.assert_allclose(batch["raw"][k], live["raw"][k], atol=1e-5)
+    np.testing.assert_array_equal(batch["fused"], live["fused"])
+    # batched outputs that are not the recognizer's are caught by the live ticks
+    real = EV.window_probs
+    monkeypatch.setattr(EV, "window_probs", lambda *a, **k: real(*a, **k)[::-1].copy())
+    with pytest.raises(AssertionError, match="disagree"):
+        EV.run_windows(rec, f, "user1_1", "joint", 0.2, rate, ticks=50)

@@ -1,8 +1,11 @@
 """``surgkit eval --metric f1``: online gesture recognition scored as GRACE and MS-TCN do.
 
-Every trial is replayed frame by frame through :class:`GestureRecognizer.step`
-(the same Policy object the camera controller runs), so a prediction at frame t
-only ever saw frames <= t. A LOUO run directory is scored fold by fold, each fold
+A windowed LSTM scores every causal window of a trial in one batch (:func:`run_windows`:
+the windows :class:`~surgkit.systems.gestures.features.OnlineWindow` builds tick by tick, so a
+prediction at frame t only ever saw frames <= t), then the causal post-processing runs frame by
+frame. The first :data:`TICKS` frames of each fold's first trial also go through
+:class:`GestureRecognizer.step` (the Policy object the camera controller runs): that times the
+tick, and its outputs must equal the batch's. A LOUO run directory is scored fold by fold, each fold
 on the episodes of its held-out user found in ``--data`` (by the ``user``
 episode attribute); a run trained on the whole file (or a single fold or model
 directory) is scored on every selected episode of ``--data``, which can be any
@@ -37,6 +40,7 @@ from surgkit.systems.gestures.online import (FUSED_NAMES, GestureRecognizer, Pos
                                           fused_truth, load_model)
 
 DEFAULT_VARIANTS: list[tuple[str, float]] = [("max_conf", 0.0), ("joint", 0.0)]
+TICKS = 600  # live ticks per fold (20 s at 30 Hz): the step time, and the check against the batch
 
 
 def block(trials: Sequence[tuple[np.ndarray, np.ndarray]], names: Sequence[str]) -> dict:
@@ -95,11 +99,12 @@ def _plot_confusions(blocks: dict[str, dict], path: Path) -> None:
     plt.close(fig)
 
 
-def run_online(rec: GestureRecognizer, f, eid: str) -> dict[str, Any]:
-    """Replay one episode through ``rec`` frame by frame; return per-frame raw outputs."""
+def run_online(rec: GestureRecognizer, f, eid: str, limit: int | None = None) -> dict[str, Any]:
+    """Replay one episode (its first ``limit`` frames) through ``rec`` frame by frame; return
+    per-frame raw outputs."""
     names = set(f.stream_names(eid))
-    arrays = {k: f.stream(eid, k) for k in names}
-    n = f.n_frames(eid)
+    n = f.n_frames(eid) if limit is None else min(limit, f.n_frames(eid))
+    arrays = {k: f.stream(eid, k)[:n] for k in names}
     rec.reset()
     raw = {k: np.zeros((n, len(m.names))) for k, m in rec.models.items()}
     fused = np.full(n, -1, dtype=np.int64)
@@ -115,6 +120,42 @@ def run_online(rec: GestureRecognizer, f, eid: str) -> dict[str, Any]:
             fused[t] = out["fused_code"]
         step_s[t] = rec.last_step_s
     return {"raw": raw, "fused": fused, "step_s": step_s}
+
+
+def window_probs(m, streams: dict[str, np.ndarray], where: str, chunk: int = 4096) -> np.ndarray:
+    """(N, C) softmax outputs of one windowed LSTM over every causal window of a trial, batched."""
+    import torch
+
+    from surgkit.systems.gestures import features as G
+
+    w = G.normalise(G.windows(G.raw_features(streams, m.spec, where=where), m.spec), m.spec)
+    dev = next(m.module.parameters()).device
+    out = []
+    with torch.no_grad():
+        for i in range(0, len(w), chunk):
+            x = torch.from_numpy(np.ascontiguousarray(w[i:i + chunk])).to(dev)
+            out.append(torch.softmax(m.module(x), -1).cpu().numpy().astype(np.float64))
+    return np.concatenate(out) if out else np.zeros((0, len(m.names)))
+
+
+def run_windows(rec: GestureRecognizer, f, eid: str, fusion: str, smooth_s: float, rate: float,
+                ticks: int = 0) -> dict[str, Any]:
+    """:func:`run_online`'s outputs from batched windows; the first ``ticks`` frames are also
+    stepped live, timed, and must give the same raw outputs."""
+    from surgkit.systems.gestures import features as G
+
+    raw = {k: window_probs(m, G.episode_streams(f, eid, m.spec), eid) for k, m in rec.models.items()}
+    _, fused = post_process(raw, fusion, smooth_s, rate)
+    step_s = np.zeros(0)
+    if ticks:
+        live = run_online(rec, f, eid, limit=ticks)
+        for k, p in live["raw"].items():
+            if not np.allclose(p, raw[k][:len(p)], atol=1e-5):
+                raise AssertionError(f"{eid}/{k}: the live recognizer and the batched windows disagree "
+                                     f"(max {np.abs(p - raw[k][:len(p)]).max():.2e})")
+        step_s = live["step_s"]
+    n = f.n_frames(eid)
+    return {"raw": raw, "fused": fused if fused is not None else np.full(n, -1, dtype=np.int64), "step_s": step_s}
 
 
 def run_sequence(models: dict, f, eid: str, fusion: str, smooth_s: float, rate: float,
@@ -208,7 +249,8 @@ def evaluate(checkpoint: str | Path, data: str | Path, split: str | None = None,
             if {"left", "right"} <= set(models):
                 tr["fused"] = fused_truth(tr["left"], tr["right"])
             truths.append(tr)
-            outs.append(run_online(rec, f, eid) if rec is not None else
+            outs.append(run_windows(rec, f, eid, fusion, smooth_s, rate,
+                                                    ticks=TICKS if eid == eids[0] else 0) if rec is not None else
                         run_sequence(models, f, eid, fusion, smooth_s, rate, time_ticks=eid == eids[0]))
             steps.append(outs[-1]["step_s"])
         for fu, sm in variants:
