@@ -94,17 +94,12 @@ reproduce-video: venv
 bench-video: venv
 	$(SURGKIT) bench video $(JIG_VIDEO)/Suturing_D001_capture1.avi --json-out data/bench_video.json --force
 
-## reproduce-gestures (docs/GESTURES.md): GRACE LOUO on real GRACE (users 1,3,6): the paper's LSTMs, the best LSTM
-## configuration, synthetic suturing, and the GRACE table (baselines, LSTM, MS-TCN and GRU online and offline); < 45 min
+## reproduce-gestures (docs/GESTURES.md): LOUO on real GRACE (users 1,3,6) and JIGSAWS Suturing (surgeons B-F): the
+## paper's LSTMs, the best LSTM configuration, synthetic suturing, and one table per data set (baselines, LSTM, MS-TCN
+## and GRU, online and offline); < 45 min. `--sets grace` or `--sets jigsaws` runs one half.
 .PHONY: reproduce-gestures
 reproduce-gestures: venv
-	$(PY) -m surgkit.systems.gestures.reproduce --sets grace --realdata $(REALDATA) --work data/reproduce_gestures --out data/reproduce_gestures.json
-
-## reproduce-gestures-jigsaws (docs/GESTURES.md): the JIGSAWS Suturing LOUO table over surgeons B-F (baselines, the
-## windowed LSTM, MS-TCN and GRU online and offline); < 45 min. The two tables together take about 60 min of the two cores.
-.PHONY: reproduce-gestures-jigsaws
-reproduce-gestures-jigsaws: venv
-	$(PY) -m surgkit.systems.gestures.reproduce --sets jigsaws --realdata $(REALDATA) --work data/reproduce_gestures_jigsaws --out data/reproduce_gestures_jigsaws.json
+	$(PY) -m surgkit.systems.gestures.reproduce --realdata $(REALDATA) --work data/reproduce_gestures --out data/reproduce_gestures.json
 
 ## reproduce-closed-loop (docs/SIM.md): static/autocamera/scan/dense/gru(/grace) in headless MuJoCo on
 ## synthetic test episodes, the real GRACE trials and the real dVRK PSM2 bag; uses checkpoints/reproduce-camera; < 45 min

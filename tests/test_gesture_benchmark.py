@@ -48,3 +48,21 @@ def test_jobs_cover_every_model_mode_and_data_set_once_costliest_first():
     assert len(set(got)) == len(got) == 2 * 2 * len(B.SEQ_MODELS) + 2
     assert {(n, m, mode) for n in ("jigsaws", "grace") for m in B.SEQ_MODELS for mode in ("online", "offline")} == set(seq)
     assert got[0] == ("jigsaws", "gru", "offline") and got[-1][1] == "baselines"
+    costs = [B.JOB_CPU_S[j] for j in seq]
+    assert costs == sorted(costs, reverse=True)
+
+
+def test_a_data_set_recipe_is_used_where_it_exists():
+    assert B.row_recipe("gru", "online", "jigsaws") == "gru_jigsaws_online"
+    assert B.row_recipe("gru", "offline", "jigsaws") == "gru_jigsaws_offline"
+    assert B.row_recipe("gru", "online", "grace") == "gru_online"
+    assert B.row_recipe("mstcn", "offline", "jigsaws") == "mstcn_offline"
+    from surgkit.core.config import recipe_path, resolve
+    from surgkit.systems.gestures import seqtrain as Q
+
+    for mode in ("online", "offline"):
+        base, own = ({k: v for k, v in resolve({"train": Q.SeqTrainConfig, "model": Q.SeqModelRecipe},
+                                               config=recipe_path(f"gestures/{n}.toml"), sets=[]).items()}
+                     for n in (f"gru_{mode}", f"gru_jigsaws_{mode}"))
+        assert own["model"] == base["model"]  # the same network: only the training budget differs
+        assert own["train"]["epochs"] == 40 and own["train"]["lr_schedule"] == "cosine"

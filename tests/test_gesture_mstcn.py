@@ -227,3 +227,16 @@ def test_bootstrap_resamples_score_as_the_pooled_trials_do():
     for n, k in enumerate(R.BOOT_KEYS):
         np.testing.assert_allclose(got[k], [ref.confidence_interval.low[n], ref.confidence_interval.high[n]],
                                    rtol=1e-12)
+
+
+def test_cosine_schedule_is_a_function_of_the_epoch():
+    from surgkit.core.errors import SurgkitError
+    from surgkit.systems.gestures import seqtrain as Q
+
+    tc = Q.SeqTrainConfig(epochs=10, lr=2e-3, lr_schedule="cosine")
+    lrs = [Q.epoch_lr(tc, e) for e in range(10)]
+    assert lrs[0] == 2e-3 and abs(lrs[5] - 1e-3) < 1e-15 and all(a > b for a, b in zip(lrs, lrs[1:]))
+    assert lrs[-1] > 0
+    assert Q.epoch_lr(Q.SeqTrainConfig(epochs=10, lr=2e-3), 7) == 2e-3
+    with pytest.raises(SurgkitError, match="lr_schedule"):
+        Q.epoch_lr(Q.SeqTrainConfig(lr_schedule="step"), 0)

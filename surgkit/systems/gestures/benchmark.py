@@ -86,9 +86,25 @@ def eval_row(ev: dict, key: str, extra: dict | None = None) -> dict:
     return row
 
 
+def row_recipe(model: str, mode: str, data_set: str | None = None) -> str:
+    """The recipe name of a benchmark row: ``<model>_<data_set>_<mode>`` where that file exists
+    (a data set's own budget), else the model's default ``<model>_<mode>``."""
+    from surgkit.core.config import recipe_path
+    from surgkit.core.errors import SurgkitError
+
+    if data_set:
+        try:
+            recipe_path(f"gestures/{model}_{data_set}_{mode}.toml")
+            return f"{model}_{data_set}_{mode}"
+        except SurgkitError:
+            pass
+    return f"{model}_{mode}"
+
+
 def seq_rows(data: Path, work: Path, model: str, *, seed: int, key: str, sets: Sequence[str] = (),
-             modes: Sequence[str] = ("online", "offline")) -> dict[str, dict]:
-    """Train and score one sequence model LOUO, causal (row ``model``) and offline (``model_offline``)."""
+             modes: Sequence[str] = ("online", "offline"), data_set: str | None = None) -> dict[str, dict]:
+    """Train and score one sequence model LOUO, causal (row ``model``) and offline (``model_offline``),
+    with :func:`row_recipe`'s recipes."""
     from surgkit.core.config import recipe_path, resolve
     from surgkit.core.jsonio import write_json
     from surgkit.systems.gestures import seqtrain as Q
@@ -96,7 +112,7 @@ def seq_rows(data: Path, work: Path, model: str, *, seed: int, key: str, sets: S
     from surgkit.systems.gestures.train import train
 
     out = {}
-    for name, cfg in [(model if m == "online" else f"{model}_offline", f"{model}_{m}") for m in modes]:
+    for name, cfg in [(model if m == "online" else f"{model}_offline", row_recipe(model, m, data_set)) for m in modes]:
         rec = resolve({"train": Q.SeqTrainConfig, "model": Q.SeqModelRecipe},
                       config=recipe_path(f"gestures/{cfg}.toml"), sets=list(sets))
         t0 = time.time()
@@ -159,10 +175,19 @@ def ingest_sets(jroot: Path | None, grace_csvs: Sequence[Path], work: Path) -> d
     return out
 
 
+# CPU seconds of each job on one core of the shared machine (training and scoring, LOUO; measured),
+# so that a pool of two workers takes the costliest first and both end at about the same time
+JOB_CPU_S = {("jigsaws", "gru", "offline"): 650, ("jigsaws", "mstcn", "offline"): 630,
+             ("jigsaws", "mstcn", "online"): 630, ("grace", "gru", "offline"): 480,
+             ("jigsaws", "gru", "online"): 440, ("grace", "gru", "online"): 330,
+             ("grace", "mstcn", "offline"): 230, ("grace", "mstcn", "online"): 220}
+
+
 def jobs(names: Sequence[str]) -> list[tuple[str, str, str]]:
-    """(data set, model, mode) of every benchmark job, the costliest first (GRU, then MS-TCN, offline
-    before online, JIGSAWS before GRACE), so that a pool of workers ends at about the same time."""
-    out = [(n, m, mode) for m in reversed(SEQ_MODELS) for mode in ("offline", "online") for n in names]
+    """(data set, model, mode) of every benchmark job, the costliest first (:data:`JOB_CPU_S`), the
+    baselines last."""
+    out = [(n, m, mode) for m in SEQ_MODELS for mode in ("offline", "online") for n in names]
+    out.sort(key=lambda j: -JOB_CPU_S.get(j, 0))
     return out + [(n, "baselines", "online") for n in names]
 
 
@@ -179,7 +204,7 @@ def sequence_job(name: str, data: Path, model: str, work: Path, seed: int, epoch
     if model == "baselines":
         rows = frame_baselines(data, key)
     else:
-        rows = seq_rows(data, work / name, model, seed=seed, key=key,
+        rows = seq_rows(data, work / name, model, seed=seed, key=key, data_set=name,
                         sets=[f"train.epochs={epochs}"] if epochs is not None else [],
                         modes=("online", "offline") if mode is None else (mode,))
     return {"rows": rows, "wall_s": round(time.time() - t0, 1)}

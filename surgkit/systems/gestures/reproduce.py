@@ -174,6 +174,28 @@ def baselines(data: Path, seed: int = 0) -> dict:
     return out
 
 
+PUBLISHED = {
+    "jigsaws": "Published (kinematics only, Suturing LOUO over 8 surgeons, training on 7): accuracy about "
+               "0.80-0.89 (MS-TCN family, MS-TCRNet; a transformer 0.893, arXiv 2212.01683). Bars here: "
+               "offline accuracy >= 0.80 with edit and F1@10 >= 0.80, online accuracy >= 0.75.",
+    "grace": "Paper (seed 001, 10 users): macro F1 0.84, accuracy 0.84 (fused). Bars here: right arm worst "
+             "fold >= 0.90 with the mean >= 0.923; left arm >= 0.97 on every fold.",
+}
+
+
+def source_digest(paths: Sequence[Path], root: Path) -> str:
+    """sha256 over the recordings' names (relative to ``root``) and contents: the data a run read,
+    independent of when it was ingested (an ingested file stores its creation time)."""
+    import hashlib
+
+    from surgkit.models.checkpoint import file_digest
+
+    h = hashlib.sha256()
+    for p in paths:
+        h.update(f"{p.relative_to(root).as_posix()}\0{file_digest(p)}\n".encode())
+    return h.hexdigest()
+
+
 def _tables(res: dict) -> None:
     """The benchmark tables (one row per model) into ``res`` and onto stdout."""
     from surgkit.systems.gestures import benchmark as B
@@ -192,7 +214,7 @@ def _tables(res: dict) -> None:
             rows[lstm_name] = {"online": True, "mean_std": lstm["mean_std"], "tick_ms": res[step]["timing"]["step_ms_mean"],
                                "worst_fold": {"fold": lstm["worst_fold"]["fold"], "accuracy": lstm["worst_fold"]["accuracy"]}}
         rows.update({k: got["rows"][k] for m in B.SEQ_MODELS for k in (m, f"{m}_offline") if k in got["rows"]})
-        res[f"{name}_table"] = B.table(title, rows)
+        res[f"{name}_table"] = B.table(title, rows) + "\n\n" + PUBLISHED[name]
         print(res[f"{name}_table"] + "\n", flush=True)
 
 
@@ -241,6 +263,7 @@ def main(argv: list[str] | None = None) -> int:
 
     jroot = a.realdata / "jigsaws" / "Suturing"
     jobs: dict = {}
+    inputs: dict[str, str] = {}  # the recordings the steps read, for the provenance
     if not a.quick:
         # the sequence-model and baseline rows (the longest steps) train in two processes of their own
         # beside the rest, longest first, so the three processes share the two cores to the end
@@ -266,6 +289,7 @@ def main(argv: list[str] | None = None) -> int:
         from surgkit.data.readers.grace import ingest_grace
 
         ingest_grace(sorted(grace_dir.glob("user*_*.csv")), gfile, force=True)
+        inputs["grace"] = source_digest(sorted(grace_dir.glob("user*_*.csv")), grace_dir)
         timed("grace_recipe_w5", lambda: _train_eval(gfile, a.work / "grace_w5", recipe_name="grace", sets=budget,
                                                        seed=a.seed, variants=VARIANTS,
                                                        json_out=a.work / "grace_w5_eval.json"))
@@ -314,6 +338,8 @@ def main(argv: list[str] | None = None) -> int:
 
             jfile = a.work / "jigsaws_suturing.h5"
             ingest_jigsaws(jroot, jfile, force=True, labelled_only=True)
+            inputs["jigsaws_suturing"] = source_digest(sorted(p for p in jroot.rglob("*") if p.is_file()
+                                                              and p.parts[len(jroot.parts)] != "video"), jroot)
             out = {"recipe": "configs/gestures/jigsaws_suturing.toml"}
             out.update(_train_eval(jfile, a.work / "jigsaws_w5", recipe_name="jigsaws_suturing", sets=budget,
                                    seed=a.seed, variants=[("max_conf", 0.0), ("max_conf", 0.33), ("max_conf", 1.0)],
@@ -327,12 +353,16 @@ def main(argv: list[str] | None = None) -> int:
 
         sfile = a.work / "synth_suturing.h5"
         write(sfile, users=4, trials=2, seed=a.seed, stitches=5, force=True)
+        inputs["synthetic"] = f"surgkit synth suturing: users 4, trials 2, stitches 5, seed {a.seed}"
         return _train_eval(sfile, a.work / "synth_w5", recipe_name="synth_suturing", sets=budget, seed=a.seed,
                            variants=[("max_conf", 0.0), ("joint", 0.0), ("joint", 0.33)],
                            json_out=a.work / "synth_eval.json")
 
     if "grace" in sets:
         timed("synthetic", synth)
+    from surgkit.models.checkpoint import git_commit
+
+    res["provenance"] = {"commit": git_commit(), "seed": a.seed, "data_sha256": inputs}
     if jobs:
         bench: dict[str, Any] = {}
         for (name, model, mode), job in jobs.items():
@@ -349,6 +379,9 @@ def main(argv: list[str] | None = None) -> int:
         pool.shutdown()
         _tables(res)
     save()
+    prov = res["provenance"]
+    print(f"commit {prov['commit']}, seed {prov['seed']}; data sha256: "
+          + "; ".join(f"{k} {v[:16] if ' ' not in v else v}" for k, v in prov["data_sha256"].items()), flush=True)
     _log(f"done in {res['total_s']} s -> {a.out}")
     return 0
 

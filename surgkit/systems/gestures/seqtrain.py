@@ -19,6 +19,7 @@ LSTMs label one 5-frame window at a time. The recipe (:class:`SeqTrainConfig`,
 """
 from __future__ import annotations
 
+import math
 import time
 from dataclasses import asdict, dataclass, fields
 from pathlib import Path
@@ -40,7 +41,10 @@ class SeqTrainConfig:
     """Optimisation of a sequence model.
 
     :param epochs: passes over the training trials (fixed: the final weights are kept).
-    :param lr: Adam learning rate.
+    :param lr: Adam learning rate (the peak, with ``lr_schedule`` ``cosine``).
+    :param lr_schedule: ``constant``, or ``cosine``: epoch e trains at
+        ``lr * (1 + cos(pi * e / epochs)) / 2``, a function of the epoch alone, so ``--resume`` needs
+        no scheduler state.
     :param weight_decay: Adam L2 weight decay.
     :param smooth_weight: lambda of the smoothing loss (MS-TCN: 0.15).
     :param smooth_clip: tau, where the smoothing loss is truncated (MS-TCN: 4).
@@ -58,6 +62,7 @@ class SeqTrainConfig:
 
     epochs: int = 60
     lr: float = 1e-3
+    lr_schedule: str = "constant"
     weight_decay: float = 1e-4
     smooth_weight: float = 0.15
     smooth_clip: float = 4.0
@@ -67,6 +72,16 @@ class SeqTrainConfig:
     padded: bool = False
     threads: int = 1
     device: str = "cpu"
+
+
+def epoch_lr(tc: SeqTrainConfig, epoch: int) -> float:
+    """The learning rate of 0-based ``epoch`` (see :attr:`SeqTrainConfig.lr_schedule`)."""
+    if tc.lr_schedule == "constant":
+        return tc.lr
+    if tc.lr_schedule == "cosine":
+        return tc.lr * 0.5 * (1.0 + math.cos(math.pi * epoch / max(tc.epochs, 1)))
+    raise SurgkitError(f"unknown lr_schedule {tc.lr_schedule!r}; choose constant or cosine",
+                       field="train.lr_schedule")
 
 
 @dataclass
@@ -264,6 +279,7 @@ def train_seq_model(data: Path, eids: Sequence[str], out_dir: Path, *, model: st
     cfg = mod.Config(n_features=len(keep), n_classes=len(names), causal=not recipe.offline, **arch)
     torch.manual_seed(seed)
     net = mod.Model(cfg).to(device)
+    epoch_lr(tc, 0)  # an unknown schedule fails before any training
     opt = torch.optim.Adam(net.parameters(), lr=tc.lr, weight_decay=tc.weight_decay)
     sync = D.GradientSync(net, opt)
     if world.main:
@@ -297,6 +313,9 @@ def train_seq_model(data: Path, eids: Sequence[str], out_dir: Path, *, model: st
         while epoch < tc.epochs:
             t0 = time.perf_counter()
             net.train()
+            lr = epoch_lr(tc, epoch)
+            for g in opt.param_groups:
+                g["lr"] = lr
             rng = np.random.default_rng([seed, epoch])
             order = rng.permutation(len(xs))
             phases = rng.integers(ds, size=len(xs))
@@ -337,7 +356,7 @@ def train_seq_model(data: Path, eids: Sequence[str], out_dir: Path, *, model: st
             dt = time.perf_counter() - t0
             train_s += dt
             epoch += 1
-            row = {"epoch": epoch, "train_loss": tot / len(xs), "lr": tc.lr, "seconds": dt}
+            row = {"epoch": epoch, "train_loss": tot / len(xs), "lr": lr, "seconds": dt}
             history.append(row)
             progress.epoch(E.format_epoch(epoch, tc.epochs, {"train_loss": row["train_loss"]}))
             if world.main:
