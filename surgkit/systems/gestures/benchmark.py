@@ -175,12 +175,12 @@ def ingest_sets(jroot: Path | None, grace_csvs: Sequence[Path], work: Path) -> d
     return out
 
 
-# CPU seconds of each job on one core of the shared machine (training and scoring, LOUO; measured),
-# so that a pool of two workers takes the costliest first and both end at about the same time
-JOB_CPU_S = {("jigsaws", "gru", "offline"): 650, ("jigsaws", "mstcn", "offline"): 630,
-             ("jigsaws", "mstcn", "online"): 630, ("grace", "gru", "offline"): 480,
-             ("jigsaws", "gru", "online"): 440, ("grace", "gru", "online"): 330,
-             ("grace", "mstcn", "offline"): 230, ("grace", "mstcn", "online"): 220}
+# seconds of each job in the last full reproduction (the JIGSAWS jobs beside the main process's
+# LSTMs), so that a pool of two workers takes the costliest first and both end at about the same time
+JOB_CPU_S = {("jigsaws", "gru", "offline"): 1230, ("jigsaws", "mstcn", "offline"): 1090,
+             ("jigsaws", "mstcn", "online"): 780, ("jigsaws", "gru", "online"): 520,
+             ("grace", "gru", "offline"): 410, ("grace", "gru", "online"): 240,
+             ("grace", "mstcn", "online"): 160, ("grace", "mstcn", "offline"): 130}
 
 
 def jobs(names: Sequence[str]) -> list[tuple[str, str, str]]:
@@ -204,7 +204,10 @@ def sequence_job(name: str, data: Path, model: str, work: Path, seed: int, epoch
     if model == "baselines":
         rows = frame_baselines(data, key)
     else:
+        # a per-arm data set trains only the arm its table reports (GRACE: the right; the left arm's
+        # >= 0.97 is the LSTMs'), at half the CPU of both arms
+        sets = [f"model.arm={key}"] if key in ("left", "right") else []
         rows = seq_rows(data, work / name, model, seed=seed, key=key, data_set=name,
-                        sets=[f"train.epochs={epochs}"] if epochs is not None else [],
+                        sets=sets + ([f"train.epochs={epochs}"] if epochs is not None else []),
                         modes=("online", "offline") if mode is None else (mode,))
     return {"rows": rows, "wall_s": round(time.time() - t0, 1)}
