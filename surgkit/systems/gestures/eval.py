@@ -249,9 +249,10 @@ def evaluate(checkpoint: str | Path, data: str | Path, split: str | None = None,
             if {"left", "right"} <= set(models):
                 tr["fused"] = fused_truth(tr["left"], tr["right"])
             truths.append(tr)
-            outs.append(run_windows(rec, f, eid, fusion, smooth_s, rate,
-                                                    ticks=TICKS if eid == eids[0] else 0) if rec is not None else
-                        run_sequence(models, f, eid, fusion, smooth_s, rate, time_ticks=eid == eids[0]))
+            first_trial = eid == eids[0]  # the fold's first trial is also run tick by tick, and timed
+            outs.append(run_windows(rec, f, eid, fusion, smooth_s, rate, ticks=TICKS if first_trial else 0)
+                        if rec is not None else
+                        run_sequence(models, f, eid, fusion, smooth_s, rate, time_ticks=first_trial))
             steps.append(outs[-1]["step_s"])
         for fu, sm in variants:
             vname = f"{fu}+ema{sm:g}s"
