@@ -240,3 +240,10 @@ def test_cosine_schedule_is_a_function_of_the_epoch():
     assert Q.epoch_lr(Q.SeqTrainConfig(epochs=10, lr=2e-3), 7) == 2e-3
     with pytest.raises(SurgkitError, match="lr_schedule"):
         Q.epoch_lr(Q.SeqTrainConfig(lr_schedule="step"), 0)
+
+
+def test_an_unknown_lr_schedule_is_a_one_line_error_before_anything_is_written(synth, tmp_path):
+    code, o, err = run_cli("train", "gesture", "--model", "gru", "--data", synth, "--out", tmp_path / "r",
+                           "--set", "train.lr_schedule=step")
+    assert code == 2 and "lr_schedule" in err and len(err.strip().splitlines()) == 1
+    assert not (tmp_path / "r").exists()

@@ -26,7 +26,8 @@ import numpy as np
 OVERLAPS = (0.10, 0.25, 0.50)
 
 
-def _valid(y_true: np.ndarray, y_pred: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+def labelled(y_true: np.ndarray, y_pred: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """The frames every metric scores: those whose ground truth is labelled (code >= 0)."""
     y_true = np.asarray(y_true).reshape(-1)
     y_pred = np.asarray(y_pred).reshape(-1)
     if y_true.shape != y_pred.shape:
@@ -36,13 +37,13 @@ def _valid(y_true: np.ndarray, y_pred: np.ndarray) -> tuple[np.ndarray, np.ndarr
 
 
 def accuracy(y_true: Sequence[int], y_pred: Sequence[int]) -> float:
-    t, p = _valid(np.asarray(y_true), np.asarray(y_pred))
+    t, p = labelled(np.asarray(y_true), np.asarray(y_pred))
     return float(np.mean(t == p)) if len(t) else float("nan")
 
 
 def confusion(y_true: Sequence[int], y_pred: Sequence[int], n_classes: int) -> np.ndarray:
     """(C, C) counts, rows = true class, columns = predicted class."""
-    t, p = _valid(np.asarray(y_true), np.asarray(y_pred))
+    t, p = labelled(np.asarray(y_true), np.asarray(y_pred))
     m = np.zeros((n_classes, n_classes), dtype=np.int64)
     ok = (p >= 0) & (p < n_classes)
     np.add.at(m, (t[ok], p[ok]), 1)
@@ -58,7 +59,7 @@ def normalised_confusion(y_true: Sequence[int], y_pred: Sequence[int], n_classes
 
 def per_class_f1(y_true: Sequence[int], y_pred: Sequence[int], labels: Sequence[int]) -> np.ndarray:
     """F1 = 2TP / (2TP + FP + FN) per class (seed 001 eq. 3); 0 when a class has no TP, FP or FN."""
-    t, p = _valid(np.asarray(y_true), np.asarray(y_pred))
+    t, p = labelled(np.asarray(y_true), np.asarray(y_pred))
     out = []
     for c in labels:
         tp = np.sum((t == c) & (p == c))
@@ -76,7 +77,7 @@ def macro_f1(y_true: Sequence[int], y_pred: Sequence[int], labels: Sequence[int]
     predictions (scikit-learn's default), so a class nobody predicted and nobody
     performed does not drag the mean down.
     """
-    t, p = _valid(np.asarray(y_true), np.asarray(y_pred))
+    t, p = labelled(np.asarray(y_true), np.asarray(y_pred))
     if labels is None:
         labels = np.unique(np.concatenate([t, p]))
     if len(labels) == 0:
@@ -109,7 +110,7 @@ def _levenshtein(a: Sequence[int], b: Sequence[int]) -> int:
 
 def edit_score(y_true: Sequence[int], y_pred: Sequence[int]) -> float:
     """MS-TCN edit score of one trial, in [0, 1]."""
-    t, p = _valid(np.asarray(y_true), np.asarray(y_pred))
+    t, p = labelled(np.asarray(y_true), np.asarray(y_pred))
     st = [s[0] for s in segments(t)]
     sp = [s[0] for s in segments(p)]
     m = max(len(st), len(sp))
@@ -118,7 +119,7 @@ def edit_score(y_true: Sequence[int], y_pred: Sequence[int]) -> float:
 
 def f1_counts(y_true: Sequence[int], y_pred: Sequence[int], overlap: float) -> tuple[int, int, int]:
     """(TP, FP, FN) of predicted segments at IoU threshold ``overlap`` for one trial."""
-    t, p = _valid(np.asarray(y_true), np.asarray(y_pred))
+    t, p = labelled(np.asarray(y_true), np.asarray(y_pred))
     gt = segments(t)
     pr = segments(p)
     used = np.zeros(len(gt), dtype=bool)
@@ -165,7 +166,7 @@ def segmental_scores(trials: Sequence[tuple[np.ndarray, np.ndarray]],
 
 def frame_scores(y_true: np.ndarray, y_pred: np.ndarray, n_classes: int) -> dict:
     """accuracy, macro F1, n and the normalised confusion of pooled frames."""
-    t, p = _valid(y_true, y_pred)
+    t, p = labelled(y_true, y_pred)
     return {
         "macro_f1": macro_f1(t, p),
         "accuracy": accuracy(t, p),

@@ -175,12 +175,12 @@ def ingest_sets(jroot: Path | None, grace_csvs: Sequence[Path], work: Path) -> d
     return out
 
 
-# seconds of each job in the last full reproduction (the JIGSAWS jobs beside the main process's
-# LSTMs), so that a pool of two workers takes the costliest first and both end at about the same time
-JOB_CPU_S = {("jigsaws", "gru", "offline"): 1230, ("jigsaws", "mstcn", "offline"): 1090,
-             ("jigsaws", "mstcn", "online"): 780, ("jigsaws", "gru", "online"): 520,
-             ("grace", "gru", "offline"): 410, ("grace", "gru", "online"): 240,
-             ("grace", "mstcn", "online"): 160, ("grace", "mstcn", "offline"): 130}
+# wall seconds of each job in the last full reproduction (the first ~20 min beside the main
+# process's LSTMs), so that a pool of two workers takes the costliest first and both end together
+JOB_CPU_S = {("jigsaws", "gru", "offline"): 1165, ("jigsaws", "mstcn", "offline"): 1024,
+             ("jigsaws", "mstcn", "online"): 742, ("jigsaws", "gru", "online"): 550,
+             ("grace", "gru", "offline"): 342, ("grace", "gru", "online"): 218,
+             ("grace", "mstcn", "offline"): 147, ("grace", "mstcn", "online"): 129}
 
 
 def jobs(names: Sequence[str]) -> list[tuple[str, str, str]]:

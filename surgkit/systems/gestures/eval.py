@@ -144,7 +144,8 @@ def run_windows(rec: GestureRecognizer, f, eid: str, fusion: str, smooth_s: floa
     stepped live, timed, and must give the same raw outputs."""
     from surgkit.systems.gestures import features as G
 
-    raw = {k: window_probs(m, G.episode_streams(f, eid, m.spec), eid) for k, m in rec.models.items()}
+    streams = G.episode_streams(f, eid, next(iter(rec.models.values())).spec)  # the same for every model
+    raw = {k: window_probs(m, streams, eid) for k, m in rec.models.items()}
     _, fused = post_process(raw, fusion, smooth_s, rate)
     step_s = np.zeros(0)
     if ticks:

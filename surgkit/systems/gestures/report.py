@@ -27,8 +27,7 @@ def trial_counts(trials: Sequence[tuple[np.ndarray, np.ndarray]]) -> tuple[np.nd
     edit score. Every pooled score of a set of trials is a function of the sums of their rows (and
     the mean of their edits), so a resample costs a sum instead of a re-scoring.
     """
-    # unlabelled frames (truth < 0) are dropped, as by every metric of surgkit.metrics.classification
-    pairs = [(np.ravel(t)[np.ravel(t) >= 0], np.ravel(p)[np.ravel(t) >= 0]) for t, p in trials]
+    pairs = [C.labelled(t, p) for t, p in trials]
     labels = np.unique(np.concatenate([np.concatenate([t, p]) for t, p in pairs]))
     rows, edits = [], []
     for (t, p), (rt, rp) in zip(pairs, trials):

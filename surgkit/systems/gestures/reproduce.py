@@ -339,7 +339,7 @@ def main(argv: list[str] | None = None) -> int:
             jfile = a.work / "jigsaws_suturing.h5"
             ingest_jigsaws(jroot, jfile, force=True, labelled_only=True)
             inputs["jigsaws_suturing"] = source_digest(sorted(p for p in jroot.rglob("*") if p.is_file()
-                                                              and p.parts[len(jroot.parts)] != "video"), jroot)
+                                                              and p.relative_to(jroot).parts[0] != "video"), jroot)
             out = {"recipe": "configs/gestures/jigsaws_suturing.toml"}
             out.update(_train_eval(jfile, a.work / "jigsaws_w5", recipe_name="jigsaws_suturing", sets=budget,
                                    seed=a.seed, variants=[("max_conf", 0.0), ("max_conf", 0.33), ("max_conf", 1.0)],

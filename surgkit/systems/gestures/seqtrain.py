@@ -73,6 +73,9 @@ class SeqTrainConfig:
     threads: int = 1
     device: str = "cpu"
 
+    def __post_init__(self) -> None:
+        epoch_lr(self, 0)  # an unknown schedule fails when the recipe is read, before any training
+
 
 def epoch_lr(tc: SeqTrainConfig, epoch: int) -> float:
     """The learning rate of 0-based ``epoch`` (see :attr:`SeqTrainConfig.lr_schedule`)."""
@@ -279,7 +282,6 @@ def train_seq_model(data: Path, eids: Sequence[str], out_dir: Path, *, model: st
     cfg = mod.Config(n_features=len(keep), n_classes=len(names), causal=not recipe.offline, **arch)
     torch.manual_seed(seed)
     net = mod.Model(cfg).to(device)
-    epoch_lr(tc, 0)  # an unknown schedule fails before any training
     opt = torch.optim.Adam(net.parameters(), lr=tc.lr, weight_decay=tc.weight_decay)
     sync = D.GradientSync(net, opt)
     if world.main:
