@@ -159,16 +159,18 @@ reproduce-camera: venv
 		$(CAM_CONFIGS)/bars.toml $(CAM_RUNS)
 
 ## reproduce-conveyor (docs/DETECTION.md, sim conveyor): seed 004's closed loop, 100 objects per task
-## (sort, stack, pack) with the reproduction's detector, report JSON, mp4 and still per task; ~10-20 min
+## (sort, stack, pack) with the reproduction's detector, report JSON, mp4 and still per task; ~6 min
+## (CONVEYOR_JOBS tasks at a time: wall time per pick is only comparable at 1)
 .PHONY: reproduce-conveyor
 CONVEYOR_CKPT ?= checkpoints/reproduce-detection/detector
 CONVEYOR_OBJECTS ?= 100
 CONVEYOR_OUT ?= data/conveyor/sim
+CONVEYOR_JOBS ?= 1
 reproduce-conveyor: venv
 	mkdir -p $(dir $(CONVEYOR_OUT))
-	for t in sort stack pack; do nice -n 10 $(SURGKIT) sim conveyor --checkpoint $(CONVEYOR_CKPT) --task $$t \
-	    --objects $(CONVEYOR_OBJECTS) --seed 0 --json-out $(CONVEYOR_OUT)_$$t.json --video $(CONVEYOR_OUT)_$$t.mp4 \
-	    --still $(CONVEYOR_OUT)_$$t.png --force || exit 1; done
+	printf '%s\n' sort stack pack | xargs -P $(CONVEYOR_JOBS) -I{} nice -n 10 $(SURGKIT) sim conveyor \
+	    --checkpoint $(CONVEYOR_CKPT) --task {} --objects $(CONVEYOR_OBJECTS) --seed 0 --json-out $(CONVEYOR_OUT)_{}.json \
+	    --video $(CONVEYOR_OUT)_{}.mp4 --still $(CONVEYOR_OUT)_{}.png --force
 
 ## reproduce-drilling (docs/DRILLING.md): seed 003's Table II in closed loop: 110 + 10 demonstrations, HECO and the
 ## VAE (fixed steps), HECO fine-tuned on 10, heco/vae/clc/expert on 60 seeded test shells at seeds 0 and 1, fine-tuned
@@ -182,40 +184,44 @@ reproduce-drilling: venv
 
 ## reproduce-detection (docs/DETECTION.md): seed 004: the conveyor set (1,659 images) and a seed-1 set that no
 ## model trains on, the Faster R-CNN (fixed epochs), map on both, the camera calibration, the raccoon photos
-## against the mean-box baseline; JSON under data/, runs in checkpoints/reproduce-detection/{detector,raccoon}
+## against the mean-box baseline, the three closed-loop tasks; JSON under data/ (the report:
+## data/reproduce_detection.json), runs in checkpoints/reproduce-detection/{detector,raccoon}; ~30 min
 .PHONY: reproduce-detection
 DET_RUNS := checkpoints/reproduce-detection
 DET_CONFIGS := configs/detection
 RACCOON := $(REALDATA)/voc_raccoon
 reproduce-detection: venv
 	mkdir -p data $(DET_RUNS)
-	# the two sets side by side, one core each
+	date +%s > data/.reproduce_detection_t0
+	# the two sets side by side; the small set's core then takes the raccoon photos (split seed 1: under
+	# seed 0 the mean box alone scores 1.0), the mean-box baseline and the camera calibration
 	$(SURGKIT) synth conveyor -o data/conveyor.h5 --seed 0 --images 1659 --force > data/reproduce_detection_synth.json & a=$$!; \
-	$(SURGKIT) synth conveyor -o data/conveyor_seed1.h5 --seed 1 --images 300 --force > data/reproduce_detection_synth_seed1.json; \
+	{ $(SURGKIT) synth conveyor -o data/conveyor_seed1.h5 --seed 1 --images 300 --force > data/reproduce_detection_synth_seed1.json && \
+	  $(SURGKIT) ingest images $(RACCOON)/images --labels voc --ann $(RACCOON)/annotations -o data/raccoon.h5 --force && \
+	  $(SURGKIT) data split data/raccoon.h5 --by image --ratios 0.9,0.1 --seed 1 --force && \
+	  $(SURGKIT) bench mean-box --data data/raccoon.h5 -o data/reproduce_detection_raccoon_meanbox_dets.json --force && \
+	  $(SURGKIT) eval --metric map --predictions data/reproduce_detection_raccoon_meanbox_dets.json --data data/raccoon.h5 \
+	    --split test --json-out data/reproduce_detection_raccoon_meanbox.json --force > /dev/null && \
+	  $(SURGKIT) calibrate --json-out data/reproduce_detection_calibrate.json --force > /dev/null; }; \
 	b=$$?; wait $$a && exit $$b
-	# the raccoon set: 54 photos to train on, 6 held out (split seed 1: under seed 0 the mean box alone scores 1.0)
-	$(SURGKIT) ingest images $(RACCOON)/images --labels voc --ann $(RACCOON)/annotations -o data/raccoon.h5 --force
-	$(SURGKIT) data split data/raccoon.h5 --by image --ratios 0.9,0.1 --seed 1 --force
-	$(SURGKIT) bench mean-box --data data/raccoon.h5 -o data/reproduce_detection_raccoon_meanbox_dets.json --force
-	$(SURGKIT) eval --metric map --predictions data/reproduce_detection_raccoon_meanbox_dets.json --data data/raccoon.h5 \
-	    --split test --json-out data/reproduce_detection_raccoon_meanbox.json --force
-	# the detector trains on one core while the other calibrates the camera
-	$(SURGKIT) calibrate --json-out data/reproduce_detection_calibrate.json --force > /dev/null & c=$$!; \
+	# the detector trains alone on the machine, on both cores
 	$(SURGKIT) train detector --config $(DET_CONFIGS)/detector.toml --data data/conveyor.h5 --out $(DET_RUNS)/detector \
-	    --seed 0 --force > $(DET_RUNS)/detector.log 2>&1 || { tail -n 3 $(DET_RUNS)/detector.log; exit 1; }; wait $$c
-	# the raccoon model starts from the conveyor detector's weights while the detector is scored
+	    --seed 0 --set threads=2 --force > $(DET_RUNS)/detector.log 2>&1 || { tail -n 3 $(DET_RUNS)/detector.log; exit 1; }
+	# the raccoon model starts from the conveyor detector's weights (its RGB filters) while the detector is scored
+	# on its test split; the seed-1 set is scored alone, since its report holds the latency
 	$(SURGKIT) train detector --config $(DET_CONFIGS)/raccoon.toml --data data/raccoon.h5 --out $(DET_RUNS)/raccoon \
 	    --init-from $(DET_RUNS)/detector --seed 0 --force > $(DET_RUNS)/raccoon.log 2>&1 & r=$$!; \
 	$(SURGKIT) eval --metric map --checkpoint $(DET_RUNS)/detector --data data/conveyor.h5 --split test \
-	    --json-out data/reproduce_detection_map_test.json --force && \
-	$(SURGKIT) eval --metric map --checkpoint $(DET_RUNS)/detector --data data/conveyor_seed1.h5 \
-	    --json-out data/reproduce_detection_map_seed1.json --force; e=$$?; \
+	    --json-out data/reproduce_detection_map_test.json --force > /dev/null; e=$$?; \
 	wait $$r || { tail -n 3 $(DET_RUNS)/raccoon.log; exit 1; }; exit $$e
+	$(SURGKIT) eval --metric map --checkpoint $(DET_RUNS)/detector --data data/conveyor_seed1.h5 \
+	    --json-out data/reproduce_detection_map_seed1.json --force > /dev/null
 	$(SURGKIT) eval --metric map --checkpoint $(DET_RUNS)/raccoon --data data/raccoon.h5 --split test \
-	    --json-out data/reproduce_detection_raccoon.json --force
-	# sim conveyor: sort, stack and pack, 100 objects each, with this detector in the loop
+	    --json-out data/reproduce_detection_raccoon.json --force > /dev/null
+	# sim conveyor: sort, stack and pack, 100 objects each, with this detector in the loop, two at a time
 	$(MAKE) --no-print-directory reproduce-conveyor CONVEYOR_CKPT=$(DET_RUNS)/detector \
-	    CONVEYOR_OUT=data/reproduce_detection_sim
+	    CONVEYOR_OUT=data/reproduce_detection_sim CONVEYOR_JOBS=2
+	$(PY) -m surgkit.systems.detection.reproduce data data/.reproduce_detection_t0 data/reproduce_detection.json $(RACCOON)
 
 ## bench-reach-grid (docs/CRICOTHYROTOMY.md): seed 002 Table 1, the reach recipe at 2-4 hidden layers x 128-512
 ## units with actor and critic tied (9 runs of REACH_GRID_STEPS steps each), each scored on 1,000 unseen goals;

@@ -72,6 +72,21 @@ def test_model_is_torchvision_faster_rcnn_at_128px():
     assert out["boxes"].shape[1] == 4 and (out["boxes"] <= 128).all()
 
 
+def test_recipe_sets_the_roi_sampler():
+    import pytest
+
+    from surgkit.systems.detection.models.detector import Config, Model
+    from surgkit.systems.detection.train import ModelRecipe
+
+    kw = ModelRecipe(roi_batch=64, roi_positive_fraction=0.5, representation=256).to_config()
+    assert kw == {"roi_batch": 64, "roi_positive_fraction": 0.5, "representation": 256}
+    sampler = Model(Config(**kw)).roi_heads.fg_bg_sampler  # torchvision's own sampler gets the values
+    assert sampler.batch_size_per_image == 64 and sampler.positive_fraction == 0.5
+    assert Model(Config()).roi_heads.fg_bg_sampler.positive_fraction == 0.25  # unset: torchvision's default
+    with pytest.raises(ValueError, match="roi_positive_fraction"):
+        Config(roi_positive_fraction=1.5)
+
+
 def test_training_lowers_the_loss_and_resumes_exactly(tiny, tmp_path, monkeypatch):
     import torch
 
@@ -97,6 +112,31 @@ def test_training_lowers_the_loss_and_resumes_exactly(tiny, tmp_path, monkeypatc
     assert all(torch.allclose(wa[k].float(), wb[k].float(), atol=1e-5) for k in wa)
     code, _, err = run_cli("train", "detector", "--data", tiny, "--out", tmp_path / "a", "--epochs", "1")
     assert code == 2 and "--force" in err
+
+
+def test_rgbd_run_starts_an_rgb_one(tmp_path):
+    """--init-from an RGB-D run on images without depth: its RGB filters and normalisation carry over."""
+    import torch
+
+    from surgkit.core.errors import SurgkitError
+    from surgkit.models import checkpoint as ckpt
+    from surgkit.systems.detection.data import AugmentConfig
+    from surgkit.systems.detection.train import STEM, TrainConfig, train
+
+    rgbd = _tiny_file(tmp_path / "rgbd.h5", depth=True)
+    rgb = _tiny_file(tmp_path / "rgb.h5")
+    _train(rgbd, tmp_path / "d", epochs=1, depth=True)
+    src = ckpt.load(tmp_path / "d")
+    assert src["config"]["in_channels"] == 4 and src["state_dict"][STEM].shape[1] == 4
+    cfg = TrainConfig(epochs=1, batch_size=3, lr=0.0, warmup_steps=1, lr_final_frac=1.0, valid_fraction=0.0)
+    train(rgb, tmp_path / "r", cfg=cfg, augment=AugmentConfig(color=0.0), split="train", init_from=tmp_path / "d")
+    dst = ckpt.load(tmp_path / "r")
+    assert dst["config"]["in_channels"] == 3
+    assert dst["config"]["image_mean"] == src["config"]["image_mean"][:3]
+    assert dst["config"]["image_std"] == src["config"]["image_std"][:3]
+    assert torch.equal(dst["state_dict"][STEM], src["state_dict"][STEM][:, :3])  # lr 0: the weights as carried over
+    with pytest.raises(SurgkitError, match="3-channel run cannot start a 4-channel"):
+        train(rgbd, tmp_path / "x", cfg=TrainConfig(epochs=1, depth=True, valid_fraction=0.0), init_from=tmp_path / "r")
 
 
 def test_eval_checkpoint_is_scored_like_its_predictions_file(tiny, tmp_path):

@@ -19,7 +19,7 @@ import warnings
 from collections import OrderedDict
 from dataclasses import fields, is_dataclass
 from pathlib import Path, PurePath
-from typing import Any
+from typing import Any, Sequence
 
 from surgkit.core.errors import SurgkitError
 from surgkit.core.fileio import atomic_path
@@ -76,6 +76,15 @@ def legacy_digest(path: str | Path, limit: int = 1 << 24) -> str:
         h.update(f.read(limit))
     h.update(str(p.stat().st_size).encode())
     return h.hexdigest()[:16]
+
+
+def source_digest(paths: Sequence[Path], root: Path) -> str:
+    """sha256 over files' names (relative to ``root``) and contents: the recordings a run read,
+    independent of when they were ingested (an ingested file stores its creation time)."""
+    h = hashlib.sha256()
+    for p in paths:
+        h.update(f"{Path(p).relative_to(root).as_posix()}\0{file_digest(p)}\n".encode())
+    return h.hexdigest()
 
 
 def digest_matches(path: str | Path, stored: str | None) -> bool:

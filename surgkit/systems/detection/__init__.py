@@ -15,4 +15,6 @@ SYSTEM = System(
           "closed-loop sort/stack/pack",
     models={"detector": "surgkit.systems.detection.models.detector"},  # torchvision Faster R-CNN, 128 px
     cli="surgkit.systems.detection.cli",
+    demo=(("detection (seed 004): synth conveyor -> Faster R-CNN briefly -> mAP -> closed-loop sort (and oracle)",
+           "surgkit.systems.detection.demo:demo_step"),),
 )

@@ -28,6 +28,7 @@ from surgkit.core.errors import SurgkitError
 from surgkit.systems.detection.data import AugmentConfig
 
 MODEL = "detector"
+STEM = "backbone.stem.0.0.weight"  # the first convolution, the only layer whose shape depends on the channels
 
 
 @dataclass
@@ -50,7 +51,8 @@ class TrainConfig:
     :param grad_clip: clip the gradient norm to this (0: no clipping); steadies the first steps
         of a network trained from scratch.
     :param workers: DataLoader worker processes (0: decode in the training process).
-    :param threads: torch CPU threads (on a shared 2-core machine, 2 threads ran a step 10x slower than 1).
+    :param threads: torch CPU threads (1 when another job holds the other core; alone on a 2-core machine,
+        2 ran a step 1.45x faster than 1).
     :param max_minutes: a safety net, not a budget: when the next epoch would overrun this
         wall-clock limit the run stops, keeps its last checkpoint and fails (0: none).
     :param device: ``cpu`` or ``cuda``.
@@ -86,6 +88,8 @@ class ModelRecipe:
     :param min_size: resize target of the shorter side in px (0: default 128).
     :param max_size: cap of the longer side in px (0: default 128).
     :param rpn_post_nms_test: proposals kept at inference (0: default).
+    :param roi_batch: proposals sampled per image for the RoI head's loss (0: default).
+    :param roi_positive_fraction: most share of those that overlap an object (0: default 0.25).
     :param detections_per_img: most detections per image (0: default).
     """
 
@@ -97,6 +101,8 @@ class ModelRecipe:
     min_size: int = 0
     max_size: int = 0
     rpn_post_nms_test: int = 0
+    roi_batch: int = 0
+    roi_positive_fraction: float = 0.0
     detections_per_img: int = 0
 
     def to_config(self) -> dict:
@@ -113,8 +119,8 @@ class ModelRecipe:
                 out[name] = ints(getattr(self, name), name)
         if self.anchor_sizes:
             out["anchor_sizes"] = [ints(level, "anchor_sizes") for level in self.anchor_sizes.split("/")]
-        for name in ("fpn_channels", "representation", "min_size", "max_size", "rpn_post_nms_test",
-                     "detections_per_img"):
+        for name in ("fpn_channels", "representation", "min_size", "max_size", "rpn_post_nms_test", "roi_batch",
+                     "roi_positive_fraction", "detections_per_img"):
             if getattr(self, name):
                 out[name] = getattr(self, name)
         return out
@@ -136,6 +142,20 @@ def _holdout(items: list, frac: float, seed: int) -> tuple[list, list]:
     k = max(1, int(round(frac * len(items))))
     pick = set(rng.choice(len(items), size=k, replace=False).tolist())
     return [x for j, x in enumerate(items) if j not in pick], [x for j, x in enumerate(items) if j in pick]
+
+
+def _rgb_of(mc: dict, in_ch: int) -> dict:
+    """The model options that take an RGB-D run's architecture to ``in_ch`` = 3 channels (nothing else changes).
+
+    Pre-training with depth and fine-tuning on photographs without it keeps the RGB channels' normalisation;
+    the other way round (RGB to RGB-D) has no depth statistics to start from and is refused.
+    """
+    have = int(mc.get("in_channels", in_ch))
+    if have == in_ch:
+        return {}
+    if have == 4 and in_ch == 3:
+        return {"in_channels": 3, "image_mean": list(mc["image_mean"])[:3], "image_std": list(mc["image_std"])[:3]}
+    raise SurgkitError(f"--init-from a {have}-channel run cannot start a {in_ch}-channel one", field="depth")
 
 
 def config_from_saved(saved: dict, path: Path | None = None) -> TrainConfig:
@@ -223,6 +243,8 @@ def train(data: str | Path, out: str | Path, *, cfg: TrainConfig | None = None, 
         mc = {**init["config"], **mc}
     mc.update(num_classes=len(names), class_names=names)
     in_ch = 4 if cfg.depth else 3
+    if init is not None and "in_channels" not in (model_config or {}):
+        mc.update(_rgb_of(mc, in_ch))
     if int(mc.get("in_channels", in_ch)) != in_ch:
         raise SurgkitError(f"model.in_channels = {mc['in_channels']} but depth = {cfg.depth} gives {in_ch} channels",
                            field="in_channels")
@@ -240,6 +262,9 @@ def train(data: str | Path, out: str | Path, *, cfg: TrainConfig | None = None, 
         own = model.state_dict()
         # the box predictor's rows are per class: a set with other classes keeps only the layers that fit
         fit = {k: v for k, v in init["state_dict"].items() if k in own and own[k].shape == v.shape}
+        src = init["state_dict"].get(STEM)
+        if src is not None and STEM not in fit and src.shape[1] > own[STEM].shape[1]:
+            fit[STEM] = src[:, :own[STEM].shape[1]]  # RGB-D pre-training, RGB fine-tuning: the RGB filters carry over
         model.load_state_dict(fit, strict=False)
         log(f"init from {init.get('path')}: {len(fit)}/{len(own)} tensors")
     model.to(device)

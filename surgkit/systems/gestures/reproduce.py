@@ -36,6 +36,7 @@ import numpy as np
 from surgkit.data import streams as S
 from surgkit.data.format import open_file
 from surgkit.metrics import classification as C
+from surgkit.models.checkpoint import source_digest
 
 VARIANTS = [("max_conf", 0.0), ("joint", 0.0), ("max_conf", 0.33), ("joint", 0.2), ("joint", 0.33), ("joint", 0.5)]
 
@@ -181,19 +182,6 @@ PUBLISHED = {
     "grace": "Paper (seed 001, 10 users): macro F1 0.84, accuracy 0.84 (fused). Bars here: right arm worst "
              "fold >= 0.90 with the mean >= 0.923; left arm >= 0.97 on every fold.",
 }
-
-
-def source_digest(paths: Sequence[Path], root: Path) -> str:
-    """sha256 over the recordings' names (relative to ``root``) and contents: the data a run read,
-    independent of when it was ingested (an ingested file stores its creation time)."""
-    import hashlib
-
-    from surgkit.models.checkpoint import file_digest
-
-    h = hashlib.sha256()
-    for p in paths:
-        h.update(f"{p.relative_to(root).as_posix()}\0{file_digest(p)}\n".encode())
-    return h.hexdigest()
 
 
 def _tables(res: dict) -> None:

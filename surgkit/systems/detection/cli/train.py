@@ -20,7 +20,7 @@ def detector_cmd(
     lr: float = typer.Option(2e-3, "--lr", help="Peak AdamW learning rate (warm-up, then cosine decay)."),
     ema: float = typer.Option(0.0, "--ema", min=0.0, max=0.999999, help="Keep an exponential moving average of the weights with this decay per step; 0 = the raw weights."),
     depth: bool = typer.Option(False, "--depth", help="Feed depth (m) as a 4th input channel (the file needs depth maps)."),
-    threads: int = typer.Option(1, "--threads", help="torch CPU threads (1 is fastest on a busy 2-core machine)."),
+    threads: int = typer.Option(1, "--threads", help="torch CPU threads (1 is fastest when other jobs share the cores; 2 ran 1.45x faster alone on a 2-core machine)."),
     max_minutes: float = typer.Option(0.0, "--max-minutes", help="A safety net, not a budget (the budget is --epochs): if the next epoch would overrun this many minutes the run stops with its last checkpoint kept and fails with exit code 2; 0 = none."),
     device: str = typer.Option("cpu", "--device", help="Where the model and its batches live: cpu or cuda."),
     init_from: Optional[Path] = typer.Option(None, "--init-from", help="Start from this detector run's weights (e.g. pre-trained on the conveyor set); a new run (use --resume to continue one)."),

@@ -55,6 +55,8 @@ class Config:
     :param rpn_post_nms_test: as above, inference.
     :param rpn_batch: anchors sampled per image for the RPN loss.
     :param roi_batch: proposals sampled per image for the RoI head's loss.
+    :param roi_positive_fraction: at most this share of them overlap an object (torchvision's
+        ``box_positive_fraction``; its default 0.25 leaves a 2-6 object image with mostly background).
     :param score_thresh: detections scoring below this are dropped (mAP wants a low value).
     :param detections_per_img: most detections per image (COCO scores at most 100).
     """
@@ -79,6 +81,7 @@ class Config:
     rpn_post_nms_test: int = 50
     rpn_batch: int = 64
     roi_batch: int = 32
+    roi_positive_fraction: float = 0.25
     score_thresh: float = 0.01
     detections_per_img: int = 50
 
@@ -91,6 +94,8 @@ class Config:
             raise ValueError("widths needs 4 values (stem, strides 4, 8, 16) and blocks 3")
         if len(self.anchor_sizes) != 2:
             raise ValueError("anchor_sizes needs one list per pyramid level (strides 8 and 16)")
+        if not 0.0 < self.roi_positive_fraction <= 1.0:
+            raise ValueError(f"roi_positive_fraction must be in (0, 1], got {self.roi_positive_fraction}")
         if len(self.class_names) != self.num_classes:
             raise ValueError(f"class_names has {len(self.class_names)} names for {self.num_classes} classes")
 
@@ -153,6 +158,7 @@ def Model(cfg: Config) -> nn.Module:
         rpn_pre_nms_top_n_train=cfg.rpn_pre_nms_train, rpn_post_nms_top_n_train=cfg.rpn_post_nms_train,
         rpn_pre_nms_top_n_test=cfg.rpn_pre_nms_test, rpn_post_nms_top_n_test=cfg.rpn_post_nms_test,
         rpn_batch_size_per_image=cfg.rpn_batch, box_batch_size_per_image=cfg.roi_batch,
+        box_positive_fraction=cfg.roi_positive_fraction,
         box_score_thresh=cfg.score_thresh, box_detections_per_img=cfg.detections_per_img)
     return model
 

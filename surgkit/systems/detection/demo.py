@@ -1,0 +1,42 @@
+"""``make demo``'s seed-004 step: a small conveyor set, a detector trained briefly, its mAP, and the
+closed loop (sort) with that detector and with ground-truth boxes beside it (about two minutes).
+
+A detector trained for a few dozen steps rarely scores the 0.9 the loop asks for, so the oracle
+run shows what the loop does once the detector is good (docs/DETECTION.md has the full recipe).
+"""
+from __future__ import annotations
+
+from pathlib import Path
+
+DEMO_IMAGES = 96
+DEMO_EPOCHS = 4
+DEMO_OBJECTS = 4
+
+
+def demo_step(out: Path, ckpt: Path, seed: int) -> dict:
+    """synth conveyor (96 images) -> train detector (4 epochs, RGB-D) -> eval map -> sim conveyor sort."""
+    import torch._dynamo  # noqa: F401  (before the first EGL context: triton's import after one segfaults)
+
+    from surgkit.core.jsonio import write_json
+    from surgkit.metrics.image_eval import evaluate_map
+    from surgkit.systems.detection.closed_loop import simulate
+    from surgkit.systems.detection.data import AugmentConfig
+    from surgkit.systems.detection.synth import generate
+    from surgkit.systems.detection.train import TrainConfig, train
+
+    out, ckpt = Path(out), Path(ckpt)
+    data = out / "conveyor_demo.h5"
+    generate(data, n_images=DEMO_IMAGES, seed=seed, force=True)
+    run = ckpt / "detector"
+    cfg = TrainConfig(epochs=DEMO_EPOCHS, depth=True, valid_fraction=0.0, warmup_steps=10)
+    tr = train(data, run, cfg=cfg, augment=AugmentConfig(), model_config={"representation": 256,
+               "roi_positive_fraction": 0.5}, seed=seed, force=True)
+    sc = evaluate_map(run, data, split="test", json_out=out / "conveyor_map.json", force=True)
+    loops = {}
+    for name, source in (("detector", run), ("oracle", "oracle")):
+        r = simulate("sort", DEMO_OBJECTS, seed, source, still=out / f"conveyor_sort_{name}.png", force=True)
+        write_json(r, out / f"conveyor_sort_{name}.json")
+        loops[name] = {"pick_success": r["pick_success"], "sort_accuracy": r["sort_accuracy"], "n_objects": r["n_objects"]}
+    return {"data": str(data), "run": str(run), "steps": tr["steps"], "map50_test": round(sc["map50"], 3),
+            "map_test": round(sc["map"], 3), "accuracy_test": round(sc["accuracy"], 3), "n_images": sc["n_images"],
+            "sort_with_detector": loops["detector"], "sort_with_oracle": loops["oracle"]}
