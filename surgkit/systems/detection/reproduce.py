@@ -21,6 +21,7 @@ from typing import Any
 from surgkit.core.errors import SurgkitError
 
 TASKS = ("sort", "stack", "pack")
+DIGESTED = ("encoded", "depth", "boxes_xyxy_px", "boxes_frame", "boxes_class")  # what the seed fixes
 SEEDS = {"synth_train_set": 0, "synth_other_set": 1, "train": 0, "raccoon_split": 1, "raccoon_train": 0, "sim": 0}
 
 # figure, paper, bar, goal, how the measured value is printed
@@ -54,8 +55,7 @@ def h5_content_digest(path: str | Path) -> str:
                 g.visit(names.append)
                 for name in sorted(names):
                     ds = g[name]
-                    if not isinstance(ds, h5py.Dataset) or not name.split("/")[-1] in (
-                            "encoded", "depth", "boxes_xyxy_px", "boxes_frame", "boxes_class"):
+                    if not isinstance(ds, h5py.Dataset) or name.split("/")[-1] not in DIGESTED:
                         continue
                     h.update(f"{ep}/{name}\0".encode())
                     for item in ds[()] if ds.dtype.kind == "O" else [ds[()]]:

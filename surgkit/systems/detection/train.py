@@ -144,7 +144,7 @@ def _holdout(items: list, frac: float, seed: int) -> tuple[list, list]:
     return [x for j, x in enumerate(items) if j not in pick], [x for j, x in enumerate(items) if j in pick]
 
 
-def _rgb_of(mc: dict, in_ch: int) -> dict:
+def _rgb_of(mc: dict, in_ch: int, path: str | Path | None) -> dict:
     """The model options that take an RGB-D run's architecture to ``in_ch`` = 3 channels (nothing else changes).
 
     Pre-training with depth and fine-tuning on photographs without it keeps the RGB channels' normalisation;
@@ -155,7 +155,8 @@ def _rgb_of(mc: dict, in_ch: int) -> dict:
         return {}
     if have == 4 and in_ch == 3:
         return {"in_channels": 3, "image_mean": list(mc["image_mean"])[:3], "image_std": list(mc["image_std"])[:3]}
-    raise SurgkitError(f"--init-from a {have}-channel run cannot start a {in_ch}-channel one", field="depth")
+    raise SurgkitError(f"--init-from a {have}-channel run cannot start a {in_ch}-channel one", path=path,
+                       field="in_channels")
 
 
 def config_from_saved(saved: dict, path: Path | None = None) -> TrainConfig:
@@ -244,7 +245,7 @@ def train(data: str | Path, out: str | Path, *, cfg: TrainConfig | None = None, 
     mc.update(num_classes=len(names), class_names=names)
     in_ch = 4 if cfg.depth else 3
     if init is not None and "in_channels" not in (model_config or {}):
-        mc.update(_rgb_of(mc, in_ch))
+        mc.update(_rgb_of(mc, in_ch, init.get("path")))
     if int(mc.get("in_channels", in_ch)) != in_ch:
         raise SurgkitError(f"model.in_channels = {mc['in_channels']} but depth = {cfg.depth} gives {in_ch} channels",
                            field="in_channels")
