@@ -88,7 +88,8 @@ def load_bars(path: str | Path) -> list[Bar]:
     return bars
 
 
-def _lookup(report: Mapping[str, Any], dotted: str) -> tuple[bool, Any]:
+def lookup(report: Mapping[str, Any], dotted: str) -> tuple[bool, Any]:
+    """``(found, value)`` of the dotted key ``dotted`` (``latency_ms.total_cpu_ms``) in a report."""
     node: Any = report
     for part in dotted.split("."):
         if not isinstance(node, Mapping) or part not in node:
@@ -110,7 +111,7 @@ def check_bars(bars: list[Bar], reports: Mapping[str, Mapping[str, Any]], *,
         if b.report not in reports:
             raise SurgkitError(f"no report {b.report!r}; the reports are {', '.join(reports)}", path=manifest,
                                field=f"bar {b.name}")
-        found, v = _lookup(reports[b.report], b.score)
+        found, v = lookup(reports[b.report], b.score)
         if not found:
             raise SurgkitError(f"report {b.report!r} has no score {b.score!r}", path=manifest, field=f"bar {b.name}")
         if v is not None and (isinstance(v, bool) or not isinstance(v, (int, float))):

@@ -14,23 +14,27 @@ DEMO_OBJECTS = 4
 
 
 def demo_step(out: Path, ckpt: Path, seed: int) -> dict:
-    """synth conveyor (96 images) -> train detector (4 epochs, RGB-D) -> eval map -> sim conveyor sort."""
+    """synth conveyor (96 images) -> train detector (the recipe, 4 epochs) -> eval map -> sim conveyor sort."""
     import torch._dynamo  # noqa: F401  (before the first EGL context: triton's import after one segfaults)
 
+    from surgkit.core.config import recipe_path, resolve
     from surgkit.core.jsonio import write_json
     from surgkit.metrics.image_eval import evaluate_map
     from surgkit.systems.detection.closed_loop import simulate
     from surgkit.systems.detection.data import AugmentConfig
     from surgkit.systems.detection.synth import generate
-    from surgkit.systems.detection.train import TrainConfig, train
+    from surgkit.systems.detection.train import ModelRecipe, TrainConfig, train
 
     out, ckpt = Path(out), Path(ckpt)
     data = out / "conveyor_demo.h5"
     generate(data, n_images=DEMO_IMAGES, seed=seed, force=True)
     run = ckpt / "detector"
-    cfg = TrainConfig(epochs=DEMO_EPOCHS, depth=True, valid_fraction=0.0, warmup_steps=10)
-    tr = train(data, run, cfg=cfg, augment=AugmentConfig(), model_config={"representation": 256,
-               "roi_positive_fraction": 0.5}, seed=seed, force=True)
+    # the recipe's model and augmentation, with a demo's budget
+    rec = resolve({"train": TrainConfig, "augment": AugmentConfig, "model": ModelRecipe},
+                  config=recipe_path("detection/detector.toml"),
+                  sets=[f"epochs={DEMO_EPOCHS}", "valid_fraction=0", "warmup_steps=10"])
+    tr = train(data, run, cfg=TrainConfig(**rec["train"]), augment=AugmentConfig(**rec["augment"]),
+               model_config=ModelRecipe(**rec["model"]).to_config(), seed=seed, force=True)
     sc = evaluate_map(run, data, split="test", json_out=out / "conveyor_map.json", force=True)
     loops = {}
     for name, source in (("detector", run), ("oracle", "oracle")):

@@ -16,7 +16,6 @@ import json
 import sys
 import time
 from pathlib import Path
-from typing import Any
 
 from surgkit.core.errors import SurgkitError
 
@@ -65,21 +64,13 @@ def h5_content_digest(path: str | Path) -> str:
     return h.hexdigest()
 
 
-def _get(report: dict, dotted: str) -> Any:
-    node: Any = report
-    for part in dotted.split("."):
-        node = node.get(part) if isinstance(node, dict) else None
-    return node
-
-
 def closed_loop(sims: dict[str, dict]) -> dict:
     """The three tasks pooled: pick success and sort accuracy over every object, the worst task's median
     localisation and placement errors."""
     n = sum(s["n_objects"] for s in sims.values())
     picked = sum(round(s["pick_success"] * s["n_objects"]) for s in sims.values())
-    placed = {t: s.get("n_placed") for t, s in sims.items()}
-    sorted_ok = sum(round((s["sort_accuracy"] or 0.0) * (s.get("n_placed") or 0)) for s in sims.values())
-    n_placed = sum(v or 0 for v in placed.values())
+    n_placed = sum(s["n_placed"] for s in sims.values())
+    sorted_ok = sum(round((s["sort_accuracy"] or 0.0) * s["n_placed"]) for s in sims.values())
     return {
         "n_objects": n, "picked": picked, "pick_success": picked / n if n else None,
         "n_placed": n_placed, "sorted_right": sorted_ok, "sort_accuracy": sorted_ok / n_placed if n_placed else None,
@@ -95,7 +86,7 @@ def summary(data_dir: str | Path = "data", t0_file: str | Path | None = None,
             out: str | Path = "data/reproduce_detection.json", raccoon_dir: str | Path | None = None,
             bars: str | Path | None = None) -> dict:
     """Collect the target's JSONs into one report, check its bars and print the table."""
-    from surgkit.core.bars import check_bars, load_bars
+    from surgkit.core.bars import check_bars, load_bars, lookup
     from surgkit.core.config import recipe_path
     from surgkit.core.fileio import write_text_atomic
     from surgkit.models.checkpoint import git_commit, source_digest
@@ -124,7 +115,7 @@ def summary(data_dir: str | Path = "data", t0_file: str | Path | None = None,
             "latency_ms")
     rep = {
         "bars_met": met,
-        "table": [{"figure": f, "paper": p, "bar": b, "goal": g, "measured": _get(reports, key)}
+        "table": [{"figure": f, "paper": p, "bar": b, "goal": g, "measured": lookup(reports, key)[1]}
                   for f, key, p, b, g, _ in ROWS],
         "map_seed1": {k: reports["map_seed1"].get(k) for k in keep},
         "map_test": {k: reports["map_test"].get(k) for k in keep},
