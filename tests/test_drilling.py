@@ -146,6 +146,8 @@ def test_outcomes():
     assert run_episode(cfg, shell, _Plunge()).outcome == "breakthrough"
     assert run_episode(cfg, shell, _Hover()).outcome == "incomplete_window"
     assert run_episode(cfg, shell, _Circle()).outcome == "time_out"
+    stalled = run_episode(replace(DrillConfig(), stall_s=5.0), shell, _Hover())  # hovering: nothing removed
+    assert stalled.outcome == "incomplete_window" and stalled.time_s == pytest.approx(5.0)
     rec = run_episode(DrillConfig(), shell, ExpertPolicy(seed=0))
     assert rec.outcome == "success" and 100 < rec.time_s < 240
     assert rec.info["max_penetration_m"] < DrillConfig().membrane_limit_m

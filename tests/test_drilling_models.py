@@ -165,6 +165,73 @@ def test_finetune_starts_from_the_run(demo, tmp_path):
     assert pf["extra"]["init_from"] == str(base)
 
 
+def test_freeze_encoder_keeps_the_encoder_and_resumes_exactly(demo, tmp_path):
+    """From ``freeze_encoder_at`` on the encoder is not trained; resuming across the freeze is exact."""
+    from surgkit.models import checkpoint
+
+    noise = ["--set", "train.action_noise_m=1e-4"]
+    one = _train("heco", demo, tmp_path / "one", 1, *noise)
+    frozen = _train("heco", demo, tmp_path / "fz", 4, "--set", "train.freeze_encoder_at=2", *noise)
+    s1, s4 = checkpoint.load(one)["state_dict"], checkpoint.load(frozen)["state_dict"]
+    for k in s1:
+        if k.startswith(("encoder.", "decoder.", "head_q.")):
+            assert torch.equal(s1[k], s4[k]), k  # only step 1 trained them
+    assert not torch.equal(s1["lstm.weight_ih_l0"], s4["lstm.weight_ih_l0"])
+    part = _train("heco", demo, tmp_path / "part", 3, "--set", "train.freeze_encoder_at=2", *noise)
+    code, _, se = run_cli("train", "heco", "--data", demo, "--out", part, "--seed", "3", "--steps", "4", "--resume",
+                          *TINY, "--set", "train.freeze_encoder_at=2", *noise)
+    assert code == 0, se
+    sp = checkpoint.load(part)["state_dict"]
+    for k in s4:
+        assert torch.equal(s4[k], sp[k]), k
+
+
+def test_step_scale_is_robust_to_the_approach():
+    """The vertical step scale is the helix's, not the sd that the three approach steps set."""
+    from types import SimpleNamespace
+
+    from surgkit.systems.drilling.train import _norm
+
+    rng = np.random.default_rng(0)
+    z = np.concatenate([1e-3 - np.arange(1, 4) * 3.3e-4, 1e-5 - 1.5e-6 * np.arange(300)])
+    a = np.stack([np.zeros_like(z), np.zeros_like(z), z + rng.normal(0, 2e-6, len(z))], 1)
+    n = _norm(SimpleNamespace(actions=[a], burr=[np.array([[0.0, 0.0, 1e-3]])]))
+    dz = np.diff(np.concatenate([[1e-3], a[:, 2]]))
+    assert dz.std() > 2e-5  # the sd is the approach's
+    assert 1.5e-6 < n["d_std"][2] < 6e-6  # the robust scale is the helix's: sqrt(2) x 2 um
+
+
+def test_action_noise_is_seeded_and_correlated_at_the_stated_scales():
+    from surgkit.systems.drilling.train import action_noise
+
+    a = action_noise(np.random.default_rng(1), (64, 400), 2e-4, 1e-5, 10.0)
+    b = action_noise(np.random.default_rng(1), (64, 400), 2e-4, 1e-5, 10.0)
+    assert a.shape == (64, 400, 3) and np.array_equal(a, b)
+    assert np.all(action_noise(np.random.default_rng(1), (4, 50), 2e-4, 0.0, 10.0)[..., 2] == 0.0)
+    sd = a[..., :2].std(axis=(1, 2))
+    assert sd.max() < 2e-4 * 1.3 and sd.min() < 0.5e-4  # per sequence a share of sd_xy
+    ratio = a[..., 2].std(axis=1) / a[..., 0].std(axis=1)
+    assert np.median(ratio) == pytest.approx(1e-5 / 2e-4, rel=0.3)  # the same share in z
+    x = a[..., 0] / np.maximum(a[..., 0].std(axis=1, keepdims=True), 1e-12)
+    lag1 = np.mean(x[:, 1:] * x[:, :-1]) / np.mean(x * x)
+    assert lag1 == pytest.approx(math.exp(-1 / 10.0), abs=0.05)
+
+
+def test_huber_action_loss_is_the_squared_error_near_zero_and_linear_far():
+    from surgkit.systems.drilling.models import heco
+
+    m = heco.Model(heco.Config(z_dim=3, hidden=4, period=2, filters=2))
+    for p in m.head_p.parameters():
+        torch.nn.init.zeros_(p)  # head_p = 0: L_a is a function of the target step alone
+    z = torch.zeros(1, 4, 3)
+    a_prev = torch.zeros(1, 4, 3)
+    mask = torch.ones(1, 4, dtype=torch.bool)
+    for step, want_mse, want_huber in ((0.5, 0.25, 0.25), (10.0, 100.0, 2 * (10.0 - 0.5))):
+        acts = torch.full((1, 4, 3), step)  # d_std = 1: the step in sds
+        assert m.sequence_losses(z, a_prev, acts, mask, None)["l_a"].item() == pytest.approx(want_mse)
+        assert m.sequence_losses(z, a_prev, acts, mask, None, huber=1.0)["l_a"].item() == pytest.approx(want_huber)
+
+
 # -- the policies ----------------------------------------------------------------------------
 
 def test_heco_policy_streams_what_training_computes_on_the_sequence(demo, tmp_path):

@@ -78,6 +78,32 @@ def legacy_digest(path: str | Path, limit: int = 1 << 24) -> str:
     return h.hexdigest()[:16]
 
 
+def content_digest(path: str | Path, names: Sequence[str]) -> str:
+    """sha256 of the datasets called ``names`` in every episode of a surgkit file, in sorted order:
+    what a seed fixes (images, streams, boxes), not the file's creation time, which its bytes hold."""
+    import h5py
+    import numpy as np
+
+    wanted = set(names)
+    h = hashlib.sha256()
+    try:
+        with h5py.File(path, "r") as f:
+            for ep in sorted(f["episodes"]):
+                g = f["episodes"][ep]
+                inside: list[str] = []
+                g.visit(inside.append)
+                for name in sorted(inside):
+                    ds = g[name]
+                    if not isinstance(ds, h5py.Dataset) or name.split("/")[-1] not in wanted:
+                        continue
+                    h.update(f"{ep}/{name}\0".encode())
+                    for item in ds[()] if ds.dtype.kind == "O" else [ds[()]]:
+                        h.update(np.ascontiguousarray(item).tobytes())
+    except (OSError, KeyError) as e:
+        raise SurgkitError(f"cannot digest the file ({e})", path=path) from None
+    return h.hexdigest()
+
+
 def source_digest(paths: Sequence[Path], root: Path) -> str:
     """sha256 over files' names (relative to ``root``) and contents: the recordings a run read,
     independent of when they were ingested (an ingested file stores its creation time)."""

@@ -39,29 +39,10 @@ ROWS = [
 
 
 def h5_content_digest(path: str | Path) -> str:
-    """sha256 of a surgkit file's images, depth maps and boxes (not of its creation time)."""
-    import hashlib
+    """sha256 of a conveyor file's images, depth maps and boxes (not of its creation time)."""
+    from surgkit.models.checkpoint import content_digest
 
-    import h5py
-    import numpy as np
-
-    h = hashlib.sha256()
-    try:
-        with h5py.File(path, "r") as f:
-            for ep in sorted(f["episodes"]):
-                g = f["episodes"][ep]
-                names: list[str] = []
-                g.visit(names.append)
-                for name in sorted(names):
-                    ds = g[name]
-                    if not isinstance(ds, h5py.Dataset) or name.split("/")[-1] not in DIGESTED:
-                        continue
-                    h.update(f"{ep}/{name}\0".encode())
-                    for item in ds[()] if ds.dtype.kind == "O" else [ds[()]]:
-                        h.update(np.ascontiguousarray(item).tobytes())
-    except (OSError, KeyError) as e:
-        raise SurgkitError(f"cannot digest the file ({e})", path=path) from None
-    return h.hexdigest()
+    return content_digest(path, DIGESTED)
 
 
 def closed_loop(sims: dict[str, dict]) -> dict:

@@ -15,4 +15,6 @@ SYSTEM = System(
     metrics={"jerk": "surgkit.systems.drilling.evaluate:evaluate_jerk",
              "latent-tsne": "surgkit.systems.drilling.evaluate:evaluate_tsne"},
     cli="surgkit.systems.drilling.cli",
+    demo=(("drilling (seed 003): synth drilling -> HECO briefly -> jerk -> closed loop (expert, CLC, HECO)",
+           "surgkit.systems.drilling.demo:demo_step"),),
 )

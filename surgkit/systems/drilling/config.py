@@ -60,6 +60,9 @@ class DrillConfig:
     :param time_limit_s: a run not finished by then is a time-out.
     :param idle_s: at the time limit, a burr that removed nothing in the last ``idle_s`` stopped
         cutting (incomplete window) rather than ran out of time (time-out).
+    :param stall_s: a burr that has removed nothing for this long (since its last cut, or since the
+        start) has stopped cutting: the run ends there as an incomplete window, without waiting
+        for the time limit (0: never).
     :param image_px: side-camera image size (64 x 64 x 3, §III-C).
     :param camera_fovy_deg, camera_distance_m, camera_elevation_deg: the side camera.
     :param camera_shift_m, camera_tilt_deg: sd of the per-shell camera-pose shift.
@@ -82,6 +85,7 @@ class DrillConfig:
     servo_hz: float = 15.0
     time_limit_s: float = 240.0
     idle_s: float = 10.0
+    stall_s: float = 30.0
     image_px: int = 64
     camera_fovy_deg: float = 9.0
     camera_distance_m: float = 0.045

@@ -72,6 +72,7 @@ class ExpertPolicy:
     """
 
     name = "expert"
+    needs_image = False  # it reads the privileged shell parameters; demonstrations render anyway
 
     def __init__(self, cfg: DrillConfig | None = None, ecfg: ExpertConfig | None = None, *, seed: int = 0,
                  noise: bool = True):

@@ -11,8 +11,9 @@ Each tick ``i`` (``dt`` = 1 / control_hz, time ``t_i = i dt``):
 4. the run ends with the outcome (docs/DRILLING.md, "Success"): ``success`` as soon as the
    window is free; ``breakthrough`` as soon as the shell cracks or the membrane is
    penetrated beyond its limit; ``incomplete_window`` when the policy finishes (``None``)
-   before the window is free, or at the time limit when the burr removed nothing in the last
-   ``idle_s``; ``time_out`` at the time limit otherwise.
+   before the window is free, as soon as the burr has removed nothing for ``stall_s`` (it
+   stopped cutting), or at the time limit when it removed nothing in the last ``idle_s``;
+   ``time_out`` at the time limit otherwise.
 
 A demonstration's row ``i`` holds ``x_i``, ``b_i`` and ``a_i``: the image seen, where the
 burr was, and the action taken.
@@ -115,6 +116,8 @@ def _run(sim: DrillSim, policy: Any, keep_images: bool, on_tick, sim_hook) -> Ru
     outcome, cause, t_end = "time_out", None, cfg.time_limit_s
     t0 = time.perf_counter()
     force = 0.0
+    stall_ticks = int(round(cfg.stall_s * cfg.control_hz))
+    last_cut = -1  # tick of the last removal
     for i in range(n_max):
         img = sim.image() if needs_image else None
         obs = observation(sim, i, img, force)
@@ -136,6 +139,10 @@ def _run(sim: DrillSim, policy: Any, keep_images: bool, on_tick, sim_hook) -> Ru
             break
         if sm.window_free():
             outcome, t_end = "success", (i + 1) * cfg.dt_s
+            break
+        last_cut = i if removed > 0 else last_cut
+        if stall_ticks and i - last_cut >= stall_ticks:
+            outcome, t_end = "incomplete_window", (i + 1) * cfg.dt_s
             break
     else:
         recent = np.asarray(rows["v"][-idle_ticks:])

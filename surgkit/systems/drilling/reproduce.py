@@ -9,9 +9,12 @@ Steps (each a library call of the commands in docs/DRILLING.md, fixed budgets in
    shells, at two seeds; the fine-tuned HECO (and the pre-trained one, and the expert) on the
    fine-tuning shell;
 4. the t-SNE plots of the latent space (Fig. 8) for HECO and the VAE;
-5. the bars of the issue, checked on the numbers, in one JSON.
+5. the bars of the issue, checked on the numbers, in one JSON with the provenance (the commit, every
+   seed, a sha256 of each demonstration file's images and streams), and Table II printed beside
+   the paper's.
 
-Runs of the closed loop go to ``--jobs`` worker processes (one controller and seed each).
+HECO and the VAE train side by side in two processes; runs of the closed loop go to ``--jobs``
+worker processes (one controller and seed each).
 """
 from __future__ import annotations
 
@@ -23,6 +26,9 @@ from pathlib import Path
 from typing import Any
 
 CONTROLLERS = ("heco", "vae", "clc", "expert")
+PAPER = {"heco": "91.7 %, 107 s, 4", "vae": "16.7 %, 133 s, 19", "clc": "33 %, 91 s, 9",
+         "expert": "100 %, 148 s, 7 (manual)", "heco_finetuned": '"satisfactory"'}
+DIGESTED = ("encoded", "action_m", "burr_m")  # what a demonstration file's seed fixes
 
 
 def _sim(job: dict[str, Any]) -> dict[str, Any]:
@@ -48,6 +54,49 @@ def _train(model: str, recipe: Path, data: Path, out: Path, seed: int, init_from
     rec = resolve(tables, config=recipe, flags={}, sets=[])
     return train(model, data, out, cfg=TrainConfig(**rec["train"]), model_config=rec["model"], seed=seed,
                  init_from=init_from, force=True, log=print)
+
+
+def _train_job(job: dict[str, Any]) -> dict:
+    t = time.perf_counter()
+    r = _train(job["model"], Path(job["recipe"]), Path(job["data"]), Path(job["out"]), job["seed"],
+               init_from=None if job.get("init_from") is None else Path(job["init_from"]))
+    r["wall_s_total"] = time.perf_counter() - t
+    return r
+
+
+def _sim_jobs(work: Path, runs: dict[str, Path], seeds: list[int], shells: int) -> dict[str, list[dict]]:
+    """Every closed-loop job, grouped by the trained model it needs (``none``, ``vae``, ``heco``,
+    ``heco_finetuned``): Table II per seed, and the fine-tuning shell."""
+    after: dict[str, list[dict]] = {"none": [], "vae": [], "heco": [], "heco_finetuned": []}
+    for seed in seeds:
+        for c in CONTROLLERS:
+            after[c if c in runs else "none"].append(
+                {"controller": c, "seed": seed, "shells": shells, "shell": "eggshell",
+                 "checkpoint": str(runs[c]) if c in runs else None, "json": work / f"table2_{c}_seed{seed}.json",
+                 "record": work / f"runs_{c}_seed{seed}.h5" if seed == seeds[0] else None})
+    for name, c, need in (("heco_finetuned", "heco", "heco_finetuned"), ("heco_pretrained", "heco", "heco"),
+                          ("expert", "expert", "none")):
+        after[need].append({"controller": c, "seed": seeds[0], "shells": shells, "shell": "finetune",
+                            "checkpoint": str(runs[need]) if need in runs else None,
+                            "json": work / f"finetune_{name}_seed{seeds[0]}.json", "label": name})
+    return after
+
+
+def table(rows: dict[str, dict]) -> str:
+    """Table II as measured, one line per controller, shell and seed, beside the paper's."""
+    head = f"{'controller':<16}{'shell':<10}{'seed':>5}{'n':>5}  {'success (Wilson 95 %)':<24}{'time s':>8}" \
+           f"{'jerk':>7}  {'failures b/i/t':<15}paper (success, time, jerk)"
+    lines = [head, "-" * len(head)]
+    for r in rows.values():
+        lo, hi = r["success_ci95"]
+        f = r["failures"]
+        t = "-" if r["time_s"] is None else f"{r['time_s']:.1f}"
+        j = "-" if r["jerk_score"] is None else f"{r['jerk_score']:.2f}"
+        lines.append(f"{r['controller']:<16}{r['shell_kind']:<10}{r['seed']:>5}{r['n']:>5}  "
+                     f"{r['success']:>6.1%} ({lo:.1%}-{hi:.1%}){'':<4}{t:>8}{j:>7}  "
+                     f"{f['breakthrough']}/{f['incomplete_window']}/{f['time_out']:<11}"
+                     f"{PAPER.get(r['controller'], '') if r['shell_kind'] == 'eggshell' or 'finetuned' in r['controller'] else ''}")
+    return "\n".join(lines)
 
 
 def _bars(rows: dict[str, dict]) -> dict[str, Any]:
@@ -99,35 +148,37 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
         timings["demos_s"] = time.perf_counter() - t
     ck = a.checkpoints
     runs = {"heco": ck / "heco", "vae": ck / "vae", "heco_finetuned": ck / "heco_finetuned"}
-    if not a.skip_train:
-        t = time.perf_counter()
-        summary["train_heco"] = _train("heco", a.configs / "heco.toml", pre, runs["heco"], 0)
-        timings["train_heco_s"] = time.perf_counter() - t
-        t = time.perf_counter()
-        summary["train_vae"] = _train("vae", a.configs / "vae.toml", pre, runs["vae"], 0)
-        timings["train_vae_s"] = time.perf_counter() - t
-        t = time.perf_counter()
-        summary["train_heco_finetuned"] = _train("heco", a.configs / "heco_finetune.toml", ft,
-                                                 runs["heco_finetuned"], 0, init_from=runs["heco"])
-        timings["train_finetune_s"] = time.perf_counter() - t
     seeds = [int(s) for s in a.seeds.split(",")]
-    jobs = []
-    for seed in seeds:
-        for c in CONTROLLERS:
-            jobs.append({"controller": c, "seed": seed, "shells": a.shells, "shell": "eggshell",
-                         "checkpoint": str(runs[c]) if c in runs else None,
-                         "json": a.work / f"table2_{c}_seed{seed}.json",
-                         "record": a.work / f"runs_{c}_seed{seed}.h5" if seed == seeds[0] else None})
-    for name, c in (("heco_finetuned", "heco"), ("heco_pretrained", "heco"), ("expert", "expert")):
-        jobs.append({"controller": c, "seed": seeds[0], "shells": a.shells, "shell": "finetune",
-                     "checkpoint": str(runs["heco_finetuned" if name == "heco_finetuned" else "heco"]) if c == "heco" else None,
-                     "json": a.work / f"finetune_{name}_seed{seeds[0]}.json", "label": name})
+    after = _sim_jobs(a.work, runs, seeds, a.shells)
+    train_jobs = {m: {"model": m, "recipe": str(a.configs / f"{m}.toml"), "data": str(pre), "out": str(runs[m]),
+                      "seed": 0} for m in ("heco", "vae")}
+    train_jobs["heco_finetuned"] = {"model": "heco", "recipe": str(a.configs / "heco_finetune.toml"), "data": str(ft),
+                                    "out": str(runs["heco_finetuned"]), "seed": 0, "init_from": str(runs["heco"])}
     t = time.perf_counter()
-    with ProcessPoolExecutor(max_workers=max(1, a.jobs)) as ex:
-        results = list(ex.map(_sim, jobs))
-    timings["sims_s"] = time.perf_counter() - t
+    sims: list = []
+    # Two processes, one thread each. Work is queued as soon as what it needs exists: the two
+    # trainings first, the sims that need no model beside them, then the fine-tune (the longest
+    # chain) ahead of the sims of the models it waits for.
+    with ProcessPoolExecutor(max_workers=max(2, a.jobs)) as ex:
+        pending = {} if a.skip_train else {m: ex.submit(_train_job, train_jobs[m]) for m in ("heco", "vae")}
+        sims += [(job, ex.submit(_sim, job)) for job in after["none"]]
+
+        def done(m: str) -> None:
+            if m in pending:
+                summary[f"train_{m}"] = pending[m].result()
+                timings[f"train_{m}_done_s"] = time.perf_counter() - t
+
+        done("vae")
+        done("heco")
+        if not a.skip_train:
+            pending["heco_finetuned"] = ex.submit(_train_job, train_jobs["heco_finetuned"])
+        sims += [(job, ex.submit(_sim, job)) for job in after["heco"] + after["vae"]]
+        done("heco_finetuned")
+        sims += [(job, ex.submit(_sim, job)) for job in after["heco_finetuned"]]
+        results = [(job, f.result()) for job, f in sims]
+    timings["train_and_sims_s"] = time.perf_counter() - t
     rows = {}
-    for job, r in zip(jobs, results):
+    for job, r in results:
         label = job.get("label", job["controller"])
         r["controller"] = label
         rows[f"{job['shell']}/{label}/seed{job['seed']}"] = r
@@ -136,11 +187,16 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
     summary["tsne"] = {m: evaluate_tsne(checkpoint=runs[m], data=pre, episodes=[f"demo_{k:03d}" for k in range(8)],
                                         plot=a.work / f"tsne_{m}.png", seed=0) for m in ("heco", "vae")}
     summary["bars"] = _bars(rows)
+    from surgkit.models.checkpoint import content_digest, git_commit
+
+    summary["provenance"] = {"commit": git_commit(), "seeds": {"demos_pre": 0, "demos_ft": 0, "train": 0,
+                                                              "test_shells": seeds},
+                             "data_sha256": {p.name: content_digest(p, DIGESTED) for p in (pre, ft)}}
     timings["total_s"] = time.perf_counter() - t0
     summary["timings"] = timings
     write_json(summary, a.out, force=True)
-    print(json.dumps({"table2": {k: {f: v[f] for f in ("success", "success_ci95", "time_s", "jerk_score", "failures")}
-                                 for k, v in rows.items()}, "bars": summary["bars"], "timings": timings}, indent=1))
+    print(table(rows))
+    print(json.dumps({"bars": summary["bars"], "timings": timings, "provenance": summary["provenance"]}, indent=1))
     return summary
 
 

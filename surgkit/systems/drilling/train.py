@@ -45,6 +45,17 @@ class TrainConfig:
     :param image_every: HECO: every this many steps is an image step (L_z, the a^q part of L_a and
         L_x through freshly encoded frames); the steps between train the LSTM and a^p on the cached
         latents alone, at about a tenth of the cost.  The VAE has image steps only.
+    :param freeze_encoder_at: HECO: from this step on (0: never) the encoder and decoder are frozen:
+        every frame is encoded afresh into the cache once, and the remaining steps train the LSTM
+        and a^p on latents that are exactly the final encoder's (no image steps).
+    :param huber: HECO: L_a as a Huber loss of this width in step sds (0: the squared error).
+    :param action_noise_m: HECO: the largest sd of a lateral offset added to a_{t-1} (the LSTM's
+        input and the base of the step) while the target a_t is kept, so the heads learn to steer
+        a drifted burr back onto the demonstrated path; per sequence the sd is a share f in
+        U[0, 1] of it, and the offset an AR(1) process of ``noise_ticks`` correlation.
+    :param action_noise_z_m: the same in depth (the same f): the heads learn to come back to the
+        demonstrated depth instead of only integrating their own steps.
+    :param noise_ticks: correlation time of that offset, ticks.
     :param log_every: steps per line of ``loss.csv``.
     :param save_every: steps between checkpoints of the running state (0: only at the end).
     :param threads: torch CPU threads.
@@ -58,6 +69,11 @@ class TrainConfig:
     seq_batch: int = 8
     image_batch: int = 32
     image_every: int = 1
+    freeze_encoder_at: int = 0
+    huber: float = 1.0
+    action_noise_m: float = 0.0
+    action_noise_z_m: float = 0.0
+    noise_ticks: float = 10.0
     log_every: int = 50
     save_every: int = 0
     threads: int = 1
@@ -66,11 +82,30 @@ class TrainConfig:
 
 
 def _norm(demos) -> dict[str, list[float]]:
+    """Action mean and sd, and the step scale: a robust sd (1.4826 x the median absolute deviation),
+    because the sd of the vertical steps is set by the approach's three 0.33 mm steps (34 um) and
+    not by the helix's (1.5 um mean, 3.6 um robust sd)."""
     a = np.concatenate(demos.actions)
     start = np.mean([b[0] for b in demos.burr], axis=0)
     d = np.concatenate([np.diff(np.vstack([start, x]), axis=0) for x in demos.actions])
+    mad = 1.4826 * np.median(np.abs(d - np.median(d, axis=0)), axis=0)
     return {"a_mean": a.mean(0).tolist(), "a_std": np.maximum(a.std(0), 1e-6).tolist(),
-            "d_std": np.maximum(d.std(0), 1e-7).tolist(), "a_start": start.tolist()}
+            "d_std": np.maximum(mad, 1e-7).tolist(), "a_start": start.tolist()}
+
+
+def action_noise(rng: np.random.Generator, shape: tuple[int, int], sd_xy: float, sd_z: float,
+                 tau_ticks: float) -> np.ndarray:
+    """(B, N, 3) offsets: per sequence an AR(1) path of correlation ``tau_ticks`` and sd
+    ``f * (sd_xy, sd_xy, sd_z)``, f drawn in U[0, 1] per sequence."""
+    B, N = shape
+    f = rng.uniform(0.0, 1.0, size=(B, 1, 1))
+    rho = float(np.exp(-1.0 / max(tau_ticks, 1e-6)))
+    xi = rng.normal(size=(N, B, 3)) * np.sqrt(1 - rho * rho)
+    e = np.empty((N, B, 3))
+    e[0] = rng.normal(size=(B, 3))
+    for t in range(1, N):
+        e[t] = rho * e[t - 1] + xi[t]
+    return e.transpose(1, 0, 2) * f * np.array([sd_xy, sd_xy, sd_z])
 
 
 class _Batches:
@@ -202,7 +237,7 @@ def train(model_name: str, data: str | Path, out: str | Path, *, cfg: TrainConfi
     history: list[dict] = []
     step0 = 0
     cache = None
-    if model_name == "heco" and prior is None:
+    if model_name == "heco" and prior is None and cfg.freeze_encoder_at != 1:  # else step 1 fills it
         cache = _encode_all(model, batches)
     if prior is not None:
         step0, history = restore_train_state(prior["train_state"], optimizer=opt, np_rng=rng, device=device,
@@ -233,12 +268,18 @@ def train(model_name: str, data: str | Path, out: str | Path, *, cfg: TrainConfi
     bar = Bar(cfg.steps - step0, f"train {model_name}")
     try:
         for step in range(step0 + 1, cfg.steps + 1):
+            if model_name == "heco" and step == cfg.freeze_encoder_at:
+                cache = _encode_all(model, batches)  # the final encoder's latents, every frame
+            frozen = model_name == "heco" and 0 < cfg.freeze_encoder_at <= step
             if model_name == "heco":
                 eps = rng.choice(len(lengths), size=min(cfg.seq_batch, len(lengths)), replace=False)
                 rows = distributed.shard(len(eps))  # this rank's sequences of the global batch
                 a_prev, acts, mask_t, idx, mask = batches.sequences(eps)
+                if cfg.action_noise_m > 0 or cfg.action_noise_z_m > 0:  # drawn for the global batch alike
+                    e = action_noise(rng, mask.shape, cfg.action_noise_m, cfg.action_noise_z_m, cfg.noise_ticks)
+                    a_prev = a_prev + torch.as_tensor(e, dtype=a_prev.dtype, device=device)
                 fresh = pick = None
-                if step % max(1, cfg.image_every) == 0:  # frames drawn over the global batch
+                if step % max(1, cfg.image_every) == 0 and not frozen:  # frames drawn over the global batch
                     bb, tt = np.nonzero(mask)
                     pick = rng.choice(len(bb), size=min(cfg.image_batch, len(bb)), replace=False)
                 local = np.full(len(eps), -1)
@@ -259,7 +300,7 @@ def train(model_name: str, data: str | Path, out: str | Path, *, cfg: TrainConfi
                         fresh = {"b": bt, "t": tt_, "mu": mu, "logvar": logvar, "x": to_input(imgs)}
                     with torch.no_grad():  # every rank's cache takes every rank's fresh means
                         _refresh_cache(cache, idx_all[bb[pick], tt[pick]], mine, mu)
-                losses = model.sequence_losses(z, a_prev, acts, mask_t, fresh)
+                losses = model.sequence_losses(z, a_prev, acts, mask_t, fresh, huber=cfg.huber)
                 sync.weight = len(rows)
             else:
                 flat = rng.choice(n_frames, size=min(cfg.image_batch, n_frames), replace=False)

@@ -123,7 +123,7 @@ class Model(nn.Module):
 
     # -- training
     def sequence_losses(self, z_in: torch.Tensor, a_prev_m: torch.Tensor, actions_m: torch.Tensor,
-                        mask: torch.Tensor, fresh: dict | None) -> dict[str, torch.Tensor]:
+                        mask: torch.Tensor, fresh: dict | None, huber: float = 0.0) -> dict[str, torch.Tensor]:
         """Eq. 8's three terms over sequences, and their sum ``loss``.
 
         :param z_in: (B, N, D) encoder means z^q of every tick (the trainer's cache of them, with the
@@ -133,13 +133,21 @@ class Model(nn.Module):
         :param fresh: the frames encoded with gradients: ``b``, ``t`` (M,) positions, ``mu``,
             ``logvar`` (M, D) and ``x`` (M, 3, 64, 64) their images in [0, 1]; None: only the
             dynamics and a^p are trained (L_a's a^p part).
+        :param huber: > 0: L_a is the Huber loss of that width (in step sds) instead of the squared
+            error, so that a few very large steps (the approach) cannot swamp the helix's small ones.
         """
         m = mask.to(z_in.dtype)
         n = m.sum().clamp_min(1.0)
         prev, same, count = eq8_inputs(z_in, self.cfg.period)
         mu_p, logvar_p, _ = self.dynamics(self.lstm_input(prev, same, count, a_prev_m))
         d_true = (actions_m - a_prev_m) / self.d_std
-        l_ap = (((self.head_p(mu_p) - d_true) ** 2).mean(-1) * m).sum() / n
+
+        def err(pred, target):  # per tick, mean over the axes
+            if huber > 0:
+                return nn.functional.huber_loss(pred, target, reduction="none", delta=huber).mean(-1) * 2.0  # r^2 below the width
+            return ((pred - target) ** 2).mean(-1)
+
+        l_ap = (err(self.head_p(mu_p), d_true) * m).sum() / n
         zero = l_ap.new_zeros(())
         out = {"l_z": zero, "l_a": l_ap, "l_x": zero}
         if fresh is not None:
@@ -147,7 +155,7 @@ class Model(nn.Module):
             mp, lp = mu_p[b, t], logvar_p[b, t]
             out["l_z"], out["l_x"] = image_terms(gauss_kl(fresh["mu"], fresh["logvar"], mp, lp),
                                                  self.decoder(reparam(mp, lp)), fresh["x"])
-            out["l_a"] = l_ap + ((self.head_q(fresh["mu"]) - d_true[b, t]) ** 2).mean()
+            out["l_a"] = l_ap + err(self.head_q(fresh["mu"]), d_true[b, t]).mean()
         out["loss"] = out["l_z"] + out["l_a"] + out["l_x"]
         out["mu_p"] = mu_p
         return out
