@@ -201,18 +201,16 @@ def test_step_scale_is_robust_to_the_approach():
     assert 1.5e-6 < n["d_std"][2] < 6e-6  # the robust scale is the helix's: sqrt(2) x 2 um
 
 
-def test_action_noise_is_seeded_and_correlated_at_the_stated_scales():
-    from surgkit.systems.drilling.train import action_noise
+def test_lateral_noise_is_seeded_correlated_and_flat_in_z():
+    from surgkit.systems.drilling.train import lateral_noise
 
-    a = action_noise(np.random.default_rng(1), (64, 400), 2e-4, 1e-5, 10.0)
-    b = action_noise(np.random.default_rng(1), (64, 400), 2e-4, 1e-5, 10.0)
+    a = lateral_noise(np.random.default_rng(1), (64, 400), 2e-4, 10.0)
+    b = lateral_noise(np.random.default_rng(1), (64, 400), 2e-4, 10.0)
     assert a.shape == (64, 400, 3) and np.array_equal(a, b)
-    assert np.all(action_noise(np.random.default_rng(1), (4, 50), 2e-4, 0.0, 10.0)[..., 2] == 0.0)
+    assert np.all(a[..., 2] == 0.0)
     sd = a[..., :2].std(axis=(1, 2))
-    assert sd.max() < 2e-4 * 1.3 and sd.min() < 0.5e-4  # per sequence a share of sd_xy
-    ratio = a[..., 2].std(axis=1) / a[..., 0].std(axis=1)
-    assert np.median(ratio) == pytest.approx(1e-5 / 2e-4, rel=0.3)  # the same share in z
-    x = a[..., 0] / np.maximum(a[..., 0].std(axis=1, keepdims=True), 1e-12)
+    assert sd.max() < 2e-4 * 1.3 and sd.min() < 0.5e-4  # per sequence in [0, sd_max]
+    x = a[..., 0] / np.maximum(sd[:, None], 1e-12)
     lag1 = np.mean(x[:, 1:] * x[:, :-1]) / np.mean(x * x)
     assert lag1 == pytest.approx(math.exp(-1 / 10.0), abs=0.05)
 

@@ -51,10 +51,8 @@ class TrainConfig:
     :param huber: HECO: L_a as a Huber loss of this width in step sds (0: the squared error).
     :param action_noise_m: HECO: the largest sd of a lateral offset added to a_{t-1} (the LSTM's
         input and the base of the step) while the target a_t is kept, so the heads learn to steer
-        a drifted burr back onto the demonstrated path; per sequence the sd is a share f in
-        U[0, 1] of it, and the offset an AR(1) process of ``noise_ticks`` correlation.
-    :param action_noise_z_m: the same in depth (the same f): the heads learn to come back to the
-        demonstrated depth instead of only integrating their own steps.
+        a drifted burr back onto the demonstrated path; per sequence the sd is drawn in
+        [0, action_noise_m] and the offset is an AR(1) process of ``noise_ticks`` correlation.
     :param noise_ticks: correlation time of that offset, ticks.
     :param log_every: steps per line of ``loss.csv``.
     :param save_every: steps between checkpoints of the running state (0: only at the end).
@@ -72,7 +70,6 @@ class TrainConfig:
     freeze_encoder_at: int = 0
     huber: float = 1.0
     action_noise_m: float = 0.0
-    action_noise_z_m: float = 0.0
     noise_ticks: float = 10.0
     log_every: int = 50
     save_every: int = 0
@@ -93,19 +90,20 @@ def _norm(demos) -> dict[str, list[float]]:
             "d_std": np.maximum(mad, 1e-7).tolist(), "a_start": start.tolist()}
 
 
-def action_noise(rng: np.random.Generator, shape: tuple[int, int], sd_xy: float, sd_z: float,
-                 tau_ticks: float) -> np.ndarray:
-    """(B, N, 3) offsets: per sequence an AR(1) path of correlation ``tau_ticks`` and sd
-    ``f * (sd_xy, sd_xy, sd_z)``, f drawn in U[0, 1] per sequence."""
+def lateral_noise(rng: np.random.Generator, shape: tuple[int, int], sd_max: float, tau_ticks: float) -> np.ndarray:
+    """(B, N, 3) offsets: per sequence an AR(1) path in x and y of correlation ``tau_ticks`` and an
+    sd drawn in U[0, sd_max]; zero in depth, whose small steps the heads must keep integrating."""
     B, N = shape
-    f = rng.uniform(0.0, 1.0, size=(B, 1, 1))
+    sd = sd_max * rng.uniform(0.0, 1.0, size=(B, 1, 1))
     rho = float(np.exp(-1.0 / max(tau_ticks, 1e-6)))
-    xi = rng.normal(size=(N, B, 3)) * np.sqrt(1 - rho * rho)
-    e = np.empty((N, B, 3))
-    e[0] = rng.normal(size=(B, 3))
+    xi = rng.normal(size=(N, B, 2)) * np.sqrt(1 - rho * rho)
+    e = np.empty((N, B, 2))
+    e[0] = rng.normal(size=(B, 2))
     for t in range(1, N):
         e[t] = rho * e[t - 1] + xi[t]
-    return e.transpose(1, 0, 2) * f * np.array([sd_xy, sd_xy, sd_z])
+    out = np.zeros((B, N, 3))
+    out[..., :2] = e.transpose(1, 0, 2) * sd
+    return out
 
 
 class _Batches:
@@ -275,8 +273,8 @@ def train(model_name: str, data: str | Path, out: str | Path, *, cfg: TrainConfi
                 eps = rng.choice(len(lengths), size=min(cfg.seq_batch, len(lengths)), replace=False)
                 rows = distributed.shard(len(eps))  # this rank's sequences of the global batch
                 a_prev, acts, mask_t, idx, mask = batches.sequences(eps)
-                if cfg.action_noise_m > 0 or cfg.action_noise_z_m > 0:  # drawn for the global batch alike
-                    e = action_noise(rng, mask.shape, cfg.action_noise_m, cfg.action_noise_z_m, cfg.noise_ticks)
+                if cfg.action_noise_m > 0:  # drawn for the global batch, so every rank draws alike
+                    e = lateral_noise(rng, mask.shape, cfg.action_noise_m, cfg.noise_ticks)
                     a_prev = a_prev + torch.as_tensor(e, dtype=a_prev.dtype, device=device)
                 fresh = pick = None
                 if step % max(1, cfg.image_every) == 0 and not frozen:  # frames drawn over the global batch
