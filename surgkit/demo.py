@@ -30,10 +30,6 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--only", default=None, help="comma-separated step numbers to run (1-based)")
     args = ap.parse_args(argv)
-    # before any step opens an EGL context (the closed loops render): triton, which torchvision's
-    # detection models pull in, segfaults when it is first imported after one
-    import torch._dynamo  # noqa: F401
-
     args.out.mkdir(parents=True, exist_ok=True)
     args.checkpoints.mkdir(parents=True, exist_ok=True)
     only = {int(s) for s in args.only.split(",")} if args.only else None

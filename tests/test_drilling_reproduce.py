@@ -63,10 +63,46 @@ def test_each_sim_waits_for_the_model_it_runs(tmp_path):
     got = {k: sorted((j.get("label", j["controller"]), j["shell"], j["seed"]) for j in v) for k, v in after.items()}
     assert got["none"] == [("clc", "eggshell", 0), ("clc", "eggshell", 1), ("expert", "eggshell", 0),
                            ("expert", "eggshell", 1), ("expert", "finetune", 0)]
-    assert got["vae"] == [("vae", "eggshell", 0), ("vae", "eggshell", 1)]
-    assert got["heco"] == [("heco", "eggshell", 0), ("heco", "eggshell", 1), ("heco_pretrained", "finetune", 0)]
+    assert got["vae"] == [("vae", "eggshell", 0), ("vae", "eggshell", 1), ("video_vae", "eggshell", 0)]
+    assert got["heco"] == [("heco", "eggshell", 0), ("heco", "eggshell", 1), ("heco_pretrained", "finetune", 0),
+                           ("video_heco", "eggshell", 0)]
+    video = next(j for j in after["heco"] if "video" in j)
+    assert video["shells"] == 1 and str(video["video"]).endswith(".mp4") and str(video["still"]).endswith(".png")
     assert got["heco_finetuned"] == [("heco_finetuned", "finetune", 0)]
     for v in after.values():
         for j in v:
             assert (j["checkpoint"] is None) == (j["controller"] in ("clc", "expert"))
     assert next(j for j in after["heco_finetuned"])["checkpoint"] == str(runs["heco_finetuned"])
+
+
+def test_depth_error_is_the_burr_bottom_below_the_inner_surface():
+    from surgkit.systems.drilling.config import DrillConfig
+    from surgkit.systems.drilling.figures import depth_error
+
+    cfg = DrillConfig()
+    r = cfg.window_radius_m
+    top = float(cfg.outer_z(r, 0.0))
+    t = 0.4e-3
+    # burr centre 0.5 mm above the outer surface: its bottom touches the top, 0.4 mm of shell below it
+    z = np.array([[r, 0.0, top + cfg.burr_radius_m], [r, 0.0, top - t + cfg.burr_radius_m - 30e-6]])
+    np.testing.assert_allclose(depth_error(z, t, cfg), [-t, 30e-6], atol=1e-12)
+
+
+def test_depth_trace_of_a_file_without_the_stream_is_one_line(tmp_path):
+    import h5py
+    import pytest
+
+    from surgkit.core.errors import SurgkitError
+    from surgkit.systems.drilling.figures import read_trace
+
+    from test_drilling_models import _demo_file
+
+    demo = _demo_file(tmp_path / "d.h5", n_eps=1, n=12)
+    with pytest.raises(SurgkitError, match="no episode 'nope'"):
+        read_trace(demo, "nope")
+    with pytest.raises(SurgkitError, match="shell_thickness_m"):
+        read_trace(demo, "demo_000")
+    with h5py.File(demo, "a") as f:
+        f["episodes/demo_000"].attrs["shell_thickness_m"] = 0.39e-3
+    tr = read_trace(demo, "demo_000")
+    assert len(tr["t_s"]) == len(tr["error_m"]) == 12 * 10

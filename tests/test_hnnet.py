@@ -9,7 +9,6 @@ import shutil
 import h5py
 import numpy as np
 import pytest
-import torch._dynamo  # noqa: F401  (imported before any EGL context: triton's import after one segfaults)
 
 from conftest import run_cli
 from surgkit.systems.cricothyrotomy import heatmaps as hm

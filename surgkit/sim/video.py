@@ -27,14 +27,22 @@ def render_views(sim: CameraSim, renderer, segmentation: bool = False) -> tuple[
     return out[0], out[1]
 
 
-def make_renderer(sim: CameraSim, width: int, height: int):
+def make_renderer(sim, width: int, height: int, field: str = "--video"):
+    """An offscreen renderer for ``sim.model`` (or a bare ``MjModel``), with a one-line error
+    naming ``field`` when this machine has no headless GL."""
     import mujoco
 
     try:
-        return mujoco.Renderer(sim.model, height=height, width=width)
+        # triton (which torch.optim and torchvision load lazily) segfaults when its LLVM is first
+        # loaded after Mesa's, so it is loaded before the first GL context of the process
+        import torch._dynamo  # noqa: F401
+    except ImportError:
+        pass
+    try:
+        return mujoco.Renderer(getattr(sim, "model", sim), height=height, width=width)
     except Exception as e:  # no GL context on this machine
         raise SurgkitError(f"cannot render headless with MUJOCO_GL={os.environ.get('MUJOCO_GL')} "
-                           f"({e.__class__.__name__}: {e}); try MUJOCO_GL=osmesa", field="--video") from None
+                           f"({e.__class__.__name__}: {e}); try MUJOCO_GL=osmesa", field=field) from None
 
 
 def _label(img: np.ndarray, text: str) -> None:

@@ -19,8 +19,6 @@ PAPER = {"pd_px_30_ms4": 0.966, "region_pd_1": 0.997, "region_pd_0": 0.731, "ms_
 
 
 def main(argv: list[str] | None = None) -> dict:
-    import torch._dynamo  # noqa: F401  (before the first EGL context: triton's import after one segfaults)
-
     from surgkit.core.jsonio import write_json
     from surgkit.metrics.image_eval import evaluate_pd
     from surgkit.systems.cricothyrotomy.synth_neck import generate

@@ -13,13 +13,12 @@ both alike and is not counted as occlusion).
 """
 from __future__ import annotations
 
-import os
 from dataclasses import dataclass
 
 import numpy as np
 
-from surgkit.core.errors import SurgkitError
 from surgkit.data.camera_model import CameraGeometry
+from surgkit.sim.video import make_renderer
 from surgkit.systems.detection.mjcf import GROUP_BOARD
 from surgkit.systems.detection.scara import BASE_FRAME
 from surgkit.systems.detection.scene import ConveyorScene
@@ -74,11 +73,7 @@ class SceneCamera:
         self.scene = scene
         self._mj = mujoco
         cfg = scene.cfg
-        try:
-            self.renderer = mujoco.Renderer(scene.model, height=cfg.height_px, width=cfg.width_px)
-        except Exception as e:  # no GL context on this machine
-            raise SurgkitError(f"cannot render headless with MUJOCO_GL={os.environ.get('MUJOCO_GL')} "
-                               f"({e.__class__.__name__}: {e}); try MUJOCO_GL=osmesa") from None
+        self.renderer = make_renderer(scene.model, cfg.width_px, cfg.height_px, field="camera")
         self.option = mujoco.MjvOption()  # default groups: world, arm, objects; not the chessboard
         self.option.geomgroup[GROUP_BOARD] = 0
         self._overview = None

@@ -15,8 +15,6 @@ DEMO_OBJECTS = 4
 
 def demo_step(out: Path, ckpt: Path, seed: int) -> dict:
     """synth conveyor (96 images) -> train detector (the recipe, 4 epochs) -> eval map -> sim conveyor sort."""
-    import torch._dynamo  # noqa: F401  (before the first EGL context: triton's import after one segfaults)
-
     from surgkit.core.config import recipe_path, resolve
     from surgkit.core.jsonio import write_json
     from surgkit.metrics.image_eval import evaluate_map

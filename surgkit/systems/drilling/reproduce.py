@@ -37,12 +37,13 @@ def _sim(job: dict[str, Any]) -> dict[str, Any]:
 
     t0 = time.perf_counter()
     r = simulate(job["controller"], job["shells"], job["seed"], shell_kind=job["shell"],
-                 checkpoint=job.get("checkpoint"), record=job.get("record"), force=True)
+                 checkpoint=job.get("checkpoint"), record=job.get("record"), force=True,
+                 video=job.get("video"), still=job.get("still"))
     r["wall_s"] = time.perf_counter() - t0
     write_json(r, job["json"], force=True)
-    return {k: r[k] for k in ("controller", "seed", "shell_kind", "n", "success", "success_ci95", "time_s",
-                              "time_s_sd", "jerk_score", "msj_m2_s6", "ldlj", "failures", "breakthrough_by",
-                              "wall_s", "checkpoint")}
+    return {k: r.get(k) for k in ("controller", "seed", "shell_kind", "n", "success", "success_ci95", "time_s",
+                                  "time_s_sd", "jerk_score", "msj_m2_s6", "ldlj", "failures", "breakthrough_by",
+                                  "wall_s", "checkpoint", "video")}
 
 
 def _train(model: str, recipe: Path, data: Path, out: Path, seed: int, init_from: Path | None = None) -> dict:
@@ -74,6 +75,10 @@ def _sim_jobs(work: Path, runs: dict[str, Path], seeds: list[int], shells: int) 
                 {"controller": c, "seed": seed, "shells": shells, "shell": "eggshell",
                  "checkpoint": str(runs[c]) if c in runs else None, "json": work / f"table2_{c}_seed{seed}.json",
                  "record": work / f"runs_{c}_seed{seed}.h5" if seed == seeds[0] else None})
+    for c in ("heco", "vae"):  # the mp4 and the still of the first test shell's run
+        after[c].append({"controller": c, "seed": seeds[0], "shells": 1, "shell": "eggshell", "checkpoint": str(runs[c]),
+                         "json": work / f"video_{c}.json", "video": work / f"{c}_shell0.mp4",
+                         "still": work / f"{c}_shell0.png", "label": f"video_{c}"})
     for name, c, need in (("heco_finetuned", "heco", "heco_finetuned"), ("heco_pretrained", "heco", "heco"),
                           ("expert", "expert", "none")):
         after[need].append({"controller": c, "seed": seeds[0], "shells": shells, "shell": "finetune",
@@ -180,9 +185,17 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
     rows = {}
     for job, r in results:
         label = job.get("label", job["controller"])
+        if "video" in job:
+            summary.setdefault("videos", {})[label] = r["video"]
+            continue
         r["controller"] = label
         rows[f"{job['shell']}/{label}/seed{job['seed']}"] = r
     summary["table2"] = rows
+    from surgkit.systems.drilling.figures import plot_depth_traces
+
+    summary["depth_trace"] = plot_depth_traces(
+        [(c, a.work / f"runs_{c}_seed{seeds[0]}.h5", "run_000") for c in CONTROLLERS], a.work / "depth_trace.png",
+        title=f"depth error on the first test shell (seed {seeds[0]})")
     summary["jerk_of_demos"] = {k: v for k, v in evaluate_jerk(data=pre).items() if k != "episodes"}
     summary["tsne"] = {m: evaluate_tsne(checkpoint=runs[m], data=pre, episodes=[f"demo_{k:03d}" for k in range(8)],
                                         plot=a.work / f"tsne_{m}.png", seed=0) for m in ("heco", "vae")}
