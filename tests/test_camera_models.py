@@ -130,6 +130,33 @@ def test_gru_policies_match_torch_and_are_never_blind(frame, out_axes):
     assert np.abs(seq[:1] - wnd[:1]).max() < 1e-6
 
 
+def test_gru_history_reads_the_setpoint_or_the_measured_tip():
+    from surgkit.core.errors import SurgkitError
+    from surgkit.systems.camera.policies.learned import GRUPolicy
+    from surgkit.systems.camera.models.gru import Config, Model
+
+    torch.manual_seed(1)
+    m = Model(Config(input_frame="camera_zone", out_axes="camera")).eval()
+    with torch.no_grad():
+        m.dense_4.weight.normal_(0, 0.3)
+    ep = stand_in_episodes(1, 40, seed=5)[0]
+    p1, p2, ecm = ep.streams["psm1_tip_m"], ep.streams["psm2_tip_m"], ep.streams["ecm_tip_m"]
+    decoy = ecm + 0.01  # a measured tip 1 cm off the setpoint
+    runs = {}
+    for history, obs_of in (("setpoint", lambda k, e: {"ecm_tip_m": decoy[k], "ecm_setpoint_m": e}),
+                            ("measured", lambda k, e: {"ecm_tip_m": e, "ecm_setpoint_m": decoy[k]}),
+                            ("setpoint_absent", lambda k, e: {"ecm_tip_m": e})):
+        pol = GRUPolicy(m, history="setpoint" if history != "measured" else "measured")
+        pol.reset()
+        runs[history] = np.array([pol.step({"psm1_tip_m": p1[k], "psm2_tip_m": p2[k],
+                                            **obs_of(k, ecm[k - 1] if k else ecm[0])}) for k in range(len(p1))])
+    # each reads its own key and ignores the decoy; without a setpoint, the measured tip is read
+    np.testing.assert_allclose(runs["setpoint"], runs["measured"], atol=1e-12)
+    np.testing.assert_allclose(runs["setpoint_absent"], runs["measured"], atol=1e-12)
+    with pytest.raises(SurgkitError, match="history"):
+        GRUPolicy(m, history="commanded")
+
+
 @pytest.fixture(scope="module")
 def trained(camfile, tmp_path_factory):
     root = tmp_path_factory.mktemp("runs")

@@ -72,6 +72,7 @@ def test_list_controllers():
     (["--controller", "static", "--seconds", "-1"], "seconds"),
     (["--controller", "static", "--actuation", "torque"], "actuation"),
     (["--controller", "static", "--video-size", "big"], "WIDTHxHEIGHT"),
+    (["--controller", "static", "--gru-history", "setpoint"], "--gru-history is for --controller gru"),
 ])
 def test_bad_input_exits_2(tmp_path, data, args, needle):
     out = tmp_path / "o.json"

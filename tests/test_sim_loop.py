@@ -139,6 +139,33 @@ def test_controller_reads_simulated_ecm_not_the_datasets(tmp_path, sim_pos):
     assert np.abs(rec.ecm_tip[1:10] - rec.desired[1:10]).max() > 1e-5
 
 
+class SetpointSpy(MidpointTracker):
+    def reset(self):
+        super().reset()
+        self.setpoints = []
+
+    def step(self, obs):
+        self.setpoints.append(np.array(obs["ecm_setpoint_m"]))
+        return super().step(obs)
+
+
+@pytest.mark.parametrize("which", ["sim_qpos", "sim_pos"])
+def test_setpoint_is_where_the_last_command_sent_the_tip(which, request):
+    sim = request.getfixturevalue(which)
+    pol = SetpointSpy()
+    rec = run_episode(sim, pol, _motion(60))
+    sp, seen = np.array(pol.setpoints), np.array(pol.seen)
+    # tick 0: nothing commanded yet, the setpoint is the measured start; then the reachable command itself
+    np.testing.assert_allclose(sp[0], seen[0], atol=1e-12)
+    assert not rec.ik_clamped.any()
+    np.testing.assert_allclose(sp[1:], rec.desired[:-1], atol=1e-9)
+    lead = np.linalg.norm(sp[1:] - seen[1:], axis=1)
+    if which == "sim_qpos":  # joints set directly: the tip is where it was sent
+        assert lead.max() < 1e-9
+    else:  # the servo lags: the measured tip trails the setpoint by a lot more than noise
+        assert lead[5:].mean() > 1e-4
+
+
 def test_static_never_moves(sim_pos):
     rec = run_episode(sim_pos, StaticController(), _motion(80))
     f = figures(rec, sim_pos.cfg)

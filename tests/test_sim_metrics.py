@@ -100,3 +100,28 @@ def test_combine_pools_by_n():
 def test_longest_run():
     assert longest_run(np.array([0, 1, 1, 0, 1, 1, 1, 0], bool)) == 3
     assert longest_run(np.zeros(4, bool)) == 0
+
+
+def test_offset_percentile_pools_episodes_exactly_to_the_bin():
+    from surgkit.sim.metrics import OFFSET_BIN_PX, histogram_quantile, offset_histogram
+
+    a = np.array([0.1, 0.2, 0.7, 3.2, np.nan])  # bins 0, 0, 1, 6; nan dropped
+    assert offset_histogram(a) == [2, 1, 0, 0, 0, 0, 1]
+    # 95 % of 4 offsets is 3.8 -> the 4th (3.2 px) -> its bin's upper edge, 3.5 px
+    assert histogram_quantile(offset_histogram(a), 0.95) == 3.5
+    assert histogram_quantile(offset_histogram(a), 0.5) == 0.5
+    assert offset_histogram(np.array([1e6])) == [0] * 1279 + [1]  # the last bin takes every larger offset
+    rng = np.random.default_rng(0)
+    e1, e2 = rng.gamma(2.0, 3.0, 700), rng.gamma(2.0, 9.0, 300)
+    figs = []
+    for e in (e1, e2):
+        figs.append({"frames": len(e), "frames_any_tool_in_view": 0, "frames_both_tools_in_view": 0,
+                     "frames_psm1_in_view": 0, "frames_psm2_in_view": 0, "blind_frames": 0, "ik_clamped_frames": 0,
+                     "ecm_jerk_n": 0, "tool_offset_n": len(e), "longest_no_tool_frames": 0, "ecm_path_m": 0.0,
+                     "ecm_jerk": 0.0, "mean_tool_offset_px": float(e.mean()), "zoom_m": {"n": 0},
+                     "tool_offset_hist": offset_histogram(e)})
+    tot = combine(figs, width_px=640)
+    exact = np.quantile(np.concatenate([e1, e2]), 0.95)
+    assert exact <= tot["p95_tool_offset_px"] <= exact + OFFSET_BIN_PX
+    assert tot["p95_tool_offset_frac"] == tot["p95_tool_offset_px"] / 640
+    assert abs(tot["mean_tool_offset_px"] - np.concatenate([e1, e2]).mean()) < 1e-9

@@ -6,7 +6,9 @@ Each tick ``i``:
    their ports);
 2. the controller gets an observation: the tool tips (scene frame), the ECM tip *measured
    in the simulation* (the result of its own past commands, never the dataset's ECM), the
-   time, and the recording's other streams in their source frame (see :func:`observation`);
+   ECM's *setpoint* (the tip of the joints last commanded, as the dVRK's ``setpoint_cp``
+   reports it: ahead of the measured tip by the servo's lag), the time, and the recording's
+   other streams in their source frame (see :func:`observation`);
 3. a desired tip ``p`` becomes a pose by seed 000 eqs. 1-8 (:func:`surgkit.core.geometry.ecm_pose_towards`:
    g = p - k, c = b - k, R_cg by Rodrigues, R_desired = R_cg R_current, T = [R_desired p]),
    with ``b`` and ``R_current`` the measured tip pose;
@@ -119,6 +121,10 @@ class CameraSim:
         return self.data.qpos[self.scene.joint_qpos].copy()
 
     # -- poses
+    def setpoint_tip(self, q: np.ndarray) -> np.ndarray:
+        """Scene-frame tip of joints ``q`` (forward kinematics): where a command sends the tip."""
+        return (self.scene.base_T @ self.ecm.fk(q))[:3, 3]
+
     def solve(self, T_scene: np.ndarray):
         """IK (within limits) of a scene-frame tip pose."""
         return self.ecm.ik(self.base_inv @ T_scene)
@@ -156,11 +162,13 @@ class EpisodeRecord:
         return int(len(self.t_s))
 
 
-def observation(motion: ToolMotion, i: int, ecm_tip: np.ndarray, R_tip: np.ndarray, q: np.ndarray) -> dict[str, Any]:
+def observation(motion: ToolMotion, i: int, ecm_tip: np.ndarray, R_tip: np.ndarray, q: np.ndarray,
+                setpoint: np.ndarray | None = None) -> dict[str, Any]:
     """The controller's view of tick ``i``.
 
     Keys: ``psm1_tip_m``, ``psm2_tip_m`` (scene frame, m), ``ecm_tip_m`` (simulated,
-    measured), ``ecm_R`` (measured tip rotation), ``ecm_q`` (measured joints), ``t_s``,
+    measured), ``ecm_setpoint_m`` (the tip of the last commanded joints; the measured tip
+    when not given), ``ecm_R`` (measured tip rotation), ``ecm_q`` (measured joints), ``t_s``,
     ``dt_s``, ``tick``, ``frame`` (always ``scene`` for the positions above), every other
     stream of the recording by its name in the *source* frame (e.g. ``psm1_quat_xyzw``,
     ``psm1_linvel_mps``, ``psm1_jaw_rad``; the source-frame tips as ``psm1_tip_m_source``),
@@ -170,7 +178,8 @@ def observation(motion: ToolMotion, i: int, ecm_tip: np.ndarray, R_tip: np.ndarr
     for k, v in motion.labels.items():
         obs[f"label/{k}"] = int(v[i])
     obs.update({
-        "psm1_tip_m": motion.psm1[i], "psm2_tip_m": motion.psm2[i], "ecm_tip_m": ecm_tip, "ecm_R": R_tip,
+        "psm1_tip_m": motion.psm1[i], "psm2_tip_m": motion.psm2[i], "ecm_tip_m": ecm_tip,
+        "ecm_setpoint_m": ecm_tip if setpoint is None else setpoint, "ecm_R": R_tip,
         "ecm_q": q, "t_s": float(motion.t_s[i]), "dt_s": float(motion.t_s[1] - motion.t_s[0]) if motion.n > 1 else 0.01,
         "tick": i, "frame": "scene",
     })
@@ -191,11 +200,12 @@ def run_episode(sim: CameraSim, policy: Policy, motion: ToolMotion, *,
     sim.set_tools(motion.psm1[0], motion.psm2[0])
     sim.reset(sim.q_looking_at(motion.midpoint()[0], cfg.init_distance_m))
     policy.reset()
+    setpoint = sim.tip_pose()[0]
     t0 = time.perf_counter()
     for i in range(n):
         sim.set_tools(motion.psm1[i], motion.psm2[i])
         b, R_cur = sim.tip_pose()
-        out = policy.step(observation(motion, i, b, R_cur, sim.q_measured()))
+        out = policy.step(observation(motion, i, b, R_cur, sim.q_measured(), setpoint))
         p = None if out is None else np.asarray(out, float).reshape(-1)
         if p is None or p.shape != (3,) or not np.all(np.isfinite(p)):
             blind[i] = True
@@ -206,6 +216,7 @@ def run_episode(sim: CameraSim, policy: Policy, motion: ToolMotion, *,
             res = sim.solve(T)
             clamped[i] = res.clamped
             sim.command(res.q)
+            setpoint = sim.setpoint_tip(res.q)
             rec["desired"][i] = p
         sim.advance()
         rec["ecm_tip"][i], _ = sim.tip_pose()

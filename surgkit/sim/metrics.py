@@ -13,7 +13,11 @@ Definitions (``N`` frames, one per 100 Hz tick; ``dt`` = 0.01 s):
   |d^3x/dt^3|^2 with the third derivative from third finite differences,
   (x[k+3] - 3 x[k+2] + 3 x[k+1] - x[k]) / dt^3 (exact for a cubic).  Units m^2/s^6.
 - ``mean_tool_offset_px``: mean distance in pixels of the projected tool midpoint from the
-  image centre, over frames where the midpoint is in front of the camera (``tool_offset_n``).
+  image centre, over frames where the midpoint is in front of the camera (``tool_offset_n``);
+  ``p95_tool_offset_px`` its 95th percentile, and ``*_tool_offset_frac`` both as a fraction of
+  the image width.  ``tool_offset_hist`` counts the offsets in :data:`OFFSET_BIN_PX` bins from
+  0 (the last bin takes everything beyond, trailing empty bins dropped), so that episodes pool
+  into an exact-to-the-bin percentile.
 - ``zoom_m``: camera-to-midpoint distance (mean, std, min, max, n), metres.
 - ``blind_frames``: frames where the controller gave no output (the ECM held its last command).
 """
@@ -26,6 +30,8 @@ import numpy as np
 from surgkit.core.geometry import CameraModel
 
 JERK_UNIT = "m^2/s^6"
+OFFSET_BIN_PX = 0.5
+OFFSET_BINS = 1280  # 0-640 px; the last bin also holds every larger offset
 
 
 def tools_in_view(tips_w: np.ndarray, cam_pos_w: np.ndarray, R_wc: np.ndarray, camera: CameraModel) -> np.ndarray:
@@ -66,6 +72,34 @@ def tool_offset_px(mid_w: np.ndarray, cam_pos_w: np.ndarray, R_wc: np.ndarray, c
     return np.where(front[:, 0], d, np.nan)
 
 
+def offset_histogram(off_px: np.ndarray) -> list[int]:
+    """Counts of finite offsets in :data:`OFFSET_BIN_PX` bins (see module doc), trailing zeros dropped."""
+    off = np.asarray(off_px, float)
+    off = off[np.isfinite(off)]
+    idx = np.minimum((off / OFFSET_BIN_PX).astype(np.int64), OFFSET_BINS - 1)
+    counts = np.bincount(idx, minlength=1)
+    nz = np.flatnonzero(counts)
+    return counts[: nz[-1] + 1].tolist() if len(nz) else []
+
+
+def histogram_quantile(counts: Sequence[int], q: float) -> float:
+    """The ``q`` quantile of :func:`offset_histogram` counts: the upper edge of the bin where the
+    cumulative count first reaches ``q`` of the total (nan when empty)."""
+    c = np.cumsum(np.asarray(counts, np.int64))
+    if not len(c) or c[-1] == 0:
+        return float("nan")
+    k = int(np.searchsorted(c, q * c[-1], side="left"))
+    return float((k + 1) * OFFSET_BIN_PX)
+
+
+def _pool_hists(hists: Sequence[Sequence[int]]) -> list[int]:
+    n = max((len(h) for h in hists), default=0)
+    tot = np.zeros(n, np.int64)
+    for h in hists:
+        tot[: len(h)] += np.asarray(h, np.int64)
+    return tot.tolist()
+
+
 def longest_run(mask: np.ndarray) -> int:
     """Length of the longest run of True in a 1-D bool array."""
     best = cur = 0
@@ -95,6 +129,9 @@ def episode_figures(psm1: np.ndarray, psm2: np.ndarray, ecm_tip: np.ndarray, cam
     jerk, n_jerk = mean_squared_jerk(ecm_tip, dt)
     zoom = np.linalg.norm(mid - np.asarray(cam_pos), axis=1)
     off_ok = off[np.isfinite(off)]
+    hist = offset_histogram(off_ok)
+    mean_off = float(off_ok.mean()) if len(off_ok) else float("nan")
+    p95 = histogram_quantile(hist, 0.95)
     return {
         "frames": n,
         "frames_any_tool_in_view": int(any_v.sum()),
@@ -107,16 +144,21 @@ def episode_figures(psm1: np.ndarray, psm2: np.ndarray, ecm_tip: np.ndarray, cam
         "ecm_path_m": path_length(ecm_tip),
         "ecm_jerk": jerk,
         "ecm_jerk_n": n_jerk,
-        "mean_tool_offset_px": float(off_ok.mean()) if len(off_ok) else float("nan"),
+        "mean_tool_offset_px": mean_off,
+        "p95_tool_offset_px": p95,
+        "mean_tool_offset_frac": mean_off / camera.width_px,
+        "p95_tool_offset_frac": p95 / camera.width_px,
         "tool_offset_n": int(len(off_ok)),
+        "tool_offset_hist": hist,
         "zoom_m": _stats(zoom),
         "blind_frames": int(np.asarray(blind, bool).sum()),
         "ik_clamped_frames": int(np.asarray(ik_clamped, bool).sum()) if ik_clamped is not None else 0,
     }
 
 
-def combine(figs: Sequence[dict[str, Any]]) -> dict[str, Any]:
-    """Totals over episodes: counts and paths add; jerk, offset and zoom are pooled by their n."""
+def combine(figs: Sequence[dict[str, Any]], width_px: float | None = None) -> dict[str, Any]:
+    """Totals over episodes: counts and paths add; jerk, offset and zoom are pooled by their n, the
+    offset percentile by its histogram (``width_px`` gives the image-fraction keys)."""
     if not figs:
         return {"frames": 0}
     out: dict[str, Any] = {}
@@ -136,6 +178,13 @@ def combine(figs: Sequence[dict[str, Any]]) -> dict[str, Any]:
 
     out["ecm_jerk"] = pooled("ecm_jerk", "ecm_jerk_n")
     out["mean_tool_offset_px"] = pooled("mean_tool_offset_px", "tool_offset_n")
+    hists = [f["tool_offset_hist"] for f in figs if "tool_offset_hist" in f]
+    if len(hists) == len(figs):
+        out["tool_offset_hist"] = _pool_hists(hists)
+        out["p95_tool_offset_px"] = histogram_quantile(out["tool_offset_hist"], 0.95)
+        if width_px:
+            out["mean_tool_offset_frac"] = out["mean_tool_offset_px"] / width_px
+            out["p95_tool_offset_frac"] = out["p95_tool_offset_px"] / width_px
     zs = [f["zoom_m"] for f in figs if f["zoom_m"]["n"] > 0]
     nz = sum(z["n"] for z in zs)
     if nz:

@@ -51,12 +51,16 @@ def list_controllers() -> list[tuple[str, str]]:
     return out
 
 
-def build_controller(name: str, checkpoint: str | Path | None = None) -> Policy:
-    """Instantiate a registered controller, passing ``checkpoint`` to factories that take one."""
+def build_controller(name: str, checkpoint: str | Path | None = None, **options: Any) -> Policy:
+    """Instantiate a registered controller, passing ``checkpoint`` to factories that take one and
+    ``options`` (e.g. the GRU's ``history``) to factories that name them."""
     f = controller_factory(name)
     params = inspect.signature(f).parameters
     accepts = "checkpoint" in params
-    kwargs: dict[str, Any] = {}
+    for k in options:
+        if k not in params:
+            raise SurgkitError(f"controller {name!r} takes no option {k!r}", field=f"--{name}-{k}")
+    kwargs: dict[str, Any] = dict(options)
     if checkpoint is not None:
         from surgkit.models.checkpoint import resolve
 
@@ -77,7 +81,8 @@ def run_camera_check(controller: str, data: str | Path, *, checkpoint: str | Pat
                      scope_deg: float = 0.0, cfg: SceneConfig | None = None, video: str | Path | None = None,
                      video_size: tuple[int, int] = (320, 240), still: str | Path | None = None,
                      force: bool = False, seed: int = 0, policy: Policy | None = None,
-                     sim: CameraSim | None = None, workers: int = 1) -> dict[str, Any]:
+                     sim: CameraSim | None = None, workers: int = 1,
+                     options: dict[str, Any] | None = None) -> dict[str, Any]:
     """Run one controller in closed loop over the selected episodes of ``data``.
 
     Every episode starts from the same seed, so an episode's figures depend on it alone, not on
@@ -88,6 +93,7 @@ def run_camera_check(controller: str, data: str | Path, *, checkpoint: str | Pat
     :param sim: reuse a compiled scene (its config wins over ``cfg``/``scope_deg``).
     :param workers: processes that run episodes (each builds its own scene and controller); the
         video, when asked for, is recorded in this process.
+    :param options: controller options (:func:`build_controller`).
     :returns: the JSON-ready dict: totals at the top level, per-episode figures under ``episodes``.
     """
     if float(scope_deg) not in SCOPES_DEG:
@@ -101,12 +107,13 @@ def run_camera_check(controller: str, data: str | Path, *, checkpoint: str | Pat
     sf = open_file(data)
     ids = select_episodes(sf, list(episodes) if episodes else None, split)
     sf.close()
+    options = dict(options or {})
     if policy is None:
-        policy = build_controller(controller, checkpoint)
+        policy = build_controller(controller, checkpoint, **options)
     if sim is None:
         sim = CameraSim((cfg or SceneConfig()).with_(scope_deg=float(scope_deg)))
     cfg = sim.cfg
-    job = _EpisodeJob(controller, checkpoint, str(data), cfg, seconds, seed)
+    job = _EpisodeJob(controller, checkpoint, str(data), cfg, seconds, seed, options)
 
     per_ep: list[dict[str, Any]] = [None] * len(ids)  # type: ignore[list-item]
     video_info = None
@@ -126,12 +133,13 @@ def run_camera_check(controller: str, data: str | Path, *, checkpoint: str | Pat
         for k in rest:
             per_ep[k], _ = job.run(ids[k], sim, policy)
 
-    totals = combine(per_ep)
+    totals = combine(per_ep, width_px=sim.cfg.camera.width_px)
     wall = sum(e["wall_s"] for e in per_ep)
     sim_s = sum(e["sim_s"] for e in per_ep)
     out: dict[str, Any] = {
         "controller": controller,
         "checkpoint": str(checkpoint) if checkpoint is not None else None,
+        "options": options,
         "data": str(data),
         "split": split,
         "n": totals["frames"],
@@ -161,14 +169,15 @@ class _EpisodeJob:
     """One episode of a check, picklable so that a pool worker can run it (``job(eid)``)."""
 
     def __init__(self, controller: str, checkpoint: Any, data: str, cfg: SceneConfig, seconds: float | None,
-                 seed: int):
+                 seed: int, options: dict[str, Any] | None = None):
         self.controller, self.checkpoint, self.data = controller, checkpoint, data
-        self.cfg, self.seconds, self.seed = cfg, seconds, seed
+        self.cfg, self.seconds, self.seed, self.options = cfg, seconds, seed, dict(options or {})
 
     def __call__(self, eid: str) -> dict[str, Any]:
-        key = (self.controller, str(self.checkpoint), repr(self.cfg))
+        key = (self.controller, str(self.checkpoint), repr(self.cfg), repr(sorted(self.options.items())))
         if key not in _WORKER_STATE:
-            _WORKER_STATE[key] = (CameraSim(self.cfg), build_controller(self.controller, self.checkpoint))
+            _WORKER_STATE[key] = (CameraSim(self.cfg), build_controller(self.controller, self.checkpoint,
+                                                                        **self.options))
         sim, policy = _WORKER_STATE[key]
         return self.run(eid, sim, policy)[0]
 

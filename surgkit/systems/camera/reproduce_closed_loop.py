@@ -112,7 +112,7 @@ def _run_grace(spec: dict[str, Any], run: Path, sim, seconds: float | None, seed
         r = run_camera_check("grace", spec["data"], episodes=[eid], seconds=seconds, policy=pol, sim=sim, seed=seed)
         per.append(r)
         eps.extend(r["episodes"])
-    tot = combine(eps)
+    tot = combine(eps, width_px=sim.cfg.camera.width_px)
     wall = sum(e["wall_s"] for e in eps)
     sim_s = sum(e["sim_s"] for e in eps)
     out = {**{k: v for k, v in per[0].items() if k not in tot and k != "episodes"}, **tot, "n": tot["frames"],
@@ -121,13 +121,35 @@ def _run_grace(spec: dict[str, Any], run: Path, sim, seconds: float | None, seed
     return out, mode
 
 
+def versus_teacher(r: dict[str, Any], teacher: dict[str, Any]) -> dict[str, Any]:
+    """A learned controller's closed-loop figures as ratios to the autocamera's on the same motion
+    (``None`` where the autocamera's figure is 0 or missing), and its both-tools share against
+    the bar's ``min(0.90, the autocamera's)``."""
+    def ratio(a, b):
+        return None if a is None or not b else float(a) / float(b)
+
+    both, t_both = r["frac_both_tools_in_view"], teacher["frac_both_tools_in_view"]
+    return {"offset_ratio": ratio(r["mean_tool_offset_px"], teacher["mean_tool_offset_px"]),
+            "p95_offset_ratio": ratio(r.get("p95_tool_offset_px"), teacher.get("p95_tool_offset_px")),
+            "path_ratio": ratio(r["ecm_path_m"], teacher["ecm_path_m"]),
+            "zoom_ratio": ratio(r["zoom_m"]["mean"], teacher["zoom_m"]["mean"]),
+            "mean_tool_offset_px": r["mean_tool_offset_px"], "p95_tool_offset_px": r.get("p95_tool_offset_px"),
+            "mean_tool_offset_frac": r.get("mean_tool_offset_frac"), "p95_tool_offset_frac": r.get("p95_tool_offset_frac"),
+            "teacher_mean_tool_offset_px": teacher["mean_tool_offset_px"],
+            "frac_both_tools_in_view": both, "teacher_frac_both_tools_in_view": t_both,
+            "both_tools_margin": None if both is None or t_both is None else float(both) - min(0.90, float(t_both)),
+            "frac_any_tool_in_view": r["frac_any_tool_in_view"], "blind_frames": r["blind_frames"],
+            "frames": r["frames"]}
+
+
 def _row(name: str, src: str, r: dict[str, Any]) -> str:
     def f(v, spec, scale=1.0):
         return format(float("nan") if v is None else v * scale, spec)
 
     return (f"{src:9s} {name:10s} {r['frames']:7d} {f(r['frac_any_tool_in_view'], '7.2f', 100)} "
             f"{f(r['frac_both_tools_in_view'], '7.2f', 100)} {r['blind_frames']:6d} {f(r['ecm_path_m'], '8.3f')} "
-            f"{f(r['ecm_jerk'], '10.3g')} {f(r['mean_tool_offset_px'], '8.1f')} {f(r['zoom_m']['mean'], '7.1f', 1000)} "
+            f"{f(r['ecm_jerk'], '10.3g')} {f(r['mean_tool_offset_px'], '8.1f')} {f(r.get('p95_tool_offset_px'), '7.1f')} "
+            f"{f(r['zoom_m']['mean'], '7.1f', 1000)} "
             f"{f(r['ticks_per_s'], '8.0f')}")
 
 
@@ -143,6 +165,9 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--grace-run", type=Path, default=Path("data/reproduce_gestures/grace_w5_abs"),
                     help="gesture run (LOUO folds) for the grace controller; without it recorded labels drive it")
     ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--skip-causes", action="store_true", help="do not measure the closed-loop candidates")
+    ap.add_argument("--causes-seconds", type=float, default=60.0,
+                    help="replay at most S seconds of each of the first two episodes per source for the candidates")
     args = ap.parse_args(argv)
     import torch
 
@@ -188,7 +213,7 @@ def main(argv: list[str] | None = None) -> int:
     controllers = _controllers()
     results: dict[str, dict[str, Any]] = {src: {} for src in sources}
     header = (f"{'source':9s} {'controller':10s} {'frames':>7s} {'any%':>7s} {'both%':>7s} {'blind':>6s} "
-              f"{'path_m':>8s} {'jerk':>10s} {'off_px':>8s} {'zoom_mm':>7s} {'ticks/s':>8s}")
+              f"{'path_m':>8s} {'jerk':>10s} {'off_px':>8s} {'p95_px':>7s} {'zoom_mm':>7s} {'ticks/s':>8s}")
     lines = []
     grace_note = None
     for name in controllers:
@@ -247,13 +272,26 @@ def main(argv: list[str] | None = None) -> int:
         checks[f"{name}_any_tool_ge_99.5pct_and_no_blind"] = {
             "pass": all(v["frac_any_tool_in_view"] >= 0.995 and v["blind_frames"] == 0 for v in per.values()),
             "per_source": per}
-    compare = {}
-    for src in sources:
-        a = results[src]["autocamera"]
-        compare[src] = {n: {"ecm_path_ratio_to_autocamera": results[src][n]["ecm_path_m"] / a["ecm_path_m"]
-                            if a["ecm_path_m"] > 0 else None,
-                            "zoom_mean_m": results[src][n]["zoom_m"]["mean"],
-                            "autocamera_zoom_mean_m": a["zoom_m"]["mean"]} for n in ("dense", "gru")}
+    compare = {src: {n: versus_teacher(results[src][n], results[src]["autocamera"]) for n in ("dense", "gru")}
+               for src in sources}
+    from surgkit.core.bars import check_bars, load_bars
+    from surgkit.core.config import recipe_path
+
+    bars_path = recipe_path("camera/closed_loop_bars.toml")
+    bars = load_bars(bars_path)
+    known = {b.report for b in bars}
+    bars_met = check_bars([b for b in bars if b.report in sources], {src: compare[src]["gru"] for src in sources},
+                          manifest=bars_path)
+    for src in sorted(known - set(sources)):  # a source whose recording is absent cannot pass its bars
+        bars_met.update({b.label: False for b in bars if b.report == src})
+
+    causes = None
+    if not args.skip_causes:
+        from surgkit.systems.camera import loop_causes
+
+        _say("measuring the closed-loop candidates (docs/SIM.md) ...")
+        cause_sources = {src: {"data": spec["data"], "episodes": spec["episodes"][:2]} for src, spec in sources.items()}
+        causes = loop_causes.measure(ckpts["gru"], cause_sources, synth_data, seconds=args.causes_seconds)
 
     report = {
         "controllers": controllers,
@@ -264,6 +302,8 @@ def main(argv: list[str] | None = None) -> int:
         "checks": checks,
         "grace_controller": grace_note or "not run (controller not available)",
         "learned_vs_autocamera": compare,
+        "bars": {"manifest": str(bars_path), "met": bars_met, "all_met": all(bars_met.values())},
+        "causes": causes,
         "speed_1354_frames": speed,
         "paper_seed000": PAPER,
         "seconds": round(time.time() - t_all, 1),
@@ -278,8 +318,22 @@ def main(argv: list[str] | None = None) -> int:
           f"({speed['no_video']['wall_s']:.2f} s); 320x240 video {speed['video_320x240']['realtime_factor']:.2f}x")
     for k, v in checks.items():
         print(f"{k}: {'PASS' if v['pass'] else 'FAIL'}")
+    print(f"{'source':9s} {'model':6s} {'offset x':>8s} {'p95 x':>6s} {'path x':>6s} {'zoom x':>6s} "
+          f"{'both%':>6s} {'teacher both%':>13s}")
+    for src, per in compare.items():
+        for n, c in per.items():
+            g = lambda v, spec, scale=1.0: "n/a" if v is None else format(v * scale, spec)  # noqa: E731
+            print(f"{src:9s} {n:6s} {g(c['offset_ratio'], '8.2f')} {g(c['p95_offset_ratio'], '6.2f')} "
+                  f"{g(c['path_ratio'], '6.2f')} {g(c['zoom_ratio'], '6.2f')} {g(c['frac_both_tools_in_view'], '6.1f', 100)} "
+                  f"{g(c['teacher_frac_both_tools_in_view'], '13.1f', 100)}")
+    if causes is not None:
+        from surgkit.systems.camera import loop_causes
+
+        print("\n".join(loop_causes.table(causes)))
+    for label, ok in bars_met.items():
+        print(f"{'PASS' if ok else 'FAIL'} {label}")
     print(f"wrote {args.out} in {report['seconds']} s" + ("  [stand-in checkpoints]" if stand_in else ""))
-    return 0
+    return 0 if all(bars_met.values()) else 1
 
 
 if __name__ == "__main__":

@@ -21,6 +21,7 @@ def camera(
     still: Optional[Path] = typer.Option(None, "--still", help="With --video: PNG of the endoscope view at the episode's middle tick."),
     actuation: str = typer.Option("position", "--actuation", help="ECM joints: 'position' servos stepped by physics, or 'qpos' set directly."),
     one_arm: str = typer.Option("hold", "--one-arm", help="Second tool for one-arm recordings: 'hold' (still) or 'mirror'."),
+    gru_history: Optional[str] = typer.Option(None, "--gru-history", help="What the gru controller reads as the ECM's last tip: 'setpoint' (default; the tip of its last command) or 'measured' (the servoed tip, which lags)."),
     ecm_json: Optional[Path] = typer.Option(None, "--ecm-json", help="ECM kinematics in the saw ECM.json format (modified DH); default: the packaged Classic ECM table."),
     seed: int = typer.Option(0, "--seed", help="Seed for any randomness in controllers (every episode starts from it)."),
     workers: int = typer.Option(1, "--workers", min=1, help="Processes that run episodes in parallel; the JSON equals one worker's apart from timings."),
@@ -42,6 +43,11 @@ def camera(
         raise SurgkitError("missing --data FILE", field="--data")
     if json_out is None:
         raise SurgkitError("missing --json-out FILE ('-' for stdout)", field="--json-out")
+    options = {}
+    if gru_history is not None:
+        if controller != "gru":
+            raise SurgkitError("--gru-history is for --controller gru", field="--gru-history")
+        options["history"] = gru_history
     if still is not None and video is None:
         raise SurgkitError("--still needs --video", field="--still")
     from surgkit.core.fileio import check_output
@@ -64,7 +70,7 @@ def camera(
     result = run_camera_check(controller, data, checkpoint=checkpoint, episodes=episode, split=split,
                               seconds=seconds, scope_deg=scope, cfg=scene,
                               video=video, video_size=size, still=still, force=force, seed=seed,
-                              workers=workers)
+                              workers=workers, options=options)
     write_json(result, json_out, force=True)
     if str(json_out) != "-":
         r = result

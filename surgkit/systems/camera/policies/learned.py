@@ -14,6 +14,19 @@ GRU modes:
 * ``windowed``: keep the last 50 rows and re-run the whole window through torch
   each tick, as the paper did.
 
+History (what the GRU reads as ``ecm(t-1)``):
+
+* ``setpoint`` (default): the ECM's setpoint, ``ecm_setpoint_m`` (the tip of the joints last
+  commanded, the dVRK's ``setpoint_cp``), falling back to ``ecm_tip_m`` where an observation
+  has no setpoint (offline replays feed the recorded or the model's own ECM there). The
+  network predicts the next ECM tip as a step from the last one; in the training data the
+  step is between two recorded tips, so in a loop with a lagging servo it has to be taken
+  from where the ECM was *sent*. Read from the measured tip instead, each step falls short
+  by the servo's lag and the shortfall comes back as a slower ECM history: replaying the
+  teacher's own recorded steps on the measured tip leaves the camera at half the teacher's
+  path and 15x its tool offset (docs/SIM.md).
+* ``measured``: ``ecm_tip_m``, the measured tip.
+
 The output is held inside the ECM's insertion range (0.255 m from the keyhole),
 as the robot's joint limit would hold it. Neither is ever blind: on the first tick the history is primed with copies of
 the first row (the same padding training used), so there is an output from tick
@@ -31,6 +44,10 @@ from surgkit.core.errors import SurgkitError
 from surgkit.core.geometry import ECM_INSERTION_RANGE_M, KEYHOLE_M, radial_fraction_fast
 from surgkit.systems.camera.models.gru import (COLD_CUE_M, REL_SCALE_M, SERVO_A, STEP_SCALE_M, STILL_ALPHA,
                                                STILL_SCALE_M, ZONE_FX_OVER_W, ZONE_MAX, ZONE_SCALE)
+
+
+# GRUPolicy's history options -> the observation key it reads as ecm(t-1)
+HISTORIES = {"setpoint": "ecm_setpoint_m", "measured": "ecm_tip_m"}
 
 
 def _obs_xyz(obs: dict, key: str) -> np.ndarray:
@@ -115,12 +132,15 @@ class GRUPolicy:
 
     name = "gru"
 
-    def __init__(self, model, payload: dict | None = None, mode: str = "streaming"):
+    def __init__(self, model, payload: dict | None = None, mode: str = "streaming", history: str = "setpoint"):
         from surgkit.systems.camera.models.gru import numpy_weights
 
         if mode not in ("streaming", "windowed"):
             raise SurgkitError(f"unknown GRU mode {mode!r}; choose streaming or windowed", field="mode")
+        if history not in HISTORIES:
+            raise SurgkitError(f"unknown GRU history {history!r}; choose one of {list(HISTORIES)}", field="--gru-history")
         self.mode = mode
+        self.history_key = HISTORIES[history]
         self.payload = payload or {}
         self.model = model.eval()
         self.cfg = model.cfg
@@ -276,9 +296,10 @@ class GRUPolicy:
         except (KeyError, IndexError, TypeError, ValueError):
             _obs_xyz(obs, "psm1_tip_m"), _obs_xyz(obs, "psm2_tip_m")  # raises the clear error
             raise
-        e = obs.get("ecm_tip_m")
+        key = self.history_key if obs.get(self.history_key) is not None else "ecm_tip_m"
+        e = obs.get(key)
         if e is not None:
-            ecm_prev = _obs_xyz(obs, "ecm_tip_m")
+            ecm_prev = _obs_xyz(obs, key)
         elif self.last is not None:
             ecm_prev = self.last
         else:
@@ -349,10 +370,12 @@ def dense_policy(checkpoint: str | Path | None = None, **kwargs: Any) -> DensePo
     return DensePolicy(model, payload)
 
 
-def gru_policy(checkpoint: str | Path | None = None, mode: str = "streaming", **kwargs: Any) -> GRUPolicy:
-    """Factory for CONTROLLERS["gru"]; ``mode`` is ``streaming`` (default) or ``windowed``."""
+def gru_policy(checkpoint: str | Path | None = None, mode: str = "streaming", history: str = "setpoint",
+               **kwargs: Any) -> GRUPolicy:
+    """Factory for CONTROLLERS["gru"]; ``mode`` is ``streaming`` (default) or ``windowed``, ``history``
+    ``setpoint`` (default) or ``measured``."""
     model, payload = _load(checkpoint, "gru")
-    return GRUPolicy(model, payload, mode=mode)
+    return GRUPolicy(model, payload, mode=mode, history=history)
 
 
 def from_checkpoint(checkpoint: str | Path, **kwargs: Any):
@@ -363,4 +386,4 @@ def from_checkpoint(checkpoint: str | Path, **kwargs: Any):
     _, model = ckpt.build_model(payload)
     if payload["model"] == "dense":
         return DensePolicy(model, payload)
-    return GRUPolicy(model, payload, mode=kwargs.get("mode", "streaming"))
+    return GRUPolicy(model, payload, mode=kwargs.get("mode", "streaming"), history=kwargs.get("history", "setpoint"))
