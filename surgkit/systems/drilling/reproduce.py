@@ -21,6 +21,7 @@ from __future__ import annotations
 import argparse
 import json
 import time
+import multiprocessing
 from concurrent.futures import ProcessPoolExecutor
 from pathlib import Path
 from typing import Any
@@ -164,7 +165,9 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
     # Two processes, one thread each. Work is queued as soon as what it needs exists: the two
     # trainings first, the sims that need no model beside them, then the fine-tune (the longest
     # chain) ahead of the sims of the models it waits for.
-    with ProcessPoolExecutor(max_workers=max(2, a.jobs)) as ex:
+    # spawn, not fork: the demonstrations rendered through EGL in this process, and a forked child's
+    # first renderer then waits forever on the parent's GL state
+    with ProcessPoolExecutor(max_workers=max(2, a.jobs), mp_context=multiprocessing.get_context("spawn")) as ex:
         pending = {} if a.skip_train else {m: ex.submit(_train_job, train_jobs[m]) for m in ("heco", "vae")}
         sims += [(job, ex.submit(_sim, job)) for job in after["none"]]
 
