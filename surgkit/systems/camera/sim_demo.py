@@ -43,9 +43,13 @@ def demo_step(out: Path, ckpt: Path, seed: int) -> dict[str, Any]:
                              policy=build_controller(name, ckpts.get(name)), sim=sim, seed=seed,
                              video=video, video_size=(160, 120), force=True)
         results[name] = r
+        t = results.get("autocamera")
+        vs = "" if t is None or name == "autocamera" else (
+            f" (x{r['mean_tool_offset_px'] / t['mean_tool_offset_px']:.2f} offset, "
+            f"x{r['ecm_path_m'] / t['ecm_path_m']:.2f} path of the autocamera's)" if t["ecm_path_m"] > 0 else "")
         summary[name] = (f"any {100 * r['frac_any_tool_in_view']:.1f}% both {100 * r['frac_both_tools_in_view']:.1f}% "
                          f"blind {r['blind_frames']} path {r['ecm_path_m']:.3f} m offset {r['mean_tool_offset_px']:.0f} px "
-                         f"{r['realtime_factor']:.1f}x real time")
+                         f"(p95 {r['p95_tool_offset_px']:.0f}){vs} {r['realtime_factor']:.1f}x real time")
     summary["video"] = str(out / "closed_loop_autocamera.mp4")
     import json
 
