@@ -357,3 +357,13 @@ def test_fast_teacher_loop_equals_the_policy_interface(motions):
     ecm0 = sc.initial_ecm(p1[0], p2[0], 0.1)
     fast, _, _ = sc.run_autocamera(AutoCamera(), p1, p2, ecm0)
     assert np.array_equal(fast, _drive(make_controller("autocamera"), p1, p2, ecm0))
+
+
+def test_tool_speed_scale_speeds_up_the_tools_and_is_recorded(tmp_path):
+    eps = {k: sc.make_episode("e", "autocamera", 3, 1, 11, 20.0, speed_scale=k) for k in (1.0, 2.2)}
+    peak = {k: float(np.max(np.linalg.norm(np.diff(e.streams["psm1_tip_m"], axis=0), axis=1))) * 100.0
+            for k, e in eps.items()}
+    assert peak[2.2] > 1.6 * peak[1.0]  # m/s; the noise floor keeps it short of the full 2.2
+    assert eps[2.2].attrs["tool_speed_scale"] == 2.2
+    code, _, err = run_cli("synth", "camera", "-o", tmp_path / "x.h5", "--minutes", "0.1", "--tool-speed-scale", "0")
+    assert code == 2 and "--tool-speed-scale" in err and not (tmp_path / "x.h5").exists()

@@ -19,7 +19,7 @@ from __future__ import annotations
 
 import math
 import time
-from dataclasses import asdict, dataclass
+from dataclasses import asdict, dataclass, replace
 from pathlib import Path
 from typing import Any
 
@@ -246,13 +246,17 @@ def ecm_response(cmd: np.ndarray, rng: np.random.Generator, *, tau_s: float = 0.
 
 def make_episode(eid: str, operator: str, subject: int, trial: int, seed: int, seconds: float, *,
                  camera: CameraModel = DEFAULT_CAMERA, rate_hz: float = RATE_HZ,
-                 ecm_tau_s: float = 0.02, ecm_noise_m: float = 2e-5) -> Episode:
-    """Simulate one episode (tools + camera operator) and return it as an :class:`Episode`."""
+                 ecm_tau_s: float = 0.02, ecm_noise_m: float = 2e-5, speed_scale: float = 1.0) -> Episode:
+    """Simulate one episode (tools + camera operator) and return it as an :class:`Episode`.
+
+    ``speed_scale`` multiplies the subject's peak tool speed (``ToolStyle.vmax_mps``)."""
     if operator not in ("autocamera", "joystick"):
         raise SurgkitError(f"unknown operator {operator!r}", field="operator")
     rng = np.random.default_rng(seed)
     n = max(2, int(round(seconds * rate_hz)))
-    tools = simulate_tools(rng, n, subject_style(subject), rate_hz=rate_hz)
+    style = subject_style(subject)
+    style = replace(style, vmax_mps=style.vmax_mps * float(speed_scale))
+    tools = simulate_tools(rng, n, style, rate_hz=rate_hz)
     p1, p2 = tools.meas1, tools.meas2
     ecm0 = initial_ecm(p1[0], p2[0], float(rng.uniform(0.07, 0.16)))
     if operator == "autocamera":
@@ -282,7 +286,7 @@ def make_episode(eid: str, operator: str, subject: int, trial: int, seed: int, s
         "seed": int(seed), "rate_hz": rate_hz, "source_file": "synth camera", "frame": "scene",
         "task": "wire_chaser", "keyhole_m": [float(v) for v in KEYHOLE_M],
         "camera_fovy_deg": camera.fovy_deg, "camera_size_px": [camera.width_px, camera.height_px],
-        "ecm_tau_s": ecm_tau_s, "ecm_noise_m": ecm_noise_m,
+        "ecm_tau_s": ecm_tau_s, "ecm_noise_m": ecm_noise_m, "tool_speed_scale": float(speed_scale),
     }
     return Episode(id=eid, time_s=t, streams=streams, stream_attrs=sa, attrs=attrs)
 
@@ -348,8 +352,13 @@ def make_splits(plan: list[dict[str, Any]], seed: int) -> dict[str, list[str]]:
 
 def generate(out: str | Path, minutes: float, seed: int, *, episode_seconds: float = 60.0,
              autocamera_fraction: float = 0.7, force: bool = False, camera: CameraModel = DEFAULT_CAMERA,
-             workers: int = 1) -> dict[str, Any]:
-    """Simulate the dataset and write it to ``out``; returns a summary dict (frames, mix, speed, zoom stats)."""
+             workers: int = 1, speed_scale: float = 1.0) -> dict[str, Any]:
+    """Simulate the dataset and write it to ``out``; returns a summary dict (frames, mix, speed, zoom stats).
+
+    ``speed_scale`` multiplies every subject's peak tool speed (1: the seed-000 set; the dVRK bag's
+    tools move about 2.2x as fast as these)."""
+    if not (math.isfinite(speed_scale) and 0.1 <= speed_scale <= 10.0):
+        raise SurgkitError(f"must be in [0.1, 10], got {speed_scale}", field="--tool-speed-scale")
     from surgkit.core.fileio import check_output
     from surgkit.core.progress import track
 
@@ -360,9 +369,12 @@ def generate(out: str | Path, minutes: float, seed: int, *, episode_seconds: flo
     stats = _Stats()
     file_attrs = {"generator": "surgkit synth camera", "seed": seed, "minutes": minutes,
                   "episode_seconds": episode_seconds, "autocamera_fraction": autocamera_fraction,
+                  "tool_speed_scale": float(speed_scale),
                   "rate_hz": RATE_HZ, "frame": "scene", "keyhole_m": [float(v) for v in KEYHOLE_M],
                   "camera": asdict(camera)}
     with FileWriter(out, "synth camera", force=force, attrs=file_attrs) as w:
+        for p in plan:
+            p["speed_scale"] = float(speed_scale)
         for ep in track(_episodes(plan, camera, workers), total=len(plan), description="synth camera"):
             stats.add(ep)
             w.add_episode(ep)
@@ -378,7 +390,8 @@ def generate(out: str | Path, minutes: float, seed: int, *, episode_seconds: flo
 
 def _one(args: tuple[dict[str, Any], CameraModel]) -> Episode:
     p, camera = args
-    return make_episode(p["id"], p["operator"], p["subject"], p["trial"], p["seed"], p["seconds"], camera=camera)
+    return make_episode(p["id"], p["operator"], p["subject"], p["trial"], p["seed"], p["seconds"], camera=camera,
+                        speed_scale=p.get("speed_scale", 1.0))
 
 
 def _episodes(plan: list[dict[str, Any]], camera: CameraModel, workers: int):
