@@ -367,3 +367,20 @@ def test_tool_speed_scale_speeds_up_the_tools_and_is_recorded(tmp_path):
     assert eps[2.2].attrs["tool_speed_scale"] == 2.2
     code, _, err = run_cli("synth", "camera", "-o", tmp_path / "x.h5", "--minutes", "0.1", "--tool-speed-scale", "0")
     assert code == 2 and "--tool-speed-scale" in err and not (tmp_path / "x.h5").exists()
+
+
+def test_one_arm_episodes_hold_one_tool_still_and_leave_the_rest_of_the_plan_unchanged(tmp_path):
+    ep = sc.make_episode("e", "autocamera", 4, 1, 12, 20.0, hold_tool=1)
+    p1, p2 = ep.streams["psm1_tip_m"], ep.streams["psm2_tip_m"]
+    # the held tool wanders only by the hand drift and sensor noise (sub-mm); the other moves cm
+    assert np.ptp(p2, axis=0).max() < 2e-3 and np.ptp(p1, axis=0).max() > 1e-2
+    assert ep.attrs["hold_tool"] == 1
+    a, b = tmp_path / "a.h5", tmp_path / "b.h5"
+    sc.generate(a, 1.0, 5, episode_seconds=10.0)
+    sc.generate(b, 1.0, 5, episode_seconds=10.0, one_arm_fraction=0.5)
+    fa, fb = SurgFile(a), SurgFile(b)
+    holds = [fb.episode_attrs(e)["hold_tool"] for e in fb.episode_ids()]
+    assert any(h >= 0 for h in holds) and any(h < 0 for h in holds)
+    for e in fa.episode_ids():  # the two-tool episodes are the very same as without the option
+        if fb.episode_attrs(e)["hold_tool"] < 0:
+            np.testing.assert_array_equal(fa.stream(e, "psm1_tip_m"), fb.stream(e, "psm1_tip_m"))

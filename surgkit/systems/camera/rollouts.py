@@ -154,20 +154,21 @@ def free_run_chunks(model, opt, x: np.ndarray, ctx: np.ndarray, start: int, chun
 def free_rollout_mm(model, episodes: Sequence[CameraEpisode]) -> tuple[float, int]:
     """The ``rollout`` score of :func:`surgkit.systems.camera.eval.evaluate`, batched: every episode run
     free from its first tick (the streaming policy's cold start, primed with ``window`` copies of
-    the first row), its own output becoming its ECM history, the insertion clamped as the ECM's
-    joint limit would; returns (mean distance to the recorded ECM in mm, frames scored).
+    the first row), its own output becoming its ECM history, the insertion held in the teacher's
+    view range as the policy holds it; returns (mean distance to the recorded ECM in mm, frames scored).
 
     Episodes of equal length run as one batch, so a validation set of 36 one-minute episodes
     costs one 6,000-step loop rather than 36 (the per-tick policy is exact but serial)."""
     import torch
 
-    from surgkit.core.geometry import ECM_INSERTION_RANGE_M, KEYHOLE_M
+    from surgkit.core.geometry import KEYHOLE_M
+    from surgkit.systems.camera.policies.autocamera import VIEW_INSERTION_RANGE_M
 
     if not episodes:
         return math.nan, 0
     dev = _device(model)
     K = _tensor(np.asarray(KEYHOLE_M), dev)
-    ins_hi = float(ECM_INSERTION_RANGE_M[1])
+    ins_lo, ins_hi = (float(v) for v in VIEW_INSERTION_RANGE_M)
     scale = model.cfg.out_scale_m
     w = model.cfg.window
     was = model.training
@@ -190,7 +191,7 @@ def free_rollout_mm(model, episodes: Sequence[CameraEpisode]) -> tuple[float, in
                     e = e + raw[:, -1] * scale if model.cfg.residual else raw[:, -1] * scale
                     v = e - K
                     ins = torch.linalg.norm(v, dim=1, keepdim=True)
-                    e = torch.where(ins > ins_hi, K + v * (ins_hi / ins), e)
+                    e = K + v * (ins.clamp(ins_lo, ins_hi) / ins.clamp_min(1e-12))
                     out[:, t] = _numpy(e)
                 d = 1000.0 * np.linalg.norm(out - true, axis=-1)
                 tot += float(d.sum())

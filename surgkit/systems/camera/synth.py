@@ -107,8 +107,13 @@ class ToolMotion:
 
 
 def simulate_tools(rng: np.random.Generator, n: int, style: ToolStyle = ToolStyle(), *,
-                   rate_hz: float = RATE_HZ, noise_m: float = 1e-4, drift_m: float = 1.5e-4) -> ToolMotion:
-    """Generate ``n`` ticks of two-tool motion (see the module docstring)."""
+                   rate_hz: float = RATE_HZ, noise_m: float = 1e-4, drift_m: float = 1.5e-4,
+                   hold_tool: int | None = None) -> ToolMotion:
+    """Generate ``n`` ticks of two-tool motion (see the module docstring).
+
+    ``hold_tool`` (0: PSM1, 1: PSM2) is held where it starts for the whole episode while the
+    other does every move (an assistant's retractor beside the working tool, as in a one-arm
+    recording replayed with a still second tool)."""
     dt = 1.0 / rate_hz
     # the episode's work area on the board (scene frame: board top at z = 0)
     centre = np.array([rng.uniform(-0.025, 0.025), rng.uniform(-0.02, 0.03), rng.uniform(0.012, 0.03)])
@@ -165,7 +170,11 @@ def simulate_tools(rng: np.random.Generator, n: int, style: ToolStyle = ToolStyl
         step = rng.normal(0.0, 0.5, 3) * half
         m_new = np.clip(m_now + step, centre - half, centre + half)
         s_new = sample_sep()
-        if u < style.p_pause + (1 - style.p_pause) * style.p_single:
+        if hold_tool is not None:
+            tool = 1 - int(hold_tool)
+            target = clip_point(pos[hold_tool] + (s_new if tool == 0 else -s_new))
+            t = plan_move(tool, target, t)
+        elif u < style.p_pause + (1 - style.p_pause) * style.p_single:
             tool = int(rng.integers(2))
             other = pos[1 - tool]
             target = clip_point(other + (s_new if tool == 0 else -s_new))
@@ -246,17 +255,19 @@ def ecm_response(cmd: np.ndarray, rng: np.random.Generator, *, tau_s: float = 0.
 
 def make_episode(eid: str, operator: str, subject: int, trial: int, seed: int, seconds: float, *,
                  camera: CameraModel = DEFAULT_CAMERA, rate_hz: float = RATE_HZ,
-                 ecm_tau_s: float = 0.02, ecm_noise_m: float = 2e-5, speed_scale: float = 1.0) -> Episode:
+                 ecm_tau_s: float = 0.02, ecm_noise_m: float = 2e-5, speed_scale: float = 1.0,
+                 hold_tool: int | None = None) -> Episode:
     """Simulate one episode (tools + camera operator) and return it as an :class:`Episode`.
 
-    ``speed_scale`` multiplies the subject's peak tool speed (``ToolStyle.vmax_mps``)."""
+    ``speed_scale`` multiplies the subject's peak tool speed (``ToolStyle.vmax_mps``);
+    ``hold_tool`` keeps one tool still (:func:`simulate_tools`)."""
     if operator not in ("autocamera", "joystick"):
         raise SurgkitError(f"unknown operator {operator!r}", field="operator")
     rng = np.random.default_rng(seed)
     n = max(2, int(round(seconds * rate_hz)))
     style = subject_style(subject)
     style = replace(style, vmax_mps=style.vmax_mps * float(speed_scale))
-    tools = simulate_tools(rng, n, style, rate_hz=rate_hz)
+    tools = simulate_tools(rng, n, style, rate_hz=rate_hz, hold_tool=hold_tool)
     p1, p2 = tools.meas1, tools.meas2
     ecm0 = initial_ecm(p1[0], p2[0], float(rng.uniform(0.07, 0.16)))
     if operator == "autocamera":
@@ -287,6 +298,7 @@ def make_episode(eid: str, operator: str, subject: int, trial: int, seed: int, s
         "task": "wire_chaser", "keyhole_m": [float(v) for v in KEYHOLE_M],
         "camera_fovy_deg": camera.fovy_deg, "camera_size_px": [camera.width_px, camera.height_px],
         "ecm_tau_s": ecm_tau_s, "ecm_noise_m": ecm_noise_m, "tool_speed_scale": float(speed_scale),
+        "hold_tool": -1 if hold_tool is None else int(hold_tool),
     }
     return Episode(id=eid, time_s=t, streams=streams, stream_attrs=sa, attrs=attrs)
 
@@ -352,11 +364,14 @@ def make_splits(plan: list[dict[str, Any]], seed: int) -> dict[str, list[str]]:
 
 def generate(out: str | Path, minutes: float, seed: int, *, episode_seconds: float = 60.0,
              autocamera_fraction: float = 0.7, force: bool = False, camera: CameraModel = DEFAULT_CAMERA,
-             workers: int = 1, speed_scale: float = 1.0) -> dict[str, Any]:
+             workers: int = 1, speed_scale: float = 1.0, one_arm_fraction: float = 0.0) -> dict[str, Any]:
     """Simulate the dataset and write it to ``out``; returns a summary dict (frames, mix, speed, zoom stats).
 
     ``speed_scale`` multiplies every subject's peak tool speed (1: the seed-000 set; the dVRK bag's
-    tools move about 2.2x as fast as these)."""
+    tools move about 2.2x as fast as these). ``one_arm_fraction`` of the episodes (drawn from their
+    own stream, so the rest of the plan is unchanged) hold one tool still throughout."""
+    if not (0.0 <= one_arm_fraction <= 1.0):
+        raise SurgkitError(f"must be in [0, 1], got {one_arm_fraction}", field="--one-arm-fraction")
     if not (math.isfinite(speed_scale) and 0.1 <= speed_scale <= 10.0):
         raise SurgkitError(f"must be in [0.1, 10], got {speed_scale}", field="--tool-speed-scale")
     from surgkit.core.fileio import check_output
@@ -369,12 +384,15 @@ def generate(out: str | Path, minutes: float, seed: int, *, episode_seconds: flo
     stats = _Stats()
     file_attrs = {"generator": "surgkit synth camera", "seed": seed, "minutes": minutes,
                   "episode_seconds": episode_seconds, "autocamera_fraction": autocamera_fraction,
-                  "tool_speed_scale": float(speed_scale),
+                  "tool_speed_scale": float(speed_scale), "one_arm_fraction": float(one_arm_fraction),
                   "rate_hz": RATE_HZ, "frame": "scene", "keyhole_m": [float(v) for v in KEYHOLE_M],
                   "camera": asdict(camera)}
     with FileWriter(out, "synth camera", force=force, attrs=file_attrs) as w:
+        arm_rng = np.random.default_rng([seed, 8])
         for p in plan:
             p["speed_scale"] = float(speed_scale)
+            if one_arm_fraction > 0 and arm_rng.random() < one_arm_fraction:
+                p["hold_tool"] = int(arm_rng.integers(2))
         for ep in track(_episodes(plan, camera, workers), total=len(plan), description="synth camera"):
             stats.add(ep)
             w.add_episode(ep)
@@ -391,7 +409,7 @@ def generate(out: str | Path, minutes: float, seed: int, *, episode_seconds: flo
 def _one(args: tuple[dict[str, Any], CameraModel]) -> Episode:
     p, camera = args
     return make_episode(p["id"], p["operator"], p["subject"], p["trial"], p["seed"], p["seconds"], camera=camera,
-                        speed_scale=p.get("speed_scale", 1.0))
+                        speed_scale=p.get("speed_scale", 1.0), hold_tool=p.get("hold_tool"))
 
 
 def _episodes(plan: list[dict[str, Any]], camera: CameraModel, workers: int):

@@ -17,6 +17,7 @@ def camera(
                                               help="Share of the duration driven by the autocamera teacher; the rest is the joystick operator."),
     workers: int = typer.Option(1, "--workers", help="Processes simulating episodes in parallel (1 = in-process)."),
     tool_speed_scale: float = typer.Option(1.0, "--tool-speed-scale", help="Multiply every subject's peak tool speed (1 = the seed-000 set; the dVRK PSM2 bag's tools move about 2.2x as fast)."),
+    one_arm_fraction: float = typer.Option(0.0, "--one-arm-fraction", help="Share of the episodes in which one tool is held still throughout and the other does every move (a one-arm recording with a still second tool)."),
     force: bool = typer.Option(False, "--force", help="Overwrite the output if it exists."),
 ) -> None:
     """Simulate seed 000's camera-control data: two tools, and an ECM driven by the autocamera or a joystick operator."""
@@ -24,5 +25,5 @@ def camera(
 
     summary = generate(out, minutes, seed, episode_seconds=episode_seconds,
                        autocamera_fraction=autocamera_fraction, force=force, workers=workers,
-                       speed_scale=tool_speed_scale)
+                       speed_scale=tool_speed_scale, one_arm_fraction=one_arm_fraction)
     typer.echo(json.dumps(summary, indent=2))

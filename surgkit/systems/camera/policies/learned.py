@@ -27,8 +27,10 @@ History (what the GRU reads as ``ecm(t-1)``):
   path and 15x its tool offset (docs/SIM.md).
 * ``measured``: ``ecm_tip_m``, the measured tip.
 
-The output is held inside the ECM's insertion range (0.255 m from the keyhole),
-as the robot's joint limit would hold it. Neither is ever blind: on the first tick the history is primed with copies of
+The output is held inside the insertion range the autocamera teacher keeps
+(``VIEW_INSERTION_RANGE_M``: 2 cm, where the scope clears its cannula, to the ECM's 0.255 m
+joint limit). Without the lower bound, the GRU on the dVRK bag's fast one-tool motion backed
+the scope to 4 mm from the keyhole, where the tip barely moves whatever the camera does. Neither is ever blind: on the first tick the history is primed with copies of
 the first row (the same padding training used), so there is an output from tick
 0, where the paper's GRU lost 72 frames filling its buffer.
 """
@@ -41,7 +43,8 @@ from typing import Any
 import numpy as np
 
 from surgkit.core.errors import SurgkitError
-from surgkit.core.geometry import ECM_INSERTION_RANGE_M, KEYHOLE_M, radial_fraction_fast
+from surgkit.systems.camera.policies.autocamera import VIEW_INSERTION_RANGE_M
+from surgkit.core.geometry import KEYHOLE_M, radial_fraction_fast
 from surgkit.systems.camera.models.gru import (COLD_CUE_M, REL_SCALE_M, SERVO_A, STEP_SCALE_M, STILL_ALPHA,
                                                STILL_SCALE_M, ZONE_FX_OVER_W, ZONE_MAX, ZONE_SCALE)
 
@@ -166,7 +169,7 @@ class GRUPolicy:
         self._y = np.zeros(3, f32)
         self._kx, self._ky, self._kz = (float(v) for v in KEYHOLE_M)
         self._keyhole = np.asarray(KEYHOLE_M, dtype=np.float64)
-        self._ins_hi = float(ECM_INSERTION_RANGE_M[1])
+        self._ins_lo, self._ins_hi = (float(v) for v in VIEW_INSERTION_RANGE_M)
         self._prev_e: tuple[float, float, float] | None = None
         self._mean_t: list[float] | None = None  # camera_zone: the tools' running means
         self._axes_last: tuple | None = None
@@ -343,12 +346,15 @@ class GRUPolicy:
             d = np.array([u * xa[0] + v * ya[0] + w * za[0], u * xa[1] + v * ya[1] + w * za[1],
                           u * xa[2] + v * ya[2] + w * za[2]])
         out = ecm_prev + d if self.cfg.residual else d
-        # the ECM cannot leave its insertion range (ECM.json [0, 0.255] m): clamp as its joint limit would
+        # held in the insertion range the teacher keeps (VIEW_INSERTION_RANGE_M): the ECM's joint
+        # limit above, and below the 2 cm the scope needs to clear its cannula and see
         k = self._keyhole
         v = out - k
         ins = float(np.sqrt(v @ v))
         if ins > self._ins_hi:
             out = k + v * (self._ins_hi / ins)
+        elif self._ins_lo > ins > 0.0:
+            out = k + v * (self._ins_lo / ins)
         self.last = out
         return out
 
