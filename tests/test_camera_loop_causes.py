@@ -23,6 +23,10 @@ def test_tool_speed_hand_worked():
     p2 = np.stack([np.zeros(5), np.array([0, 0, 3, 3, 3]) * 1e-3, np.zeros(5)], 1)  # 0, 0.3, 0, 0 m/s
     s = tool_speed_mps(ToolMotion(t_s=t, psm1=p1, psm2=p2))
     assert s["n"] == 4 and s["max"] == pytest.approx(0.3) and s["p50"] == pytest.approx(0.1)
+    # episodes pool tick by tick: 0.1, 0.3, 0.1, 0.1 from the moving one and 4 zeros from a still one
+    still = ToolMotion(t_s=t, psm1=np.zeros((5, 3)), psm2=np.zeros((5, 3)))
+    pooled = tool_speed_mps([ToolMotion(t_s=t, psm1=p1, psm2=p2), still])
+    assert pooled["n"] == 8 and pooled["max"] == pytest.approx(0.3) and pooled["p50"] == pytest.approx(0.05)
 
 
 def test_versus_teacher_ratios_and_both_tools_margin():

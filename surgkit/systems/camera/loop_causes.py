@@ -16,7 +16,8 @@ what is run for each (all on the same replayed motion, in the same scene):
 * ``ik_clamps``: the share of ticks whose command hit a joint limit.
 * ``priming``: the tool offset over the first second (the primed history, the start pose)
   against the rest of the run.
-* ``tool_speed``: the tools' speed percentiles on each source against the training file's.
+* ``tool_speed``: the tools' speed percentiles on each source (the episodes run) against the
+  training file's (its first 20 episodes).
 """
 from __future__ import annotations
 
@@ -84,11 +85,16 @@ def servo_lag_ms(cfg: SceneConfig, seconds: float = 2.0) -> dict[str, float]:
     return out
 
 
-def tool_speed_mps(motion: ToolMotion) -> dict[str, float]:
-    """Percentiles (p50, p95, p99, max) of the faster tool's speed per tick, m/s."""
-    dt = float(motion.t_s[1] - motion.t_s[0]) if motion.n > 1 else 0.01
-    v = np.maximum(np.linalg.norm(np.diff(motion.psm1, axis=0), axis=1),
-                   np.linalg.norm(np.diff(motion.psm2, axis=0), axis=1)) / dt
+def tool_speed_mps(motions: "ToolMotion | list[ToolMotion]") -> dict[str, float]:
+    """Percentiles (p50, p95, p99, max) of the faster tool's speed per tick, m/s, pooled over
+    every tick of ``motions``; ``n`` ticks."""
+    motions = [motions] if isinstance(motions, ToolMotion) else list(motions)
+    parts = []
+    for m in motions:
+        dt = float(m.t_s[1] - m.t_s[0]) if m.n > 1 else 0.01
+        parts.append(np.maximum(np.linalg.norm(np.diff(m.psm1, axis=0), axis=1),
+                                np.linalg.norm(np.diff(m.psm2, axis=0), axis=1)) / dt)
+    v = np.concatenate(parts) if parts else np.zeros(0)
     if not len(v):
         return {"p50": float("nan"), "p95": float("nan"), "p99": float("nan"), "max": float("nan"), "n": 0}
     return {"p50": float(np.percentile(v, 50)), "p95": float(np.percentile(v, 95)),
@@ -124,9 +130,8 @@ def measure(gru_checkpoint, sources: dict[str, dict[str, Any]], train_data, *, c
     sf = open_file(train_data)
     first = sf.episode_ids()[0]
     report["synthetic_ecm_tau_ms"] = 1000.0 * float(sf.episode_attrs(first).get("ecm_tau_s", float("nan")))
-    speeds = [tool_speed_mps(load_motion(sf, e, cfg)) for e in sf.episode_ids()[:20]]
+    report["tool_speed_mps"]["training_file"] = tool_speed_mps([load_motion(sf, e, cfg) for e in sf.episode_ids()[:20]])
     sf.close()
-    report["tool_speed_mps"]["training_file"] = {k: float(np.median([s[k] for s in speeds])) for k in speeds[0]}
     sims = {act: CameraSim(cfg.with_(actuation=act)) for act in ("position", "qpos")}
     for src, spec in sources.items():
         motions = []
@@ -136,7 +141,7 @@ def measure(gru_checkpoint, sources: dict[str, dict[str, Any]], train_data, *, c
             rec_ecm = np.asarray(sf.stream(eid, "ecm_tip_m"), float) if "ecm_tip_m" in sf.stream_names(eid) else None
             motions.append((m, rec_ecm if rec_ecm is not None and m.info.get("frame") == "scene" else None))
         sf.close()
-        report["tool_speed_mps"][src] = tool_speed_mps(motions[0][0])
+        report["tool_speed_mps"][src] = tool_speed_mps([m for m, _ in motions])
         variants: list[tuple[str, str, Any]] = [
             ("autocamera", "position", lambda _e: build_controller("autocamera")),
             ("autocamera", "qpos", lambda _e: build_controller("autocamera")),

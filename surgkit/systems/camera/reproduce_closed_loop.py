@@ -16,7 +16,6 @@ short video and a still, and prints a table.
 from __future__ import annotations
 
 import argparse
-import json
 import sys
 import time
 from pathlib import Path
@@ -142,15 +141,16 @@ def versus_teacher(r: dict[str, Any], teacher: dict[str, Any]) -> dict[str, Any]
             "frames": r["frames"]}
 
 
-def _row(name: str, src: str, r: dict[str, Any]) -> str:
-    def f(v, spec, scale=1.0):
-        return format(float("nan") if v is None else v * scale, spec)
+def _fmt(v, spec: str, scale: float = 1.0) -> str:
+    return "n/a" if v is None else format(v * scale, spec)
 
-    return (f"{src:9s} {name:10s} {r['frames']:7d} {f(r['frac_any_tool_in_view'], '7.2f', 100)} "
-            f"{f(r['frac_both_tools_in_view'], '7.2f', 100)} {r['blind_frames']:6d} {f(r['ecm_path_m'], '8.3f')} "
-            f"{f(r['ecm_jerk'], '10.3g')} {f(r['mean_tool_offset_px'], '8.1f')} {f(r.get('p95_tool_offset_px'), '7.1f')} "
-            f"{f(r['zoom_m']['mean'], '7.1f', 1000)} "
-            f"{f(r['ticks_per_s'], '8.0f')}")
+
+def _row(name: str, src: str, r: dict[str, Any]) -> str:
+    return (f"{src:9s} {name:10s} {r['frames']:7d} {_fmt(r['frac_any_tool_in_view'], '7.2f', 100)} "
+            f"{_fmt(r['frac_both_tools_in_view'], '7.2f', 100)} {r['blind_frames']:6d} {_fmt(r['ecm_path_m'], '8.3f')} "
+            f"{_fmt(r['ecm_jerk'], '10.3g')} {_fmt(r['mean_tool_offset_px'], '8.1f')} {_fmt(r.get('p95_tool_offset_px'), '7.1f')} "
+            f"{_fmt(r['zoom_m']['mean'], '7.1f', 1000)} "
+            f"{_fmt(r['ticks_per_s'], '8.0f')}")
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -285,10 +285,10 @@ def main(argv: list[str] | None = None) -> int:
     for src in sorted(known - set(sources)):  # a source whose recording is absent cannot pass its bars
         bars_met.update({b.label: False for b in bars if b.report == src})
 
+    from surgkit.systems.camera import loop_causes
+
     causes = None
     if not args.skip_causes:
-        from surgkit.systems.camera import loop_causes
-
         _say("measuring the closed-loop candidates (docs/SIM.md) ...")
         cause_sources = {src: {"data": spec["data"], "episodes": spec["episodes"][:2]} for src, spec in sources.items()}
         causes = loop_causes.measure(ckpts["gru"], cause_sources, synth_data, seconds=args.causes_seconds)
@@ -322,13 +322,10 @@ def main(argv: list[str] | None = None) -> int:
           f"{'both%':>6s} {'teacher both%':>13s}")
     for src, per in compare.items():
         for n, c in per.items():
-            g = lambda v, spec, scale=1.0: "n/a" if v is None else format(v * scale, spec)  # noqa: E731
-            print(f"{src:9s} {n:6s} {g(c['offset_ratio'], '8.2f')} {g(c['p95_offset_ratio'], '6.2f')} "
-                  f"{g(c['path_ratio'], '6.2f')} {g(c['zoom_ratio'], '6.2f')} {g(c['frac_both_tools_in_view'], '6.1f', 100)} "
-                  f"{g(c['teacher_frac_both_tools_in_view'], '13.1f', 100)}")
+            print(f"{src:9s} {n:6s} {_fmt(c['offset_ratio'], '8.2f')} {_fmt(c['p95_offset_ratio'], '6.2f')} "
+                  f"{_fmt(c['path_ratio'], '6.2f')} {_fmt(c['zoom_ratio'], '6.2f')} {_fmt(c['frac_both_tools_in_view'], '6.1f', 100)} "
+                  f"{_fmt(c['teacher_frac_both_tools_in_view'], '13.1f', 100)}")
     if causes is not None:
-        from surgkit.systems.camera import loop_causes
-
         print("\n".join(loop_causes.table(causes)))
     for label, ok in bars_met.items():
         print(f"{'PASS' if ok else 'FAIL'} {label}")
