@@ -145,8 +145,9 @@ reproduce-camera: venv
 	    --json-out data/reproduce_camera_dense_test.json --force && \
 	  $(SURGKIT) eval --metric euclid --checkpoint $(CAM_RUNS)/dense --data $(CAM_SEED1) \
 	    --json-out data/reproduce_camera_dense_seed1.json --force ) & dense=$$!; \
-	$(SURGKIT) train pick $(foreach s,$(CAM_SEEDS),$(CAM_RUNS)/gru_seed$(s)) --data $(CAM_BENCH) --out $(CAM_RUNS)/gru \
+	$(SURGKIT) train pick $(foreach s,$(CAM_SEEDS),$(CAM_RUNS)/gru_seed$(s)) --data $(CAM_BENCH) --out $(CAM_RUNS)/gru_pick \
 	    --json-out data/reproduce_camera_pick.json --force && \
+	rm -rf $(CAM_RUNS)/gru $(CAM_RUNS)/gru_closed_loop && cp -r $(CAM_RUNS)/gru_pick $(CAM_RUNS)/gru && \
 	$(SURGKIT) eval --metric euclid --checkpoint $(CAM_RUNS)/gru --data $(CAM_BENCH) --split gru/test \
 	    --json-out data/reproduce_camera_gru_test.json --force && \
 	$(SURGKIT) eval --metric euclid --checkpoint $(CAM_RUNS)/gru --data $(CAM_SEED1) \
@@ -157,6 +158,31 @@ reproduce-camera: venv
 		--data $(CAM_BENCH) --json-out data/reproduce_camera_latency.json --force
 	$(PY) -m surgkit.systems.camera.eval summary data data/.reproduce_camera_t0 data/reproduce_camera.json \
 		$(CAM_CONFIGS)/bars.toml $(CAM_RUNS)
+
+## reproduce-camera-closed-loop (docs/SIM.md): after reproduce-camera, fine-tunes its picked GRU (gru_pick) for the
+## closed loop on its training file plus 120 min of wide, fast, unbroken tool motion (configs/camera/gru_closed_loop.toml,
+## fixed epochs), scores it with reproduce-camera's GRU bars, makes it checkpoints/reproduce-camera/gru when they
+## hold, then runs reproduce-closed-loop; writes data/reproduce_camera_closed_loop.json (~15 min)
+.PHONY: reproduce-camera-closed-loop
+CAM_CL_SYNTH := data/camera_closed_loop.h5
+CAM_CL_MIX := data/camera_closed_loop_mix.h5
+CAM_CL := $(PY) -m surgkit.systems.camera.reproduce_camera_closed_loop
+reproduce-camera-closed-loop: venv
+	$(CAM_CL) base $(CAM_RUNS)
+	$(SURGKIT) synth camera -o $(CAM_CL_SYNTH) --minutes 120 --seed 2 --autocamera-fraction 1 --tool-speed-scale 2.2 \
+	    --tool-spread-scale 1.8 --one-arm-fraction 0.5 --pause-free-fraction 0.6 --force > data/reproduce_camera_closed_loop_synth.json
+	$(SURGKIT) data merge $(CAM_BENCH) $(CAM_CL_SYNTH) -o $(CAM_CL_MIX) --on-clash prefix --force
+	$(SURGKIT) train gru --config $(CAM_CONFIGS)/gru_closed_loop.toml --data $(CAM_CL_MIX) --out $(CAM_RUNS)/gru_closed_loop \
+	    --init-from $(CAM_RUNS)/gru_pick --seed 0 --force > $(CAM_RUNS)/gru_closed_loop.log 2>&1 \
+	    || { tail -n 3 $(CAM_RUNS)/gru_closed_loop.log; exit 1; }
+	$(SURGKIT) eval --metric euclid --checkpoint $(CAM_RUNS)/gru_closed_loop --data $(CAM_BENCH) --split gru/test \
+	    --json-out data/reproduce_camera_closed_loop_test.json --force > /dev/null
+	$(SURGKIT) eval --metric euclid --checkpoint $(CAM_RUNS)/gru_closed_loop --data $(CAM_SEED1) \
+	    --json-out data/reproduce_camera_closed_loop_seed1.json --force > /dev/null
+	$(CAM_CL) summary $(CAM_RUNS) data data/reproduce_camera_closed_loop.json $(CAM_CONFIGS)/bars.toml
+	rm -rf $(CAM_RUNS)/.gru.tmp && cp -r $(CAM_RUNS)/gru_closed_loop $(CAM_RUNS)/.gru.tmp && \
+	    rm -rf $(CAM_RUNS)/gru && mv $(CAM_RUNS)/.gru.tmp $(CAM_RUNS)/gru
+	$(MAKE) reproduce-closed-loop
 
 ## reproduce-conveyor (docs/DETECTION.md, sim conveyor): seed 004's closed loop, 100 objects per task
 ## (sort, stack, pack) with the reproduction's detector, report JSON, mp4 and still per task; ~6 min

@@ -384,3 +384,42 @@ def test_one_arm_episodes_hold_one_tool_still_and_leave_the_rest_of_the_plan_unc
     for e in fa.episode_ids():  # the two-tool episodes are the very same as without the option
         if fb.episode_attrs(e)["hold_tool"] < 0:
             np.testing.assert_array_equal(fa.stream(e, "psm1_tip_m"), fb.stream(e, "psm1_tip_m"))
+
+
+def test_pause_free_episodes_never_let_the_autocamera_zoom_and_leave_the_rest_unchanged(tmp_path):
+    from surgkit.systems.camera.policies.autocamera import AutoCamera, teacher_trace
+
+    kw = dict(hold_tool=0, speed_scale=2.2)
+    paused = sc.make_episode("e", "autocamera", 6, 1, 13, 30.0, **kw)
+    free = sc.make_episode("e", "autocamera", 6, 1, 13, 30.0, pause_free=True, **kw)
+    assert free.attrs["pause_free"] == 1 and paused.attrs["pause_free"] == 0
+    still = {}
+    for name, ep in (("paused", paused), ("free", free)):
+        tr = teacher_trace(AutoCamera(), ep.streams["psm1_tip_m"], ep.streams["psm2_tip_m"], ep.streams["ecm_cmd_m"][0])
+        still[name] = float(np.mean(tr["still"]))
+    # the teacher's zoom gate (both tools still for 0.3 s) opens in the paused episode's pauses; without
+    # pauses only on the odd tick before the first move starts
+    assert still["paused"] > 0.05 and still["free"] < 0.002
+    ins = free.streams["ecm_insertion_m"]
+    assert np.ptp(ins[5:]) < 1e-3  # no zoom: only the servo's settling and the encoder noise
+    a, b = tmp_path / "a.h5", tmp_path / "b.h5"
+    sc.generate(a, 2.0, 5, episode_seconds=10.0)
+    sc.generate(b, 2.0, 5, episode_seconds=10.0, pause_free_fraction=0.5)
+    fa, fb = SurgFile(a), SurgFile(b)
+    flags = [fb.episode_attrs(e)["pause_free"] for e in fb.episode_ids()]
+    assert 0 < sum(flags) < len(flags)
+    for e in fa.episode_ids():
+        if not fb.episode_attrs(e)["pause_free"]:
+            np.testing.assert_array_equal(fa.stream(e, "psm1_tip_m"), fb.stream(e, "psm1_tip_m"))
+    code, _, err = run_cli("synth", "camera", "-o", tmp_path / "x.h5", "--minutes", "0.1", "--pause-free-fraction", "2")
+    assert code == 2 and "--pause-free-fraction" in err and not (tmp_path / "x.h5").exists()
+
+
+def test_tool_spread_scale_widens_the_far_separations_and_is_recorded(tmp_path):
+    eps = {k: sc.make_episode("e", "autocamera", 2, 1, 14, 120.0, spread_scale=k) for k in (1.0, 1.8)}
+    sep = {k: np.linalg.norm(e.streams["psm1_tip_m"] - e.streams["psm2_tip_m"], axis=1) for k, e in eps.items()}
+    # the near end of the range is kept, the far end stretched (the board clips the widest targets)
+    assert np.percentile(sep[1.8], 95) > 1.3 * np.percentile(sep[1.0], 95)
+    assert eps[1.8].attrs["tool_spread_scale"] == 1.8
+    code, _, err = run_cli("synth", "camera", "-o", tmp_path / "x.h5", "--minutes", "0.1", "--tool-spread-scale", "0")
+    assert code == 2 and "--tool-spread-scale" in err and not (tmp_path / "x.h5").exists()

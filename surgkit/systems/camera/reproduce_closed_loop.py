@@ -3,7 +3,8 @@
 Sources (each replayed identically for every controller):
 
 - ``synthetic``: the test split of the data file the camera checkpoints were trained on
-  (``checkpoints/reproduce-camera/{dense,gru}``, from ``make reproduce-camera``), at most
+  (``checkpoints/reproduce-camera/{dense,gru}``, from ``make reproduce-camera``; the dense
+  net's file, which ``make reproduce-camera-closed-loop`` does not change), at most
   ``--synthetic-episodes`` episodes.  Without those checkpoints a small synthetic set is
   generated and small stand-in networks are trained quickly (flagged in the JSON).
 - ``grace``: the real GRACE suturing trials (``surgkit ingest grace``), two arms, 30 Hz.
@@ -44,11 +45,13 @@ def _camera_checkpoints(ckpt_dir: Path, work: Path, seed: int) -> tuple[dict[str
 
     runs = {m: ckpt_dir / m for m in ("dense", "gru")}
     if all((r / "model.pt").exists() for r in runs.values()):
-        payload = load(runs["gru"], expect_model="gru")
+        # the dense net's file: the reproduction's own (the GRU's may be it merged with the motion of
+        # make reproduce-camera-closed-loop, whose test split holds other episodes under other ids)
+        payload = load(runs["dense"], expect_model="dense")
         data = Path((payload.get("data") or {}).get("path") or "")
         if data.exists():
             return runs, data, "test", False
-        _say(f"note: {runs['gru']} was trained on {data}, which is gone; using a fresh synthetic set")
+        _say(f"note: {runs['dense']} was trained on {data}, which is gone; using a fresh synthetic set")
     _say(f"note: no camera checkpoints in {ckpt_dir} (run `make reproduce-camera` for the real ones); "
          "training small stand-in dense/gru networks on a small synthetic set")
     data = work / "synth_camera_small.h5"

@@ -70,17 +70,24 @@ def ecm_response(cmd: np.ndarray, rng: np.random.Generator, *, tau_s: float = 0.
 def make_episode(eid: str, operator: str, subject: int, trial: int, seed: int, seconds: float, *,
                  camera: CameraModel = DEFAULT_CAMERA, rate_hz: float = RATE_HZ,
                  ecm_tau_s: float = 0.02, ecm_noise_m: float = 2e-5, speed_scale: float = 1.0,
-                 hold_tool: int | None = None) -> Episode:
+                 hold_tool: int | None = None, pause_free: bool = False, spread_scale: float = 1.0) -> Episode:
     """Simulate one episode (tools + camera operator) and return it as an :class:`Episode`.
 
     ``speed_scale`` multiplies the subject's peak tool speed (``ToolStyle.vmax_mps``);
-    ``hold_tool`` keeps one tool still (:func:`simulate_tools`)."""
+    ``spread_scale`` multiplies the far end of the subject's tool separation range
+    (``ToolStyle.sep_m``); ``hold_tool`` keeps one tool still (:func:`simulate_tools`); ``pause_free`` removes the joint
+    pauses (``ToolStyle.p_pause`` = 0), so the tools are never both still long enough for the
+    autocamera to zoom, as in a recording of one unbroken motion."""
     if operator not in ("autocamera", "joystick"):
         raise SurgkitError(f"unknown operator {operator!r}", field="operator")
     rng = np.random.default_rng(seed)
     n = max(2, int(round(seconds * rate_hz)))
     style = subject_style(subject)
     style = replace(style, vmax_mps=style.vmax_mps * float(speed_scale))
+    if spread_scale != 1.0:
+        style = replace(style, sep_m=(style.sep_m[0], max(style.sep_m[0], style.sep_m[1] * float(spread_scale))))
+    if pause_free:
+        style = replace(style, p_pause=0.0)
     tools = simulate_tools(rng, n, style, rate_hz=rate_hz, hold_tool=hold_tool)
     p1, p2 = tools.meas1, tools.meas2
     ecm0 = initial_ecm(p1[0], p2[0], float(rng.uniform(0.07, 0.16)))
@@ -112,7 +119,8 @@ def make_episode(eid: str, operator: str, subject: int, trial: int, seed: int, s
         "task": "wire_chaser", "keyhole_m": [float(v) for v in KEYHOLE_M],
         "camera_fovy_deg": camera.fovy_deg, "camera_size_px": [camera.width_px, camera.height_px],
         "ecm_tau_s": ecm_tau_s, "ecm_noise_m": ecm_noise_m, "tool_speed_scale": float(speed_scale),
-        "hold_tool": -1 if hold_tool is None else int(hold_tool),
+        "hold_tool": -1 if hold_tool is None else int(hold_tool), "pause_free": int(bool(pause_free)),
+        "tool_spread_scale": float(spread_scale),
     }
     return Episode(id=eid, time_s=t, streams=streams, stream_attrs=sa, attrs=attrs)
 
@@ -178,16 +186,22 @@ def make_splits(plan: list[dict[str, Any]], seed: int) -> dict[str, list[str]]:
 
 def generate(out: str | Path, minutes: float, seed: int, *, episode_seconds: float = 60.0,
              autocamera_fraction: float = 0.7, force: bool = False, camera: CameraModel = DEFAULT_CAMERA,
-             workers: int = 1, speed_scale: float = 1.0, one_arm_fraction: float = 0.0) -> dict[str, Any]:
+             workers: int = 1, speed_scale: float = 1.0, one_arm_fraction: float = 0.0,
+             pause_free_fraction: float = 0.0, spread_scale: float = 1.0) -> dict[str, Any]:
     """Simulate the dataset and write it to ``out``; returns a summary dict (frames, mix, speed, zoom stats).
 
     ``speed_scale`` multiplies every subject's peak tool speed (1: the seed-000 set; the dVRK bag's
-    tools move about 2.2x as fast as these). ``one_arm_fraction`` of the episodes (drawn from their
-    own stream, so the rest of the plan is unchanged) hold one tool still throughout."""
-    if not (0.0 <= one_arm_fraction <= 1.0):
-        raise SurgkitError(f"must be in [0, 1], got {one_arm_fraction}", field="--one-arm-fraction")
+    tools move about 2.2x as fast as these) and ``spread_scale`` the far end of every subject's tool
+    separation range (the bag's tools are up to ~15 cm apart, these up to 10). ``one_arm_fraction`` of the episodes (drawn from their
+    own stream, so the rest of the plan is unchanged) hold one tool still throughout, and
+    ``pause_free_fraction`` of them (their own stream too) have no joint pause."""
+    for name, v in (("--one-arm-fraction", one_arm_fraction), ("--pause-free-fraction", pause_free_fraction)):
+        if not (math.isfinite(v) and 0.0 <= v <= 1.0):
+            raise SurgkitError(f"must be in [0, 1], got {v}", field=name)
     if not (math.isfinite(speed_scale) and 0.1 <= speed_scale <= 10.0):
         raise SurgkitError(f"must be in [0.1, 10], got {speed_scale}", field="--tool-speed-scale")
+    if not (math.isfinite(spread_scale) and 0.1 <= spread_scale <= 3.0):
+        raise SurgkitError(f"must be in [0.1, 3], got {spread_scale}", field="--tool-spread-scale")
     from surgkit.core.fileio import check_output
     from surgkit.core.progress import track
 
@@ -199,14 +213,17 @@ def generate(out: str | Path, minutes: float, seed: int, *, episode_seconds: flo
     file_attrs = {"generator": "surgkit synth camera", "seed": seed, "minutes": minutes,
                   "episode_seconds": episode_seconds, "autocamera_fraction": autocamera_fraction,
                   "tool_speed_scale": float(speed_scale), "one_arm_fraction": float(one_arm_fraction),
+                  "pause_free_fraction": float(pause_free_fraction), "tool_spread_scale": float(spread_scale),
                   "rate_hz": RATE_HZ, "frame": "scene", "keyhole_m": [float(v) for v in KEYHOLE_M],
                   "camera": asdict(camera)}
     with FileWriter(out, "synth camera", force=force, attrs=file_attrs) as w:
-        arm_rng = np.random.default_rng([seed, 8])
+        arm_rng, pause_rng = np.random.default_rng([seed, 8]), np.random.default_rng([seed, 9])
         for p in plan:
-            p["speed_scale"] = float(speed_scale)
+            p["speed_scale"], p["spread_scale"] = float(speed_scale), float(spread_scale)
             if one_arm_fraction > 0 and arm_rng.random() < one_arm_fraction:
                 p["hold_tool"] = int(arm_rng.integers(2))
+            if pause_free_fraction > 0 and pause_rng.random() < pause_free_fraction:
+                p["pause_free"] = True
         for ep in track(_episodes(plan, camera, workers), total=len(plan), description="synth camera"):
             stats.add(ep)
             w.add_episode(ep)
@@ -223,7 +240,8 @@ def generate(out: str | Path, minutes: float, seed: int, *, episode_seconds: flo
 def _one(args: tuple[dict[str, Any], CameraModel]) -> Episode:
     p, camera = args
     return make_episode(p["id"], p["operator"], p["subject"], p["trial"], p["seed"], p["seconds"], camera=camera,
-                        speed_scale=p.get("speed_scale", 1.0), hold_tool=p.get("hold_tool"))
+                        speed_scale=p.get("speed_scale", 1.0), hold_tool=p.get("hold_tool"),
+                        pause_free=p.get("pause_free", False), spread_scale=p.get("spread_scale", 1.0))
 
 
 def _episodes(plan: list[dict[str, Any]], camera: CameraModel, workers: int):
