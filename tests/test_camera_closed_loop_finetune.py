@@ -81,3 +81,23 @@ def test_summary_checks_the_gru_bars_on_the_fine_tune_and_exits_1_on_a_miss(runs
     (dd / "reproduce_camera_closed_loop_test.json").unlink()
     assert R.main(["summary", str(work), str(dd), str(out)]) == 2
     assert "reproduce_camera_closed_loop_test.json" in capsys.readouterr().err
+
+
+def test_operator_splits_keep_only_the_autocamera_episodes_of_each_gru_split(tmp_path):
+    from surgkit.data.format import SurgFile
+    from surgkit.systems.camera.synth import generate
+
+    p = tmp_path / "cam.h5"
+    generate(p, minutes=3.0, seed=4, episode_seconds=10.0)
+    counts = R.operator_splits(p)
+    with SurgFile(p) as f:
+        for part in ("train", "valid", "test"):
+            ids, base = f.split(f"autocamera/gru/{part}"), f.split(f"gru/{part}")
+            assert counts[f"autocamera/gru/{part}"] == len(ids) > 0
+            assert set(ids) <= set(base)
+            assert all(f.episode_attrs(e)["operator"] == "autocamera" for e in ids)
+            assert {e for e in base if f.episode_attrs(e)["operator"] == "autocamera"} == set(ids)
+        assert any(f.episode_attrs(e)["operator"] == "joystick" for e in f.split("gru/train"))
+    assert R.operator_splits(p) == counts  # a second call replaces them
+    with pytest.raises(SurgkitError, match="no joystick2 episode"):
+        R.operator_splits(p, operator="joystick2")

@@ -56,6 +56,36 @@ def ensure_base(runs: str | Path) -> str:
     return f"{runs / BASE}: copied from {src} (a run from before gru_pick)"
 
 
+def operator_splits(path: str | Path, operator: str = "autocamera", base: str = "gru") -> dict[str, int]:
+    """Write ``<operator>/<base>/{train,valid,test}`` into ``path``: the episodes of ``<base>/...``
+    that ``operator`` drove. Returns split name -> episode count (one-line error on a file without
+    the base splits or without such episodes)."""
+    import h5py
+
+    from surgkit.core.fileio import atomic_path
+    from surgkit.data.format import SurgFile, write_split
+
+    path = Path(path)
+    with SurgFile(path) as f:
+        have = set(f.splits())
+        out = {}
+        for part in ("train", "valid", "test"):
+            src = f"{base}/{part}"
+            if src not in have:
+                raise SurgkitError(f"no split {src!r} to filter", path=path, field=f"mask/{src}")
+            ids = [e for e in f.split(src) if str(f.episode_attrs(e).get("operator", "")) == operator]
+            if not ids:
+                raise SurgkitError(f"no {operator} episode in split {src!r}", path=path, field="operator")
+            out[f"{operator}/{src}"] = ids
+    with atomic_path(path, copy_existing=True) as tmp:
+        with h5py.File(tmp, "r+") as h5:
+            for name, ids in out.items():
+                if "mask" in h5 and name in h5["mask"]:
+                    del h5["mask"][name]
+                write_split(h5, name, ids)
+    return {k: len(v) for k, v in out.items()}
+
+
 def _get(report: dict, dotted: str) -> Any:
     v: Any = report
     for k in dotted.split("."):
@@ -120,6 +150,9 @@ def main(argv: list[str]) -> int:
     try:
         if argv[:1] == ["base"] and len(argv) == 2:
             print(ensure_base(argv[1]))
+            return 0
+        if argv[:1] == ["splits"] and len(argv) == 2:
+            print(json.dumps(operator_splits(argv[1])))
             return 0
         if argv[:1] == ["summary"] and 4 <= len(argv) <= 5:
             rep = summary(*argv[1:])
