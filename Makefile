@@ -170,7 +170,7 @@ CAM_CL := $(PY) -m surgkit.systems.camera.reproduce_camera_closed_loop
 reproduce-camera-closed-loop: venv
 	$(CAM_CL) base $(CAM_RUNS)
 	$(SURGKIT) synth camera -o $(CAM_CL_SYNTH) --minutes 120 --seed 2 --autocamera-fraction 1 --tool-speed-scale 2.2 \
-	    --tool-spread-scale 1.8 --one-arm-fraction 0.5 --pause-free-fraction 0.6 --force > data/reproduce_camera_closed_loop_synth.json
+	    --tool-spread-scale 2.4 --one-arm-fraction 0.5 --pause-free-fraction 0.6 --force > data/reproduce_camera_closed_loop_synth.json
 	$(SURGKIT) data merge $(CAM_BENCH) $(CAM_CL_SYNTH) -o $(CAM_CL_MIX) --on-clash prefix --force
 	$(SURGKIT) train gru --config $(CAM_CONFIGS)/gru_closed_loop.toml --data $(CAM_CL_MIX) --out $(CAM_RUNS)/gru_closed_loop \
 	    --init-from $(CAM_RUNS)/gru_pick --seed 0 --force > $(CAM_RUNS)/gru_closed_loop.log 2>&1 \
