@@ -102,7 +102,8 @@ reproduce-gestures: venv
 	$(PY) -m surgkit.systems.gestures.reproduce --realdata $(REALDATA) --work data/reproduce_gestures --out data/reproduce_gestures.json
 
 ## reproduce-closed-loop (docs/SIM.md): static/autocamera/scan/dense/gru(/grace) in headless MuJoCo on
-## synthetic test episodes, the real GRACE trials and the real dVRK PSM2 bag; uses checkpoints/reproduce-camera; < 45 min
+## synthetic test episodes, the real GRACE trials, the real dVRK PSM2 bag and 5 JIGSAWS Suturing trials;
+## uses checkpoints/reproduce-camera; < 45 min
 .PHONY: reproduce-closed-loop
 reproduce-closed-loop: venv
 	nice -n 10 $(PY) -m surgkit.systems.camera.reproduce_closed_loop --realdata $(REALDATA) --checkpoints checkpoints/reproduce-camera \

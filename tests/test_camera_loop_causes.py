@@ -50,10 +50,22 @@ def test_closed_loop_bars_manifest_reads_every_source():
     from surgkit.core.config import recipe_path
 
     bars = load_bars(recipe_path("camera/closed_loop_bars.toml"))
-    assert {b.report for b in bars} == {"synthetic", "grace", "dvrk_bag"}
+    sources = ("synthetic", "grace", "dvrk_bag", "jigsaws")
+    assert {b.report for b in bars} == set(sources)
     good = {"offset_ratio": 1.5, "path_ratio": 1.0, "both_tools_margin": 0.01, "frac_any_tool_in_view": 1.0,
             "blind_frames": 0}
-    met = check_bars(bars, {s: good for s in ("synthetic", "grace", "dvrk_bag")})
+    met = check_bars(bars, {s: good for s in sources})
     assert all(met.values())
-    met = check_bars(bars, {s: {**good, "path_ratio": 0.5} for s in ("synthetic", "grace", "dvrk_bag")})
+    met = check_bars(bars, {s: {**good, "path_ratio": 0.5} for s in sources})
     assert not met["synthetic_path_ratio_min>=0.6"] and met["synthetic_path_ratio_max<=1.6"]
+
+
+def test_jigsaws_trials_are_each_surgeons_first(tmp_path):
+    from surgkit.systems.camera.reproduce_closed_loop import jigsaws_trials
+
+    d = tmp_path / "Suturing" / "kinematics" / "AllGestures"
+    d.mkdir(parents=True)
+    for t in ("C002", "B003", "C001", "B002", "E005"):
+        (d / f"Suturing_{t}.txt").write_text("")
+    assert jigsaws_trials(tmp_path) == ["B002", "C001", "E005"]
+    assert jigsaws_trials(tmp_path / "nowhere") == []

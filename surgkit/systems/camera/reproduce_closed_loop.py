@@ -9,6 +9,8 @@ Sources (each replayed identically for every controller):
   generated and small stand-in networks are trained quickly (flagged in the JSON).
 - ``grace``: the real GRACE suturing trials (``surgkit ingest grace``), two arms, 30 Hz.
 - ``dvrk_bag``: the real dVRK PSM2 bag (``surgkit ingest dvrk-bag --rate 100``), one arm.
+- ``jigsaws``: the first JIGSAWS Suturing trial of each surgeon (``surgkit ingest jigsaws``), two
+  arms, 30 Hz; no camera model trains on it, and no recipe was chosen by it.
 
 Controllers: static, autocamera, scan, dense, gru, and any other camera controller that
 is registered and importable (e.g. the gesture-aware ``grace``).  Writes the JSON, one
@@ -36,6 +38,16 @@ def _say(msg: str) -> None:
 
 def _surgkit(*args: str) -> None:
     run_surgkit(*args, say=_say)
+
+
+def jigsaws_trials(root: Path) -> list[str]:
+    """Each JIGSAWS Suturing surgeon's first trial under ``root`` (``B002``, ``C001``, ...): real
+    two-arm da Vinci motion that no camera model trains on or is tuned by."""
+    first: dict[str, str] = {}
+    for p in sorted((root / "Suturing" / "kinematics" / "AllGestures").glob("Suturing_*.txt")):
+        trial = p.stem.split("_", 1)[1]
+        first.setdefault(trial[:1], trial)
+    return [first[k] for k in sorted(first)]
 
 
 def _camera_checkpoints(ckpt_dir: Path, work: Path, seed: int) -> tuple[dict[str, Path], Path, str, bool]:
@@ -211,6 +223,17 @@ def main(argv: list[str] | None = None) -> int:
         sf.close()
     else:
         _say(f"note: {bag} is absent; skipping the dVRK bag")
+    trials = jigsaws_trials(args.realdata / "jigsaws")
+    if trials:
+        jig_h5 = args.work / "jigsaws_suturing.h5"
+        if not jig_h5.exists():
+            _surgkit("ingest", "jigsaws", str(args.realdata / "jigsaws"), "--task", "Suturing",
+                     *[a for t in trials for a in ("--trial", t)], "-o", str(jig_h5))
+        sf = open_file(jig_h5)
+        sources["jigsaws"] = {"data": jig_h5, "episodes": sf.episode_ids()}
+        sf.close()
+    else:
+        _say(f"note: no JIGSAWS Suturing kinematics under {args.realdata / 'jigsaws'}; skipping them")
 
     sim = CameraSim(SceneConfig())
     controllers = _controllers()
