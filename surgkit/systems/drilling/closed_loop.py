@@ -130,7 +130,7 @@ def simulate(controller: str, shells: int, seed: int, *, shell_kind: str = "eggs
     finally:
         sim.close()
     out = report(runs, controller=controller, shell_kind=shell_kind, seed=seed,
-                 checkpoint=None if checkpoint is None else str(checkpoint))
+                 checkpoint=None if checkpoint is None else str(checkpoint), arm_error_m=cfg.arm_error_m)
     if record is not None:
         out["record"] = write_record(record, recs, cfg, controller, force)
     if video is not None:

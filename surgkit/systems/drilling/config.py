@@ -67,6 +67,8 @@ class DrillConfig:
     :param camera_fovy_deg, camera_distance_m, camera_elevation_deg: the side camera.
     :param camera_shift_m, camera_tilt_deg: sd of the per-shell camera-pose shift.
     :param vibration_m: range of the per-shell sd of tool vibration (per axis, per substep).
+    :param arm_error_m: amplitude A of a low-precision arm's slow positioning error, which its
+        encoders do not see (0: an exact stage; see :meth:`DrillSim.arm_error`).
     """
 
     egg_radius_m: float = 0.020
@@ -94,6 +96,7 @@ class DrillConfig:
     camera_shift_m: float = 0.3e-3
     camera_tilt_deg: float = 0.5
     vibration_m: tuple[float, float] = (2e-6, 6e-6)
+    arm_error_m: float = 0.0
 
     @property
     def dt_s(self) -> float:

@@ -73,10 +73,10 @@ def observation(sim: DrillSim, i: int, image: np.ndarray | None, force_n: float 
     ``cut_rate_mps``, which only the scripted expert may read.
     """
     cfg = sim.cfg
-    b = sim.burr()
+    b = sim.encoder_burr()
     return {"image": image, "burr_m": b, "t_s": i * cfg.dt_s, "dt_s": cfg.dt_s, "tick": i,
             "seed": sim.shell.seed,
-            "sensors": {"force_n": float(force_n), "membrane_contact": sim.shell_model.touches_membrane(b)},
+            "sensors": {"force_n": float(force_n), "membrane_contact": sim.shell_model.touches_membrane(sim.burr())},
             "privileged": {"thickness_m": sim.shell.thickness_m, "cut_rate_mps": sim.shell.cut_rate_mps}}
 
 

@@ -179,6 +179,9 @@ class DrillSim:
         m.cam_quat[c] = mat_to_quat(T[:3, :3] @ CV_TO_MJ)
         self.shell_model = ShellModel(self.cfg, shell)
         self.rng = np.random.default_rng([shell.seed, 77])  # tool vibration
+        arm = np.random.default_rng([shell.seed, 991])  # the arm's positioning error, its own stream
+        self._arm_period_s, self._arm_phase = arm.uniform(20.0, 60.0, (3, 2)), arm.uniform(0.0, 2 * np.pi, (3, 2))
+        self.t_s = 0.0
         self.ctrl = np.zeros(3)
         self._tex_version = -1.0
 
@@ -188,11 +191,28 @@ class DrillSim:
         self.data.qpos[:3] = pos
         self.data.ctrl[:3] = pos
         self.ctrl = np.asarray(pos, float).copy()
+        self.t_s = 0.0
         self._mj.mj_forward(self.model, self.data)
 
     def burr(self) -> np.ndarray:
-        """Measured burr centre (scene frame, m)."""
+        """The burr centre (scene frame, m): where it really is, which the removal model reads."""
         return self.data.geom_xpos[self.scene.burr_geom].copy()
+
+    def arm_error(self, t_s: float | None = None) -> np.ndarray:
+        """(3,) m: a low-precision arm's slow positioning error at ``t_s`` (default: now), the paper's
+        6-axis arm on which CLC "was greatly affected" (§IV-C). Per axis the sum of two sinusoids of
+        amplitude A / sqrt(2), periods U[20, 60] s and random phases (drawn per shell from its own
+        stream), so |e| <= sqrt(2) A and its rms is A / 2; zero for an exact stage (A = 0)."""
+        A = self.cfg.arm_error_m
+        if A == 0.0:
+            return np.zeros(3)
+        t = self.t_s if t_s is None else t_s
+        return A / np.sqrt(2.0) * np.sin(2 * np.pi * t / self._arm_period_s + self._arm_phase).sum(1)
+
+    def encoder_burr(self) -> np.ndarray:
+        """Where the stage's encoders put the burr: the true centre less the arm's error, which
+        joint encoders cannot see."""
+        return self.burr() - self.arm_error()
 
     def tick(self, target: np.ndarray, path: list | None = None) -> tuple[float, float]:
         """Move the stage toward ``target`` over one control tick while the burr cuts.
@@ -208,7 +228,8 @@ class DrillSim:
         start, target = self.ctrl, np.asarray(target, float)
         removed, peak = 0.0, 0.0
         for k in range(cfg.substeps):
-            set_point = start + (target - start) * (k + 1) / cfg.substeps
+            self.t_s += dt_sub
+            set_point = start + (target - start) * (k + 1) / cfg.substeps + self.arm_error()
             self.data.ctrl[:3] = set_point + self.rng.normal(0.0, self.shell.vibration_m, 3)
             for _ in range(n_phys):
                 self._mj.mj_step(self.model, self.data)

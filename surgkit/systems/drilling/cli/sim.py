@@ -18,6 +18,7 @@ def drilling(
     video_size: str = typer.Option("320x240", "--video-size", help="Size of each view in the video, WIDTHxHEIGHT px."),
     still: Optional[Path] = typer.Option(None, "--still", help="With --video: PNG of the side view at that run's last tick."),
     record: Optional[Path] = typer.Option(None, "--record", help="Also write every run's streams (no images) to this surgkit file, for eval --metric jerk."),
+    arm_error_um: float = typer.Option(0.0, "--arm-error-um", help="Amplitude of a low-precision arm's slow positioning error (um per axis; the encoders do not see it; 0 = an exact stage, the default). See docs/DRILLING.md."),
     force: bool = typer.Option(False, "--force", help="Overwrite existing outputs."),
     list_controllers: bool = typer.Option(False, "--list-controllers", help="List the drilling controllers and exit."),
 ) -> None:
@@ -42,10 +43,17 @@ def drilling(
         if out is not None and str(out) != "-":
             check_output(out, force)
     size = parse_size(video_size, field="--video-size", min_px=16)
+    import math
+
+    if not (math.isfinite(arm_error_um) and 0.0 <= arm_error_um <= 200.0):
+        raise SurgkitError(f"must be in [0, 200] um, got {arm_error_um}", field="--arm-error-um")
+    from surgkit.systems.drilling.config import DrillConfig
+
+    cfg = DrillConfig(arm_error_m=arm_error_um * 1e-6)
     bar = Bar(shells, f"sim drilling {controller}")
     try:
         r = simulate(controller, shells, seed, shell_kind=shell, checkpoint=checkpoint, video=video,
-                     video_size=size, still=still, force=force, record=record,
+                     video_size=size, still=still, force=force, record=record, cfg=cfg,
                      progress=lambda _k, _n, run: bar.update(1, info=run["outcome"]))
     finally:
         bar.close()
