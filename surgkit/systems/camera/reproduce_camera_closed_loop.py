@@ -9,10 +9,12 @@ stage 2's recipe (``configs/camera/gru_closed_loop.toml``), and scores it offlin
 evaluator and bars as ``make reproduce-camera``. Only when those bars hold does the Makefile make
 it the final model, ``gru``; then ``make reproduce-closed-loop`` scores it in MuJoCo.
 
-Two steps, each ``python -m surgkit.systems.camera.reproduce_camera_closed_loop STEP``:
+Its steps, each ``python -m surgkit.systems.camera.reproduce_camera_closed_loop STEP``:
 
 - ``base RUNS``: make sure ``RUNS/gru_pick`` holds the picked GRU (from a run that predates
   ``gru_pick``, the ``gru`` it left is copied there, unless that is already a fine-tune);
+- ``splits FILE``: write ``autocamera/gru/{train,valid,test}`` into FILE, the autocamera's episodes
+  of each GRU split (for training on the teacher's episodes alone; not part of the target);
 - ``summary RUNS DATA_DIR OUT [BARS]``: the fine-tune's offline scores next to the picked GRU's,
   the bars, the training run and the provenance, written to ``OUT``; exit 1 on a missed bar.
 """
@@ -22,8 +24,6 @@ import json
 import shutil
 import sys
 from pathlib import Path
-from typing import Any
-
 from surgkit.core.errors import SurgkitError
 
 BASE, FINETUNE = "gru_pick", "gru_closed_loop"
@@ -86,16 +86,9 @@ def operator_splits(path: str | Path, operator: str = "autocamera", base: str = 
     return {k: len(v) for k, v in out.items()}
 
 
-def _get(report: dict, dotted: str) -> Any:
-    v: Any = report
-    for k in dotted.split("."):
-        v = v.get(k) if isinstance(v, dict) else None
-    return v
-
-
 def summary(runs: str | Path, data_dir: str | Path, out: str | Path, bars: str | Path | None = None) -> dict:
     """Write the target's report (see the module docstring) and return it."""
-    from surgkit.core.bars import check_bars, load_bars
+    from surgkit.core.bars import check_bars, load_bars, lookup
     from surgkit.core.config import recipe_path
     from surgkit.core.fileio import write_text_atomic
     from surgkit.models import checkpoint as ckpt
@@ -115,8 +108,8 @@ def summary(runs: str | Path, data_dir: str | Path, out: str | Path, bars: str |
     met = check_bars(bar_list, tuned, manifest=bars_path)
     p = ckpt.load(runs / FINETUNE, expect_model="gru")
     ts = p["train_state"]
-    scores = {r: {key: {"picked": _get(base[r], key), "closed_loop": _get(tuned[r], key)} for _, key, _, _ in SCORES}
-              for r in REPORTS}
+    scores = {r: {key: {"picked": lookup(base[r], key)[1], "closed_loop": lookup(tuned[r], key)[1]}
+                  for _, key, _, _ in SCORES} for r in REPORTS}
     files = {k: d / f for k, f in (("synth_closed_loop", SYNTH_FILE), ("train_mix", MIX_FILE))}
     rep = {
         "bars_met": met,

@@ -13,6 +13,7 @@ mean squared jerk (m^2/s^6) and the LDLJ of :mod:`surgkit.metrics.smoothness`.
 from __future__ import annotations
 
 import importlib
+import math
 from pathlib import Path
 from typing import Any
 
@@ -107,6 +108,8 @@ def simulate(controller: str, shells: int, seed: int, *, shell_kind: str = "eggs
     cfg = cfg or DrillConfig()
     if shells < 1:
         raise SurgkitError(f"--shells must be at least 1, got {shells}", field="--shells")
+    if not (math.isfinite(cfg.arm_error_m) and 0.0 <= cfg.arm_error_m <= 200e-6):
+        raise SurgkitError(f"must be in [0, 200] um, got {cfg.arm_error_m * 1e6:g}", field="--arm-error-um")
     if shell_kind not in SHELL_KINDS:
         raise SurgkitError(f"unknown shell {shell_kind!r}; choose one of {sorted(SHELL_KINDS)}", field="--shell")
     from surgkit.systems.drilling.scene import DrillSim

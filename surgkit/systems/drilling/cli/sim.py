@@ -43,10 +43,6 @@ def drilling(
         if out is not None and str(out) != "-":
             check_output(out, force)
     size = parse_size(video_size, field="--video-size", min_px=16)
-    import math
-
-    if not (math.isfinite(arm_error_um) and 0.0 <= arm_error_um <= 200.0):
-        raise SurgkitError(f"must be in [0, 200] um, got {arm_error_um}", field="--arm-error-um")
     from surgkit.systems.drilling.config import DrillConfig
 
     cfg = DrillConfig(arm_error_m=arm_error_um * 1e-6)
